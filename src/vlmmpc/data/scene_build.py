@@ -1,0 +1,198 @@
+"""Assemble a :class:`~vlmmpc.types.Scene` from raw logged arrays (SPEC §1).
+
+Both loaders (the nuScenes devkit one and the authors' CSV one) reduce their input to the same
+raw pieces — ego poses, object tracks, stop-line candidates — and call :func:`assemble_scene`,
+so the Frenet projection, the speed estimate, the preceding-vehicle rule and the stop-line
+binding rule exist once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vlmmpc.data.frenet import build_path, local_poly_derivatives, wrap_angle
+from vlmmpc.types import EgoGeometry, FrenetPath, ObstacleTrack, Scene, SceneTags, StopLine
+
+
+@dataclass(frozen=True)
+class SceneBuildParams:
+    """Knobs of the data layer (config ``scenes.build``).
+
+    ``corridor_half_width``: an object is in the ego corridor when ``|d| - w/2`` is below it, m.
+    ``stop_speed``: the logged ego counts as stopped below it, m/s. ``queue_distance``: a stop
+    before a stop line counts as a stop *for* that line when the front bumper is at most this far
+    before it, m. ``overshoot``: tolerance past the entry edge, m. ``track_speed_window``: window
+    of the local fit that gives an object's own along-path speed, s.
+    """
+
+    corridor_half_width: float = 1.5
+    stop_speed: float = 0.5
+    queue_distance: float = 25.0
+    overshoot: float = 1.5
+    track_speed_window: float = 1.6
+    ego_speed_window: float = 2.5
+
+
+@dataclass
+class RawTrack:
+    """An object's logged observations: times (s, scene time), box centre (m) and yaw (rad)."""
+
+    instance_token: str
+    category: str
+    length: float
+    width: float
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray | None = None
+
+
+@dataclass
+class RawStopLine:
+    """A stop line the path crosses, with its entry edge along the path (m)."""
+
+    token: str
+    stop_line_type: str
+    s: float
+
+
+def project_track(raw: RawTrack, path: FrenetPath, params: SceneBuildParams) -> ObstacleTrack:
+    """Project a raw track onto the path; its speed comes from its own s(t)."""
+    order = np.argsort(raw.t)
+    t = np.asarray(raw.t, dtype=float)[order]
+    x = np.asarray(raw.x, dtype=float)[order]
+    y = np.asarray(raw.y, dtype=float)[order]
+    s, d = path.project(np.column_stack([x, y]))
+    if len(t) >= 2:
+        _, v, _ = local_poly_derivatives(t, s, window=params.track_speed_window, order=1)
+    else:
+        v = np.zeros(1)
+    if raw.yaw is not None:
+        yaw = np.asarray(raw.yaw, dtype=float)[order]
+    elif len(t) >= 2:  # heading from the motion where it moves, else along the path
+        dx, dy = np.gradient(x, t), np.gradient(y, t)
+        moving = np.hypot(dx, dy) > 0.5
+        yaw = np.where(moving, np.arctan2(dy, dx), path.heading_at(s))
+    else:
+        yaw = path.heading_at(s)
+    yaw_rel = wrap_angle(yaw - path.heading_at(s))
+    return ObstacleTrack(instance_token=raw.instance_token, category=raw.category,
+                         length=float(raw.length), width=float(raw.width), t=t, s=s, d=d, v=v,
+                         yaw_rel=yaw_rel, x=x, y=y)
+
+
+def preceding_vehicle(obstacles: tuple[ObstacleTrack, ...], t: float, ego_front_s: float,
+                      corridor_half_width: float, *, include_pedestrians: bool = False,
+                      min_gap: float = 0.0) -> tuple[ObstacleTrack | None, float]:
+    """Nearest object ahead of the front bumper inside the corridor at time ``t``.
+
+    Vehicles only unless ``include_pedestrians``. An object qualifies when its bumper gap
+    (rear bumper minus ego front, along the path) exceeds ``min_gap`` and ``|d| - w/2`` is
+    below the corridor half-width. Returns ``(track, gap)`` or ``(None, nan)``.
+    """
+    best, best_gap = None, np.inf
+    for ob in obstacles:
+        if not (ob.is_vehicle or (include_pedestrians and ob.is_pedestrian)):
+            continue
+        if not ob.observed_at(t):
+            continue
+        s, d, _, _ = ob.state_at(t)
+        gap = s - ob.length / 2 - ego_front_s
+        if gap > min_gap and abs(d) - ob.width / 2 < corridor_half_width and gap < best_gap:
+            best, best_gap = ob, gap
+    return (best, float(best_gap)) if best is not None else (None, float("nan"))
+
+
+def stop_line_binding(sl: RawStopLine, t: np.ndarray, front_s: np.ndarray, v: np.ndarray,
+                      params: SceneBuildParams) -> StopLine:
+    """Binding interval of a stop line from the logged ego (SPEC §1).
+
+    It binds from the scene start while the logged driver was stopped at or before it (front
+    bumper within ``queue_distance`` before the entry edge, or at most ``overshoot`` past it) and
+    is released when the driver moved off (speed back above ``stop_speed``) for the last time.
+    """
+    stopped = (v < params.stop_speed) & (front_s >= sl.s - params.queue_distance) & (
+        front_s <= sl.s + params.overshoot)
+    if not stopped.any():
+        return StopLine(token=sl.token, s=float(sl.s), stop_line_type=sl.stop_line_type)
+    last = int(np.flatnonzero(stopped)[-1])
+    if last + 1 < len(t):
+        v0, v1 = v[last], v[last + 1]
+        frac = (params.stop_speed - v0) / (v1 - v0) if v1 > v0 else 1.0
+        release = float(t[last] + np.clip(frac, 0.0, 1.0) * (t[last + 1] - t[last]))
+    else:  # still stopped at the end of the log: binds for the whole scene
+        release = float(t[-1]) + 1.0
+    return StopLine(token=sl.token, s=float(sl.s), stop_line_type=sl.stop_line_type,
+                    bind_start=float(t[0]), bind_end=release)
+
+
+def assemble_scene(*, token: str, name: str, location: str, description: str, tags: SceneTags,
+                   timestamps_us: np.ndarray, ego_x: np.ndarray, ego_y: np.ndarray,
+                   ego_yaw: np.ndarray | None, tracks: list[RawTrack],
+                   stop_lines: list[RawStopLine] | None = None,
+                   stop_line_polygons: list[tuple[str, str, object]] | None = None,
+                   images: list[str | None], can_speed: tuple[np.ndarray, np.ndarray] | None = None,
+                   ego: EgoGeometry | None = None, params: SceneBuildParams | None = None,
+                   source: str = "nuscenes") -> Scene:
+    """Build the scene. ``timestamps_us``: keyframe times (µs, int). ``can_speed``: ``(t, v)``,
+    CAN-bus speed (m/s) at scene times (s), used for ego speed when given. ``stop_line_polygons``:
+    ``(token, type, shapely polygon)`` whose entry edge along the path is computed here."""
+    params = params or SceneBuildParams()
+    ego = ego or EgoGeometry()
+    ts = np.asarray(timestamps_us, dtype=np.int64)
+    t = (ts - ts[0]) / 1e6
+    ex, ey = np.asarray(ego_x, dtype=float), np.asarray(ego_y, dtype=float)
+    yaw = np.asarray(ego_yaw, dtype=float) if ego_yaw is not None else None
+    path = build_path(ex, ey, yaw)
+    es, ed = path.project(np.column_stack([ex, ey]))
+    if yaw is None:
+        yaw = path.heading_at(es)
+    if can_speed is not None:
+        ct, cv = (np.asarray(a, dtype=float) for a in can_speed)
+        _, ca, _ = local_poly_derivatives(ct, cv, window=1.0, order=1)
+        ev = np.interp(t, ct, cv)
+        ea = np.interp(t, ct, ca)
+        speed_source = "can_bus"
+    else:
+        _, ev, ea = local_poly_derivatives(t, es, window=params.ego_speed_window, order=2)
+        ev = np.maximum(ev, 0.0)
+        speed_source = "savgol"
+    obstacles = tuple(project_track(r, path, params) for r in tracks)
+    front = es + ego.rear_axle_to_front
+    leaders: list[str | None] = []
+    gaps = np.full(len(t), np.nan)
+    for i, ti in enumerate(t):
+        ob, gap = preceding_vehicle(obstacles, float(ti), float(front[i]), params.corridor_half_width)
+        leaders.append(ob.instance_token if ob is not None else None)
+        gaps[i] = gap
+    raw_sl = list(stop_lines or [])
+    for tok, typ, poly in stop_line_polygons or []:
+        s_entry = stop_line_entry(path, poly)
+        if s_entry is not None:
+            raw_sl.append(RawStopLine(token=tok, stop_line_type=typ, s=s_entry))
+    lo, hi = es[0] - 5.0, es[-1] + 60.0
+    sls = tuple(sorted((stop_line_binding(sl, t, front, ev, params) for sl in raw_sl
+                        if lo <= sl.s <= hi), key=lambda s_: s_.s))
+    return Scene(token=token, name=name, location=location, description=description, tags=tags,
+                 t=t, timestamps_us=ts, ego_x=ex, ego_y=ey, ego_yaw=yaw, path=path, ego_s=es,
+                 ego_d=ed, ego_v=ev, ego_a=ea, speed_source=speed_source, obstacles=obstacles,
+                 stop_lines=sls, images=tuple(images), leader_tokens=tuple(leaders),
+                 leader_gap=gaps, ego=ego, source=source)
+
+
+def stop_line_entry(path: FrenetPath, polygon) -> float | None:
+    """Arc length where the path first enters ``polygon`` (a shapely polygon), or ``None``."""
+    from shapely.geometry import LineString, Point
+
+    line = LineString(path.xy)
+    inter = line.intersection(polygon)
+    if inter.is_empty:
+        return None
+    s_vals = [line.project(Point(c)) for g in getattr(inter, "geoms", [inter])
+              for c in getattr(g, "coords", [])]
+    if not s_vals:
+        return None
+    # shapely's arc length starts at the path's first vertex; shift to the path's s origin
+    return float(min(s_vals) + path.s[0])

@@ -1,0 +1,259 @@
+"""Shared vocabulary of every layer: scenes, tracks, stop lines and the Frenet path.
+
+Units are SI throughout (m, s, m/s, m/s², rad). Time ``t`` is scene time in seconds from the
+first keyframe. Arrays are ``numpy.ndarray`` of float64 unless said otherwise; shapes are given
+as ``(T,)`` for one value per keyframe, ``(K,)`` for one value per observation of a track.
+
+The dataclasses are frozen: a :class:`Scene` is a value that the simulator, the controllers and
+the metrics read but never modify. ``eq=False`` where arrays are held (array equality is not a
+bool); compare with :func:`numpy.array_equal` on the fields you care about.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Literal
+
+import numpy as np
+
+VEHICLE_PREFIX = "vehicle."
+PEDESTRIAN_PREFIX = "human.pedestrian."
+
+
+@dataclass(frozen=True)
+class SceneTags:
+    """Scenario tags of a scene.
+
+    ``rain``, ``night`` and ``parking_lot`` come from the scene description (``"after rain"``
+    is not rain); ``intersection`` from the map (a ``road_segment`` with ``is_intersection``
+    under the ego path) or the description. ``(rain, night, intersection)`` is the scenario
+    cell of the paper's TABLES 2 and 4-8.
+    """
+
+    rain: bool = False
+    night: bool = False
+    intersection: bool = False
+    parking_lot: bool = False
+
+    @property
+    def cell(self) -> tuple[bool, bool, bool]:
+        """The scenario cell ``(rain, night, intersection)``."""
+        return (self.rain, self.night, self.intersection)
+
+    def as_dict(self) -> dict[str, bool]:
+        return {"rain": self.rain, "night": self.night, "intersection": self.intersection,
+                "parking_lot": self.parking_lot}
+
+
+@dataclass(frozen=True, eq=False)
+class FrenetPath:
+    """A smoothed polyline in the global frame with its arc length.
+
+    ``xy``: vertices, shape (M, 2), m. ``s``: arc length at each vertex, shape (M,), starting at
+    0 and strictly increasing. Points are projected on the segment nearest to them; beyond the
+    ends the first/last segment is extended, so ``s`` may be negative or exceed the length.
+    ``d`` is the signed lateral offset, left of the direction of travel positive.
+    """
+
+    xy: np.ndarray
+    s: np.ndarray
+
+    @property
+    def length(self) -> float:
+        """Total arc length, m."""
+        return float(self.s[-1])
+
+    @cached_property
+    def _seg(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a = self.xy[:-1]
+        ab = self.xy[1:] - a
+        ln = np.hypot(ab[:, 0], ab[:, 1])
+        return a, ab, ln
+
+    @cached_property
+    def headings(self) -> np.ndarray:
+        """Heading of each segment, shape (M-1,), rad (atan2 convention, x east, y north)."""
+        _, ab, _ = self._seg
+        return np.arctan2(ab[:, 1], ab[:, 0])
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project global points, shape (P, 2), onto the path. Returns ``(s, d)``, each (P,)."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        a, ab, ln = self._seg
+        rel = p[:, None, :] - a[None, :, :]  # (P, M-1, 2)
+        u = np.einsum("pmk,mk->pm", rel, ab) / (ln**2)[None, :]
+        # nearest segment by distance to its clamped foot point
+        foot = a[None, :, :] + np.clip(u, 0.0, 1.0)[..., None] * ab[None, :, :]
+        k = np.argmin(np.sum((p[:, None, :] - foot) ** 2, axis=2), axis=1)
+        idx = np.arange(p.shape[0])
+        uk = np.clip(u[idx, k], 0.0, 1.0)
+        # beyond the ends the first/last segment is extended
+        first, last = k == 0, k == len(ln) - 1
+        uk = np.where(first & (u[idx, k] < 0), u[idx, k], uk)
+        uk = np.where(last & (u[idx, k] > 1), u[idx, k], uk)
+        s = self.s[k] + uk * ln[k]
+        d = (ab[k, 0] * rel[idx, k, 1] - ab[k, 1] * rel[idx, k, 0]) / ln[k]
+        return s, d
+
+    def point_at(self, s: np.ndarray | float) -> np.ndarray:
+        """Global position at arc length ``s`` (scalar or (P,)), shape (P, 2); extrapolates."""
+        s_arr = np.atleast_1d(np.asarray(s, dtype=float))
+        k = np.clip(np.searchsorted(self.s, s_arr, side="right") - 1, 0, len(self.s) - 2)
+        a, ab, ln = self._seg
+        u = (s_arr - self.s[k]) / ln[k]
+        return a[k] + u[:, None] * ab[k]
+
+    def heading_at(self, s: np.ndarray | float) -> np.ndarray:
+        """Path heading at arc length ``s``, shape (P,), rad."""
+        s_arr = np.atleast_1d(np.asarray(s, dtype=float))
+        k = np.clip(np.searchsorted(self.s, s_arr, side="right") - 1, 0, len(self.s) - 2)
+        return self.headings[k]
+
+
+@dataclass(frozen=True, eq=False)
+class ObstacleTrack:
+    """One tracked object (an annotation instance) projected on the ego path.
+
+    ``t``: observation times, shape (K,), s (scene time), increasing. ``s``: along-path position
+    of the box centre, m. ``d``: lateral offset of the centre, m, left positive. ``v``: along-path
+    speed from this object's own track (never differenced across objects), m/s. ``yaw_rel``:
+    heading relative to the path heading at ``s``, rad in (-π, π]. ``x``, ``y``: box centre in
+    the global frame, m. ``length``/``width``: box size, m (``sample_annotation.size`` is
+    [width, length, height]).
+    """
+
+    instance_token: str
+    category: str
+    length: float
+    width: float
+    t: np.ndarray
+    s: np.ndarray
+    d: np.ndarray
+    v: np.ndarray
+    yaw_rel: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+
+    @property
+    def is_vehicle(self) -> bool:
+        return self.category.startswith(VEHICLE_PREFIX)
+
+    @property
+    def is_pedestrian(self) -> bool:
+        return self.category.startswith(PEDESTRIAN_PREFIX)
+
+    def observed_at(self, t: float) -> bool:
+        """Whether ``t`` lies within the observed interval ``[t[0], t[-1]]``."""
+        return bool(self.t[0] - 1e-9 <= t <= self.t[-1] + 1e-9)
+
+    def state_at(self, t: float) -> tuple[float, float, float, float]:
+        """``(s, d, v, yaw_rel)`` linearly interpolated at time ``t`` (clamped at the ends)."""
+        if len(self.t) == 1:
+            return float(self.s[0]), float(self.d[0]), float(self.v[0]), float(self.yaw_rel[0])
+        yaw = np.unwrap(self.yaw_rel)
+        out = [float(np.interp(t, self.t, arr)) for arr in (self.s, self.d, self.v, yaw)]
+        out[3] = float((out[3] + np.pi) % (2 * np.pi) - np.pi)
+        return out[0], out[1], out[2], out[3]
+
+
+StopLineType = Literal["PED_CROSSING", "TURN_STOP", "TRAFFIC_LIGHT", "STOP_SIGN", "YIELD"]
+
+
+@dataclass(frozen=True)
+class StopLine:
+    """A stop line crossed by the ego path.
+
+    ``s``: along-path position of its entry edge, m. ``bind_start``/``bind_end``: scene-time
+    interval, s, during which it acts as a stationary obstacle (``None`` when it never binds:
+    the logged driver did not stop at it). ``bind_end`` is the time the logged driver moved off.
+    """
+
+    token: str
+    s: float
+    stop_line_type: str
+    bind_start: float | None = None
+    bind_end: float | None = None
+
+    @property
+    def binds(self) -> bool:
+        return self.bind_start is not None
+
+    def binding_at(self, t: float) -> bool:
+        return (self.bind_start is not None and self.bind_end is not None
+                and self.bind_start <= t < self.bind_end)
+
+
+@dataclass(frozen=True)
+class EgoGeometry:
+    """Ego box relative to its pose origin (the rear axle), m.
+
+    ``length``: bumper to bumper. ``rear_axle_to_front``: from the pose origin forward to the
+    front bumper (so the front bumper is at ``s + rear_axle_to_front``).
+    """
+
+    length: float = 4.8
+    rear_axle_to_front: float = 3.8
+    width: float = 1.9
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A ~20 s log replayed longitudinally along the logged ego path.
+
+    Per keyframe, shape (T,): ``t`` scene time (s, 0 at the first keyframe), ``timestamps_us``
+    (int64, nuScenes µs), ``ego_x``/``ego_y`` rear-axle pose (m, global), ``ego_yaw`` (rad),
+    ``ego_s``/``ego_d`` Frenet projection of the pose on ``path`` (m), ``ego_v`` (m/s) and
+    ``ego_a`` (m/s²) from the CAN bus when present, else a Savitzky–Golay fit of s(t)
+    (``speed_source`` says which). ``leader_tokens``: the preceding vehicle of the *logged*
+    ego at each keyframe (``None`` where none), ``leader_gap``: its bumper-to-bumper gap (m, NaN
+    where none). ``images``: CAM_FRONT file per keyframe (``None`` where missing).
+    """
+
+    token: str
+    name: str
+    location: str
+    description: str
+    tags: SceneTags
+    t: np.ndarray
+    timestamps_us: np.ndarray
+    ego_x: np.ndarray
+    ego_y: np.ndarray
+    ego_yaw: np.ndarray
+    path: FrenetPath
+    ego_s: np.ndarray
+    ego_d: np.ndarray
+    ego_v: np.ndarray
+    ego_a: np.ndarray
+    speed_source: str
+    obstacles: tuple[ObstacleTrack, ...]
+    stop_lines: tuple[StopLine, ...]
+    images: tuple[str | None, ...]
+    leader_tokens: tuple[str | None, ...]
+    leader_gap: np.ndarray
+    ego: EgoGeometry = field(default_factory=EgoGeometry)
+    source: str = "nuscenes"
+
+    @property
+    def duration(self) -> float:
+        """Time from the first to the last keyframe, s."""
+        return float(self.t[-1] - self.t[0])
+
+    @property
+    def n_keyframes(self) -> int:
+        return int(len(self.t))
+
+    @property
+    def leader_ids(self) -> list[str]:
+        """Distinct preceding vehicles of the logged ego, in order of first appearance."""
+        seen: list[str] = []
+        for tok in self.leader_tokens:
+            if tok is not None and tok not in seen:
+                seen.append(tok)
+        return seen
+
+    def obstacle(self, instance_token: str) -> ObstacleTrack:
+        for ob in self.obstacles:
+            if ob.instance_token == instance_token:
+                return ob
+        raise KeyError(f"scene {self.name} has no obstacle {instance_token!r}")
