@@ -1,0 +1,365 @@
+"""Loader for the VLM-MPC authors' prepared scenes (``vehs_trj2.csv`` + ``cam_front/``).
+
+The paper's authors published a few real nuScenes scenes as CSV files (see
+``shared/data/authors-example-scenes/README.md``; nuScenes data, CC BY-NC-SA 4.0). A scene folder
+holds
+
+- ``vehs_trj2.csv`` with columns ``vehicle_id`` (``"ego_vehicle"`` or an instance token),
+  ``timestamp`` (s, float; the real keyframe time), ``t`` (``timestamp`` rounded to 0.5 s — never
+  used here), ``x``, ``y`` (global frame, m; the ego row is the rear-axle pose, other rows the box
+  centre), ``delta_x``/``delta_y`` (forward/left offset in the ego frame), ``front_vehicle`` (1 =
+  the authors' chosen preceding vehicle), ``stop_line_token`` and ``stop_line_need_stop`` (ego
+  rows only);
+- ``cam_front/frame_NN.jpg``, the CAM_FRONT image of keyframe ``NN`` (only the first 40 exist).
+
+:func:`load_authors_scene` reduces this to raw ego poses, object tracks and stop-line entries and
+hands them to the shared assembler :func:`vlmmpc.data.scene_build.assemble_scene`, so the Frenet
+projection, the speed estimate, the preceding-vehicle rule and the stop-line binding rule are the
+same as for nuScenes. The authors' own choices (their ``front_vehicle`` flags and
+``stop_line_need_stop``) are *not* used to build the scene; they are exposed by
+:func:`authors_front_vehicle_flags` and :func:`authors_stop_lines` for comparison.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from vlmmpc.data.frenet import build_path
+from vlmmpc.data.scene_build import RawStopLine, RawTrack, SceneBuildParams, assemble_scene
+from vlmmpc.metrics import pet_paper
+from vlmmpc.types import EgoGeometry, Scene, SceneTags
+
+__all__ = [
+    "AuthorsSceneError",
+    "CSV_NAME",
+    "EGO_ID",
+    "STOP_LINE_TYPE_UNKNOWN",
+    "authors_front_vehicle_flags",
+    "authors_pet_paper_arrays",
+    "authors_stop_lines",
+    "load_authors_scene",
+    "pet_paper_from_authors_csv",
+]
+
+CSV_NAME = "vehs_trj2.csv"
+EGO_ID = "ego_vehicle"
+IMAGE_DIR = "cam_front"
+#: The authors' CSV does not carry the stop-line type of the map layer.
+STOP_LINE_TYPE_UNKNOWN = "UNKNOWN"
+#: Category of every non-ego track: the authors' CSV only holds vehicles, without a class.
+OBJECT_CATEGORY = "vehicle.car"
+#: Object rows are matched to the ego keyframe with the same timestamp within this tolerance, s.
+TIMESTAMP_TOL = 1e-3
+
+_BASE_COLUMNS = ("vehicle_id", "timestamp", "x", "y")
+_LOADER_COLUMNS = _BASE_COLUMNS + ("stop_line_token",)
+
+
+class AuthorsSceneError(ValueError):
+    """An authors' scene folder or its ``vehs_trj2.csv`` is missing or malformed."""
+
+
+# --------------------------------------------------------------------------------------------
+# reading and validation
+
+
+def _csv_path(folder: str | Path) -> tuple[Path, Path]:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise AuthorsSceneError(
+            f"authors' scene folder {folder} does not exist or is not a directory; pass the "
+            f"folder that holds {CSV_NAME} and cam_front/ (e.g. "
+            f"shared/data/authors-example-scenes/<scene token>)")
+    csv = folder / CSV_NAME
+    if not csv.is_file():
+        raise AuthorsSceneError(
+            f"{csv} not found: an authors' scene folder must contain {CSV_NAME} (the file with "
+            f"delta_x/front_vehicle/stop_line columns, not vehs_trj.csv)")
+    return folder, csv
+
+
+def _read_csv(folder: str | Path, required: tuple[str, ...]) -> tuple[Path, Path, pd.DataFrame]:
+    folder, csv = _csv_path(folder)
+    try:
+        df = pd.read_csv(csv, dtype={"vehicle_id": str, "stop_line_token": str})
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise AuthorsSceneError(f"{csv} cannot be read as CSV ({exc}); re-export it from the "
+                                f"authors' data") from exc
+    missing = [c for c in required if c not in df.columns]
+    if missing:
+        raise AuthorsSceneError(
+            f"{csv} lacks column(s) {missing}; it has {list(df.columns)}. Expected the authors' "
+            f"vehs_trj2.csv layout (vehicle_id, timestamp, t, x, y, delta_x, delta_y, "
+            f"front_vehicle, stop_line_token, stop_line_need_stop)")
+    for col in ("timestamp", "x", "y"):
+        try:
+            df[col] = pd.to_numeric(df[col]).astype(float)
+        except (ValueError, TypeError) as exc:
+            raise AuthorsSceneError(f"{csv}: column {col!r} is not numeric ({exc})") from exc
+    if df["vehicle_id"].isna().any():
+        rows = (np.flatnonzero(df["vehicle_id"].isna().to_numpy()) + 2).tolist()
+        raise AuthorsSceneError(f"{csv}: empty vehicle_id at line(s) {rows[:10]}")
+    if not np.isfinite(df["timestamp"].to_numpy()).all():
+        rows = (np.flatnonzero(~np.isfinite(df["timestamp"].to_numpy())) + 2).tolist()
+        raise AuthorsSceneError(f"{csv}: NaN/empty timestamp at line(s) {rows[:10]}")
+    return folder, csv, df
+
+
+def _ego_rows(df: pd.DataFrame, csv: Path) -> pd.DataFrame:
+    ego = df[df["vehicle_id"] == EGO_ID].sort_values("timestamp", kind="stable")
+    ego = ego.reset_index(drop=True)
+    if ego.empty:
+        raise AuthorsSceneError(f"{csv} has no rows with vehicle_id == {EGO_ID!r}; the ego "
+                                f"trajectory is required")
+    bad = ~(np.isfinite(ego["x"].to_numpy()) & np.isfinite(ego["y"].to_numpy()))
+    if bad.any():
+        ts = ego.loc[bad, "timestamp"].tolist()
+        raise AuthorsSceneError(f"{csv}: ego x/y is NaN at timestamp(s) {ts[:10]}; fix or drop "
+                                f"those ego rows (the ego path needs every keyframe pose)")
+    dup = ego["timestamp"].duplicated()
+    if dup.any():
+        ts = ego.loc[dup, "timestamp"].tolist()
+        raise AuthorsSceneError(f"{csv}: duplicate ego timestamps {ts[:10]}; each keyframe must "
+                                f"have one ego row")
+    return ego
+
+
+def _timestamps_us(ts: np.ndarray) -> np.ndarray:
+    return np.round(np.asarray(ts, dtype=float) * 1e6).astype(np.int64)
+
+
+def _keyframe_index(ego_ts: np.ndarray, ts: np.ndarray, csv: Path) -> np.ndarray:
+    """Index of the ego keyframe with the same timestamp (within ``TIMESTAMP_TOL``)."""
+    if len(ego_ts) > 1:
+        pos = np.clip(np.searchsorted(ego_ts, ts), 1, len(ego_ts) - 1)
+        nearer_left = np.abs(ts - ego_ts[pos - 1]) <= np.abs(ts - ego_ts[pos])
+        pos = np.where(nearer_left, pos - 1, pos)
+    else:
+        pos = np.zeros(len(ts), dtype=int)
+    off = np.abs(ego_ts[pos] - ts)
+    if (off > TIMESTAMP_TOL).any():
+        bad = np.unique(ts[off > TIMESTAMP_TOL])
+        raise AuthorsSceneError(
+            f"{csv}: object rows at timestamp(s) {bad[:5].tolist()} match no ego keyframe "
+            f"(tolerance {TIMESTAMP_TOL} s); every object row must share an ego row's timestamp")
+    return pos
+
+
+# --------------------------------------------------------------------------------------------
+# the scene
+
+
+def load_authors_scene(folder: str | Path, *, tags: SceneTags | None = None,
+                       description: str = "", location: str = "",
+                       ego: EgoGeometry | None = None, params: SceneBuildParams | None = None,
+                       vehicle_length: float = 4.5, vehicle_width: float = 1.9) -> Scene:
+    """Load one authors' scene folder as a :class:`~vlmmpc.types.Scene`.
+
+    The scene token and name are the folder name; ``source`` is ``"authors_csv"``. Keyframes are
+    the ego rows in ``timestamp`` order (the real timestamps, converted to int µs; the rounded
+    ``t`` column is never used). The ego yaw is not in the CSV, so the path heading is used; there
+    is no CAN bus, so ego speed/acceleration come from the Savitzky–Golay fit of s(t)
+    (``speed_source == "savgol"``).
+
+    **Objects.** Every non-ego ``vehicle_id`` is a track of category ``"vehicle.car"`` (the CSV
+    only holds vehicles, without a class). The CSV carries **no object sizes**, so every object
+    gets ``vehicle_length`` × ``vehicle_width`` (default 4.5 m × 1.9 m); bumper gaps are therefore
+    approximate (a truck's true half-length is not known). Each object row is matched to the ego
+    keyframe with the same ``timestamp``; its scene time is that timestamp minus the first ego
+    timestamp. Object rows with NaN x/y are dropped with a warning; the object yaw is derived
+    from its motion by the assembler. The scene's ``leader_tokens``/``leader_gap`` come from the
+    assembler's corridor rule (SPEC §1), not from the authors' ``front_vehicle`` flags (their rule
+    is a ±2 m band around the rear axle; see :func:`authors_front_vehicle_flags`).
+
+    **Stop lines.** An ego row carries ``stop_line_token`` when the ego pose (rear axle) was inside
+    that stop-line polygon. The polygon itself is not in the CSV, so its entry edge along the path
+    is bracketed: if ``k`` is the first keyframe with the token, the rear axle was inside at
+    ``s_k`` and outside at ``s_{k-1}``, so the entry edge lies in ``(s_{k-1}, s_k]`` (a polygon
+    crossed once). ``s`` is the midpoint of that bracket — the estimate with the smallest
+    worst-case error, half a keyframe of travel (≈1 m at 4 m/s), within the assembler's
+    ``overshoot`` tolerance, so a driver who stopped with the front bumper at the line still makes
+    it bind. (The lower bound would push the line up to a full keyframe of travel before the true
+    edge and can un-bind such a stop; the upper bound places it past the true edge.) If the ego is
+    inside at the first keyframe, ``s = s_0``. The type is ``"UNKNOWN"`` because the CSV does not
+    carry it. Binding is decided by the assembler's rule from the logged ego stop, not by the
+    authors' ``stop_line_need_stop`` flag (compare with :func:`authors_stop_lines`).
+
+    **Images.** ``cam_front/frame_NN.jpg`` (``NN`` = keyframe index, two digits) where the file
+    exists, else ``None`` (only the first 40 exist).
+
+    Raises :class:`AuthorsSceneError` for a missing folder/CSV, missing columns, no ego rows,
+    NaN ego positions, duplicate ego timestamps or object rows that match no keyframe.
+    """
+    folder, csv, df = _read_csv(folder, _LOADER_COLUMNS)
+    ego_df = _ego_rows(df, csv)
+    ego_geom = ego or EgoGeometry()
+    ego_ts = ego_df["timestamp"].to_numpy(dtype=float)
+    ts_us = _timestamps_us(ego_ts)
+    t_scene = (ts_us - ts_us[0]) / 1e6
+    ex = ego_df["x"].to_numpy(dtype=float)
+    ey = ego_df["y"].to_numpy(dtype=float)
+
+    # objects
+    obj = df[df["vehicle_id"] != EGO_ID]
+    finite = np.isfinite(obj["x"].to_numpy()) & np.isfinite(obj["y"].to_numpy())
+    if not finite.all():
+        warnings.warn(f"{csv}: dropped {int((~finite).sum())} object row(s) with NaN x/y",
+                      stacklevel=2)
+        obj = obj[finite]
+    tracks: list[RawTrack] = []
+    if len(obj):
+        kf = _keyframe_index(ego_ts, obj["timestamp"].to_numpy(dtype=float), csv)
+        obj = obj.assign(_kf=kf)
+        dup = obj.duplicated(["vehicle_id", "_kf"])
+        if dup.any():
+            ids = obj.loc[dup, "vehicle_id"].unique().tolist()
+            raise AuthorsSceneError(f"{csv}: vehicle(s) {ids[:5]} have two rows at the same "
+                                    f"keyframe; each object may appear once per keyframe")
+        for vid, g in obj.groupby("vehicle_id", sort=False):
+            g = g.sort_values("_kf")
+            tracks.append(RawTrack(instance_token=str(vid), category=OBJECT_CATEGORY,
+                                   length=float(vehicle_length), width=float(vehicle_width),
+                                   t=t_scene[g["_kf"].to_numpy()], x=g["x"].to_numpy(dtype=float),
+                                   y=g["y"].to_numpy(dtype=float)))
+
+    # images
+    img_dir = folder / IMAGE_DIR
+    images: list[str | None] = []
+    for i in range(len(ego_df)):
+        p = img_dir / f"frame_{i:02d}.jpg"
+        images.append(str(p) if p.is_file() else None)
+
+    # stop lines: entry edge bracketed by the rear-axle poses (same path as the assembler)
+    es = _ego_s(ex, ey)
+    first_inside = _first_inside(ego_df)
+    stop_lines = _stop_line_entries(first_inside, es)
+
+    def build(raw_sl: list[RawStopLine]) -> Scene:
+        return assemble_scene(token=folder.name, name=folder.name, location=location,
+                              description=description, tags=tags or SceneTags(),
+                              timestamps_us=ts_us, ego_x=ex, ego_y=ey, ego_yaw=None,
+                              tracks=tracks, stop_lines=raw_sl, images=images, ego=ego_geom,
+                              params=params, source="authors_csv")
+
+    scene = build(stop_lines)
+    if stop_lines and not np.allclose(scene.ego_s, es, atol=1e-6):
+        # the assembler built its path differently from build_path(x, y): recompute the entries
+        # in its own frame so that s is consistent with scene.path
+        scene = build(_stop_line_entries(first_inside, scene.ego_s))
+    return scene
+
+
+def _ego_s(ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
+    path = build_path(ex, ey, None)
+    s, _ = path.project(np.column_stack([ex, ey]))
+    return s
+
+
+def _first_inside(ego_df: pd.DataFrame) -> dict[str, int]:
+    """First keyframe index at which each stop-line token appears on an ego row."""
+    out: dict[str, int] = {}
+    for i, tok in enumerate(ego_df["stop_line_token"].tolist()):
+        if isinstance(tok, str) and tok.strip() and tok not in out:
+            out[tok] = i
+    return out
+
+
+def _stop_line_entries(first_inside: dict[str, int], es: np.ndarray) -> list[RawStopLine]:
+    out = []
+    for tok, k in first_inside.items():
+        s_entry = float(es[k]) if k == 0 else 0.5 * float(es[k - 1] + es[k])
+        out.append(RawStopLine(token=tok, stop_line_type=STOP_LINE_TYPE_UNKNOWN, s=s_entry))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# the authors' own choices, for comparison
+
+
+def authors_front_vehicle_flags(folder: str | Path) -> pd.DataFrame:
+    """The authors' chosen preceding vehicles: the rows of ``vehs_trj2.csv`` with
+    ``front_vehicle == 1``.
+
+    Columns: ``timestamp`` (s, the CSV value), ``vehicle_id``, and for convenience ``keyframe``
+    (index of the ego keyframe), ``t`` (scene time, s, from the real timestamps), ``x``, ``y``
+    (global box centre, m), ``delta_x``/``delta_y`` (the authors' forward/left offset from the ego
+    rear axle, m, where the CSV has them). Sorted by timestamp; several rows may share a keyframe.
+    """
+    folder, csv, df = _read_csv(folder, _BASE_COLUMNS + ("front_vehicle",))
+    ego_df = _ego_rows(df, csv)
+    ego_ts = ego_df["timestamp"].to_numpy(dtype=float)
+    flag = pd.to_numeric(df["front_vehicle"], errors="coerce").fillna(0).to_numpy() == 1
+    f = df[flag & (df["vehicle_id"] != EGO_ID).to_numpy()].sort_values("timestamp", kind="stable")
+    kf = _keyframe_index(ego_ts, f["timestamp"].to_numpy(dtype=float), csv) if len(f) else \
+        np.zeros(0, dtype=int)
+    ts_us = _timestamps_us(ego_ts)
+    out = pd.DataFrame({
+        "timestamp": f["timestamp"].to_numpy(dtype=float),
+        "vehicle_id": f["vehicle_id"].astype(str).to_numpy(),
+        "keyframe": kf.astype(int),
+        "t": (ts_us[kf] - ts_us[0]) / 1e6,
+        "x": f["x"].to_numpy(dtype=float),
+        "y": f["y"].to_numpy(dtype=float),
+    })
+    for col in ("delta_x", "delta_y"):
+        if col in f.columns:
+            out[col] = pd.to_numeric(f[col], errors="coerce").to_numpy(dtype=float)
+    return out
+
+
+def authors_stop_lines(folder: str | Path) -> pd.DataFrame:
+    """The stop lines the authors recorded on ego rows, with their ``stop_line_need_stop`` flag.
+
+    One row per token, in order of first appearance. Columns: ``token``, ``need_stop`` (the
+    authors' flag at the first keyframe inside, as float; NaN where absent), ``first_keyframe``,
+    ``last_keyframe`` (indices of the ego keyframes whose pose was inside), ``first_t`` (scene
+    time, s). Compare ``need_stop`` with :attr:`vlmmpc.types.StopLine.binds` of the loaded scene,
+    which comes from the logged ego stop instead.
+    """
+    folder, csv, df = _read_csv(folder, _LOADER_COLUMNS)
+    ego_df = _ego_rows(df, csv)
+    ts_us = _timestamps_us(ego_df["timestamp"].to_numpy(dtype=float))
+    need = (pd.to_numeric(ego_df["stop_line_need_stop"], errors="coerce").to_numpy(dtype=float)
+            if "stop_line_need_stop" in ego_df.columns else np.full(len(ego_df), np.nan))
+    rows = []
+    toks = ego_df["stop_line_token"].tolist()
+    for tok, k in _first_inside(ego_df).items():
+        idx = [i for i, x in enumerate(toks) if x == tok]
+        rows.append({"token": tok, "need_stop": float(need[k]), "first_keyframe": k,
+                     "last_keyframe": idx[-1], "first_t": (ts_us[k] - ts_us[0]) / 1e6})
+    return pd.DataFrame(rows, columns=["token", "need_stop", "first_keyframe", "last_keyframe",
+                                       "first_t"])
+
+
+def authors_pet_paper_arrays(folder: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(t, ego_xy, lead_xy)`` for :func:`vlmmpc.metrics.pet_paper` from the authors' flags.
+
+    ``t``: scene time of the ego keyframes (real timestamps), (T,). ``ego_xy``: ego rear-axle
+    positions, (T, 2). ``lead_xy``: centre of the authors' flagged front vehicle at that keyframe
+    (matched by ``timestamp``; the nearest to the ego where several are flagged), NaN where none.
+    """
+    folder, csv, df = _read_csv(folder, _BASE_COLUMNS + ("front_vehicle",))
+    ego_df = _ego_rows(df, csv)
+    ts_us = _timestamps_us(ego_df["timestamp"].to_numpy(dtype=float))
+    t = (ts_us - ts_us[0]) / 1e6
+    ego_xy = ego_df[["x", "y"]].to_numpy(dtype=float)
+    lead_xy = np.full_like(ego_xy, np.nan)
+    flags = authors_front_vehicle_flags(folder)
+    best = np.full(len(t), np.inf)
+    for kf, x, y in zip(flags["keyframe"], flags["x"], flags["y"]):
+        dist = float(np.hypot(x - ego_xy[kf, 0], y - ego_xy[kf, 1]))
+        if np.isfinite(dist) and dist < best[kf]:
+            best[kf] = dist
+            lead_xy[kf] = (x, y)
+    return t, ego_xy, lead_xy
+
+
+def pet_paper_from_authors_csv(folder: str | Path, *, nominal_dt: float | None = 0.5) -> float:
+    """The authors' "PET" (centre time-headway, see :func:`vlmmpc.metrics.pet_paper`) of the
+    logged trajectory in an authors' scene folder, with the authors' own front-vehicle flags."""
+    t, ego_xy, lead_xy = authors_pet_paper_arrays(folder)
+    return pet_paper(t, ego_xy, lead_xy, nominal_dt=nominal_dt)

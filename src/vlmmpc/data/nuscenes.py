@@ -1,0 +1,372 @@
+"""nuScenes (real or synthetic) → :class:`~vlmmpc.types.Scene`, through the real devkit.
+
+``load_scenes(dataroot, version)`` checks the dataset layout first (so a missing folder, table
+or map file gives a message naming it and what to do, not a devkit traceback), loads the
+tables with ``nuscenes-devkit`` (announcing that ``v1.0-trainval`` takes tens of seconds and
+several GB), and extracts each scene as SPEC §1 says:
+
+- keyframe ego pose: the ``ego_pose`` of the sample's ``LIDAR_TOP`` sample_data;
+- Frenet path: smoothed logged ego path, every object projected onto it;
+- ego speed: CAN bus ``vehicle_monitor.vehicle_speed`` (km/h) when present, else a
+  Savitzky–Golay fit of s(t) — ``Scene.speed_source`` says which;
+- objects: ``vehicle.*`` and ``human.pedestrian.*`` annotation tracks, identity kept;
+- stop lines: ``stop_line`` polygons of the map expansion crossed by the path;
+- tags: description keywords, intersection also from ``road_segment.is_intersection``.
+
+Extracted scenes are cached (:mod:`vlmmpc.data.cache`): a second load of the same scenes
+reads the cache only and never opens the devkit tables.
+
+Per-scene problems (NaN poses, no sample, no CAM_FRONT keyframe) skip that scene with a
+warning, or raise :class:`SceneDataError` with ``strict=True``. Missing CAM_FRONT *files*
+(camera blobs not downloaded) keep the scene with ``images`` set to ``None`` and a warning.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import math
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from vlmmpc.data.cache import SceneCache, dataset_key, default_cache_dir
+from vlmmpc.data.errors import DatasetNotFoundError, SceneDataError, TableError
+from vlmmpc.data.frenet import PathError
+from vlmmpc.data.scene_build import RawTrack, SceneBuildParams, assemble_scene
+from vlmmpc.data.tags import tags_from
+from vlmmpc.types import EgoGeometry, Scene
+
+log = logging.getLogger(__name__)
+
+TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
+          "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
+                 "boston-seaport")
+OBJECT_PREFIXES = ("vehicle.", "human.pedestrian.")
+LOADER_VERSION = 1
+
+
+def yaw_of(q: list[float]) -> float:
+    """Yaw (rad) of a nuScenes quaternion ``[w, x, y, z]``."""
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def check_layout(dataroot: Path, version: str) -> None:
+    """Raise :class:`DatasetNotFoundError` naming what is missing and how to get it."""
+    root = Path(dataroot)
+    hint = ("pass --dataroot pointing at your nuScenes copy, or run `vlmmpc synth --out DIR` "
+            "to generate the synthetic set")
+    if not root.is_dir():
+        raise DatasetNotFoundError(f"nuScenes dataroot {root} does not exist — {hint}")
+    vdir = root / version
+    if not vdir.is_dir():
+        found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+        raise DatasetNotFoundError(
+            f"nuScenes dataroot {root} has no {version}/ folder (found: {found or 'none'}) — "
+            f"pass --version with one of those, or {hint}")
+    missing = [t for t in TABLES if not (vdir / f"{t}.json").is_file()]
+    if missing:
+        raise DatasetNotFoundError(
+            f"{vdir} lacks table(s) {', '.join(f + '.json' for f in missing)} — the metadata "
+            f"archive is incomplete; re-extract v1.0-*_meta.tgz (or regenerate with `vlmmpc synth`)")
+
+
+def _find_bad_table(vdir: Path) -> str:
+    for t in TABLES:
+        p = vdir / f"{t}.json"
+        try:
+            with open(p) as fh:
+                json.load(fh)
+        except json.JSONDecodeError as exc:
+            return f"{p} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
+    return f"a table under {vdir} is inconsistent"
+
+
+def open_devkit(dataroot: Path, version: str, *, verbose: bool = False):
+    """The devkit's ``NuScenes`` object, with its failures turned into :class:`TableError`."""
+    check_layout(dataroot, version)
+    from nuscenes.nuscenes import NuScenes
+
+    vdir = Path(dataroot) / version
+    size_mb = sum((vdir / f"{t}.json").stat().st_size for t in TABLES) / 1e6
+    if size_mb > 50:
+        log.warning("loading nuScenes %s tables (%.0f MB) with the devkit: this takes tens of "
+                    "seconds and several GB of RAM; the extracted scenes are cached for next time",
+                    version, size_mb)
+    sink = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(sink):
+            return NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
+    except json.JSONDecodeError as exc:
+        raise TableError(f"{_find_bad_table(vdir)} — the file is truncated or corrupt; "
+                         f"re-extract it (or regenerate with `vlmmpc synth`)") from exc
+    except AssertionError as exc:
+        raise TableError(f"nuScenes devkit rejected {dataroot}: {exc} — a file listed in "
+                         f"map.json or a lidarseg/panoptic folder is missing") from exc
+    except (KeyError, IndexError) as exc:
+        raise TableError(f"tables under {vdir} are inconsistent (a record refers to a missing "
+                         f"token {exc}) — check that all 13 tables come from the same release") from exc
+
+
+class _Maps:
+    """Lazily opened map expansions, one per location."""
+
+    def __init__(self, dataroot: Path):
+        self.dataroot = Path(dataroot)
+        self._maps: dict = {}
+
+    def get(self, location: str):
+        if location not in self._maps:
+            path = self.dataroot / "maps" / "expansion" / f"{location}.json"
+            if location not in MAP_LOCATIONS:
+                raise TableError(f"log location {location!r} is not a nuScenes map "
+                                 f"({', '.join(MAP_LOCATIONS)}); check log.json")
+            if not path.is_file():
+                raise DatasetNotFoundError(
+                    f"map expansion {path} is missing — download nuScenes-map-expansion-v1.3.zip "
+                    f"and unzip it into {self.dataroot / 'maps'}")
+            from nuscenes.map_expansion.map_api import NuScenesMap
+
+            try:
+                self._maps[location] = NuScenesMap(dataroot=str(self.dataroot), map_name=location)
+            except json.JSONDecodeError as exc:
+                raise TableError(f"map expansion {path} is not valid JSON ({exc.msg}) — "
+                                 f"re-extract the map expansion") from exc
+            except KeyError as exc:
+                raise TableError(f"map expansion {path} lacks layer {exc} — it must be version "
+                                 f"1.3 with all 19 layers") from exc
+            except Exception as exc:  # devkit raises a bare Exception for old versions
+                raise TableError(f"map expansion {path}: {exc}") from exc
+        return self._maps[location]
+
+
+class _CanBus:
+    def __init__(self, dataroot: Path):
+        self.dir = Path(dataroot) / "can_bus"
+        self._api = None
+
+    def speed(self, scene_name: str, t0_us: int) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+        """``((t, v), "")`` from vehicle_monitor, or ``(None, reason)``."""
+        if not self.dir.is_dir():
+            return None, f"no CAN bus folder {self.dir} (download can_bus.zip for CAN-bus speeds)"
+        if self._api is None:
+            from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+
+            self._api = NuScenesCanBus(dataroot=str(self.dir.parent))
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                msgs = self._api.get_messages(scene_name, "vehicle_monitor")
+        except FileNotFoundError:
+            return None, f"{self.dir / (scene_name + '_vehicle_monitor.json')} is missing"
+        except json.JSONDecodeError as exc:
+            return None, f"{self.dir / (scene_name + '_vehicle_monitor.json')} is corrupt ({exc.msg})"
+        except (AssertionError, Exception) as exc:  # blacklisted scene ids raise bare Exception
+            return None, str(exc)
+        if len(msgs) < 2:
+            return None, f"{scene_name} has fewer than 2 vehicle_monitor messages"
+        t = np.array([(m["utime"] - t0_us) / 1e6 for m in msgs])
+        v = np.array([m["vehicle_speed"] / 3.6 for m in msgs])  # km/h → m/s
+        order = np.argsort(t)
+        if not np.all(np.isfinite(v)):
+            return None, f"{scene_name} vehicle_monitor has non-finite speeds"
+        return (t[order], v[order]), ""
+
+
+def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
+             params: SceneBuildParams, ego: EgoGeometry, use_can_bus: bool) -> Scene:
+    name = scene_rec["name"]
+    log_rec = nusc.get("log", scene_rec["log_token"])
+    location = log_rec["location"]
+    samples = []
+    tok = scene_rec["first_sample_token"]
+    while tok:
+        s = nusc.get("sample", tok)
+        samples.append(s)
+        tok = s["next"]
+    if not samples:
+        raise SceneDataError(f"{name} has no samples")
+    ts, ex, ey, eyaw, images = [], [], [], [], []
+    tracks: dict[str, dict] = {}
+    n_cam = 0
+    for s in samples:
+        if "LIDAR_TOP" not in s["data"]:
+            raise SceneDataError(f"{name}: sample {s['token']} has no LIDAR_TOP keyframe "
+                                 f"(ego poses come from it; sample_data.json is incomplete)")
+        pose = nusc.get("ego_pose", nusc.get("sample_data", s["data"]["LIDAR_TOP"])["ego_pose_token"])
+        ts.append(int(s["timestamp"]))
+        ex.append(float(pose["translation"][0]))
+        ey.append(float(pose["translation"][1]))
+        eyaw.append(yaw_of(pose["rotation"]))
+        cam = s["data"].get("CAM_FRONT")
+        if cam is not None:
+            n_cam += 1
+            path = Path(dataroot) / nusc.get("sample_data", cam)["filename"]
+            images.append(str(path) if path.is_file() else None)
+        else:
+            images.append(None)
+        for ann_tok in s["anns"]:
+            ann = nusc.get("sample_annotation", ann_tok)
+            cat = ann["category_name"]
+            if not cat.startswith(OBJECT_PREFIXES):
+                continue
+            tr = tracks.setdefault(ann["instance_token"], {"category": cat, "size": ann["size"],
+                                                          "t": [], "x": [], "y": [], "yaw": []})
+            tr["t"].append(int(s["timestamp"]))
+            tr["x"].append(float(ann["translation"][0]))
+            tr["y"].append(float(ann["translation"][1]))
+            tr["yaw"].append(yaw_of(ann["rotation"]))
+    if n_cam == 0:
+        raise SceneDataError(f"{name} has no CAM_FRONT keyframe in sample_data.json — the upper "
+                             f"layer needs the front camera; drop the scene from the config")
+    bad = [i for i in range(len(ts)) if not (math.isfinite(ex[i]) and math.isfinite(ey[i]))]
+    if bad:
+        raise SceneDataError(f"{name}: ego_pose.json has NaN/inf translations at keyframes {bad}")
+    missing_files = sum(1 for im in images if im is None) - (len(samples) - n_cam)
+    if missing_files:
+        warnings.warn(f"{name}: {missing_files} of {n_cam} CAM_FRONT files are missing under "
+                      f"{Path(dataroot) / 'samples' / 'CAM_FRONT'}; images are None there "
+                      f"(download the camera blobs for image-based controllers)", stacklevel=3)
+    t0 = ts[0]
+    raw_tracks = []
+    for inst, tr in tracks.items():
+        w, length, _ = tr["size"]
+        tt = (np.array(tr["t"]) - t0) / 1e6
+        raw_tracks.append(RawTrack(instance_token=inst, category=tr["category"], length=float(length),
+                                   width=float(w), t=tt, x=np.array(tr["x"]), y=np.array(tr["y"]),
+                                   yaw=np.array(tr["yaw"])))
+    can_speed = None
+    if use_can_bus:
+        can_speed, reason = can.speed(name, t0)
+        if can_speed is None:
+            log.info("%s: CAN-bus speed unavailable (%s); using a Savitzky-Golay fit of s(t)",
+                     name, reason)
+    nmap = maps.get(location)
+    from shapely.geometry import LineString
+
+    # stop lines and intersection flag from the map, near the logged path
+    xs, ys = np.array(ex), np.array(ey)
+    pad = 60.0
+    box = (xs.min() - pad, ys.min() - pad, xs.max() + pad, ys.max() + pad)
+    recs = nmap.get_records_in_patch(box, ["stop_line", "road_segment"], mode="intersect")
+    sl_polys = []
+    for t_ in recs["stop_line"]:
+        rec = nmap.get("stop_line", t_)
+        sl_polys.append((t_, rec["stop_line_type"], nmap.extract_polygon(rec["polygon_token"])))
+    logged = LineString(np.column_stack([xs, ys])) if len(xs) > 1 else None
+    map_inter = False
+    for t_ in recs["road_segment"]:
+        rec = nmap.get("road_segment", t_)
+        if rec.get("is_intersection") and logged is not None and logged.length > 0:
+            if nmap.extract_polygon(rec["polygon_token"]).intersects(logged):
+                map_inter = True
+                break
+    tags = tags_from(scene_rec["description"], map_intersection=map_inter)
+    try:
+        return assemble_scene(token=scene_rec["token"], name=name, location=location,
+                              description=scene_rec["description"], tags=tags,
+                              timestamps_us=np.array(ts, dtype=np.int64), ego_x=xs, ego_y=ys,
+                              ego_yaw=np.array(eyaw), tracks=raw_tracks,
+                              stop_line_polygons=sl_polys, images=images, can_speed=can_speed,
+                              ego=ego, params=params, source="nuscenes")
+    except PathError as exc:
+        raise SceneDataError(f"{name}: {exc}") from exc
+
+
+def load_scenes(dataroot: str | Path, version: str = "v1.0-mini", *,
+                scene_names: Iterable[str] | None = None, params: SceneBuildParams | None = None,
+                ego: EgoGeometry | None = None, use_can_bus: bool = True,
+                cache_dir: str | Path | None = None, use_cache: bool = True, strict: bool = False,
+                progress: Callable[[int, int, str], None] | None = None) -> list[Scene]:
+    """Load scenes (all, or those named) in the order of ``scene.json``.
+
+    ``cache_dir`` defaults to :func:`~vlmmpc.data.cache.default_cache_dir`. ``progress(i, n,
+    name)`` is called after each extracted scene. See the module docstring for errors.
+    """
+    dataroot = Path(dataroot)
+    params = params or SceneBuildParams()
+    ego = ego or EgoGeometry()
+    check_layout(dataroot, version)
+    wanted = list(scene_names) if scene_names is not None else None
+    settings = {"params": asdict(params), "ego": asdict(ego), "can": use_can_bus,
+                "loader": LOADER_VERSION}
+    cache = SceneCache(Path(cache_dir) if cache_dir else default_cache_dir(),
+                       dataset_key(dataroot, version, settings)) if use_cache else None
+    if cache is not None:
+        index = cache.index()
+        if index is not None:
+            scenes = _from_index(cache, index, wanted, strict)
+            if scenes is not None:
+                return scenes
+    nusc = open_devkit(dataroot, version)
+    all_names = [s["name"] for s in nusc.scene]
+    if wanted is not None:
+        unknown = [n for n in wanted if n not in all_names]
+        if unknown:
+            raise DatasetNotFoundError(f"{dataroot / version / 'scene.json'} has no scene(s) "
+                                       f"{unknown}; available: {all_names[:12]}"
+                                       f"{' …' if len(all_names) > 12 else ''}")
+    maps, can = _Maps(dataroot), _CanBus(dataroot)
+    out, entries, skipped = [], [], {}
+    recs = [s for s in nusc.scene if wanted is None or s["name"] in wanted]
+    for i, rec in enumerate(recs):
+        scene = cache.get(rec["token"]) if cache is not None else None
+        if scene is None:
+            try:
+                scene = _extract(nusc, maps, can, rec, dataroot, params, ego, use_can_bus)
+            except SceneDataError as exc:
+                if strict:
+                    raise
+                warnings.warn(f"skipping {exc}", stacklevel=2)
+                skipped[rec["name"]] = str(exc)
+                if progress:
+                    progress(i + 1, len(recs), rec["name"])
+                continue
+            if cache is not None:
+                cache.put(scene)
+        out.append(scene)
+        entries.append({"token": scene.token, "name": scene.name})
+        if progress:
+            progress(i + 1, len(recs), rec["name"])
+    if cache is not None:
+        old = cache.index() or {"scenes": [], "skipped": {}}
+        known = {e["token"]: e for e in old["scenes"]}
+        known.update({e["token"]: e for e in entries})
+        order = [s["token"] for s in nusc.scene]
+        old["skipped"].update(skipped)
+        cache.write_index({"scenes": sorted(known.values(), key=lambda e: order.index(e["token"])),
+                           "skipped": old["skipped"], "all_names": all_names})
+    return out
+
+
+def _from_index(cache: SceneCache, index: dict, wanted: list[str] | None,
+                strict: bool) -> list[Scene] | None:
+    """Scenes from the cache alone, or None when something must come from the devkit."""
+    all_names = index.get("all_names")
+    if all_names is None:
+        return None
+    names = wanted if wanted is not None else all_names
+    by_name = {e["name"]: e for e in index["scenes"]}
+    skipped = index.get("skipped", {})
+    out = []
+    for n in names:
+        if n in skipped:
+            if strict:
+                raise SceneDataError(skipped[n])
+            warnings.warn(f"skipping {skipped[n]}", stacklevel=3)
+            continue
+        e = by_name.get(n)
+        if e is None:
+            return None
+        sc = cache.get(e["token"])
+        if sc is None:
+            return None
+        out.append(sc)
+    return out
