@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from vlmmpc.data.errors import DataError
 from vlmmpc.data.frenet import build_path
 from vlmmpc.data.scene_build import RawStopLine, RawTrack, SceneBuildParams, assemble_scene
 from vlmmpc.metrics import pet_paper
@@ -59,7 +60,7 @@ _BASE_COLUMNS = ("vehicle_id", "timestamp", "x", "y")
 _LOADER_COLUMNS = _BASE_COLUMNS + ("stop_line_token",)
 
 
-class AuthorsSceneError(ValueError):
+class AuthorsSceneError(DataError):
     """An authors' scene folder or its ``vehs_trj2.csv`` is missing or malformed."""
 
 

@@ -20,12 +20,15 @@ class PathError(ValueError):
 
 
 def build_path(x: np.ndarray, y: np.ndarray, yaw: np.ndarray | None = None, *,
-               step: float = 0.5, smoothing: float = 0.01, extend_ahead: float = 200.0,
-               extend_behind: float = 30.0, min_spacing: float = 0.5) -> FrenetPath:
+               ahead: np.ndarray | None = None, step: float = 0.5, smoothing: float = 0.001,
+               extend_ahead: float = 200.0, extend_behind: float = 30.0,
+               min_spacing: float = 0.5) -> FrenetPath:
     """Smoothed ego path from logged positions (m, global frame), shape (T,).
 
     ``smoothing`` is the spline's mean squared residual allowance per point, m². ``yaw`` (rad)
-    orients the path when the ego never moves more than ``min_spacing``.
+    orients the path when the ego never moves more than ``min_spacing``. ``ahead``, shape
+    (P, 2), continues the path beyond the last logged pose (e.g. the map's lane centreline, so
+    that objects ahead on a curve project correctly); beyond it the path goes on straight.
     """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -39,6 +42,15 @@ def build_path(x: np.ndarray, y: np.ndarray, yaw: np.ndarray | None = None, *,
         if np.hypot(x[i] - x[keep[-1]], y[i] - y[keep[-1]]) >= min_spacing:
             keep.append(i)
     px, py = x[keep], y[keep]
+    if ahead is not None and len(ahead):
+        ax_, ay_ = [], []
+        lx, ly = px[-1], py[-1]
+        for qx, qy in np.asarray(ahead, dtype=float):
+            if np.hypot(qx - lx, qy - ly) >= max(min_spacing, 2.0):
+                ax_.append(qx)
+                ay_.append(qy)
+                lx, ly = qx, qy
+        px, py = np.r_[px, ax_], np.r_[py, ay_]
     if len(px) < 2:
         heading = float(yaw[0]) if yaw is not None and len(yaw) and np.isfinite(yaw[0]) else 0.0
         c, s = np.cos(heading), np.sin(heading)

@@ -11,6 +11,8 @@ several GB), and extracts each scene as SPEC §1 says:
   Savitzky–Golay fit of s(t) — ``Scene.speed_source`` says which;
 - objects: ``vehicle.*`` and ``human.pedestrian.*`` annotation tracks, identity kept;
 - stop lines: ``stop_line`` polygons of the map expansion crossed by the path;
+- beyond the last logged pose the path follows the map's lane centreline (connectivity) for
+  ~120 m, then goes on straight, so objects ahead of the logged end on a curve project right;
 - tags: description keywords, intersection also from ``road_segment.is_intersection``.
 
 Extracted scenes are cached (:mod:`vlmmpc.data.cache`): a second load of the same scenes
@@ -180,8 +182,48 @@ class _CanBus:
         return (t[order], v[order]), ""
 
 
+def lane_extension(nmap, x: float, y: float, yaw: float, length: float = 120.0) -> np.ndarray:
+    """Lane centreline points (P, 2) ahead of pose ``(x, y, yaw)``, following the map's lane
+    connectivity for about ``length`` m; empty when no lane runs the ego's way."""
+    from nuscenes.map_expansion.arcline_path_utils import discretize_lane
+
+    lane = nmap.get_closest_lane(x, y, radius=5.0)
+    heading = np.array([math.cos(yaw), math.sin(yaw)])
+    pts: list[np.ndarray] = []
+    total, seen = 0.0, set()
+    while lane and lane not in seen and total < length:
+        seen.add(lane)
+        arc = nmap.arcline_path_3.get(lane)
+        if not arc:
+            break
+        poses = np.array(discretize_lane(arc, resolution_meters=1.0))
+        if len(poses) < 2:
+            break
+        if not pts:  # the first lane must run the ego's way; keep what lies ahead
+            if float(np.dot([math.cos(poses[0, 2]), math.sin(poses[0, 2])], heading)) < 0.5:
+                return np.zeros((0, 2))
+            poses = poses[(poses[:, :2] - [x, y]) @ heading > 1.0]
+        if len(poses):
+            pts.append(poses[:, :2])
+            total += float(np.sum(np.hypot(*np.diff(poses[:, :2], axis=0).T)))
+            end_yaw = poses[-1, 2]
+        else:
+            end_yaw = yaw
+        outs = nmap.get_outgoing_lane_ids(lane)
+        best, best_dot = None, 0.5
+        for o in outs:
+            oarc = nmap.arcline_path_3.get(o)
+            if oarc:
+                d = math.cos(oarc[0]["start_pose"][2] - end_yaw)
+                if d > best_dot:
+                    best, best_dot = o, d
+        lane = best
+    return np.vstack(pts) if pts else np.zeros((0, 2))
+
+
 def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
-             params: SceneBuildParams, ego: EgoGeometry, use_can_bus: bool) -> Scene:
+             params: SceneBuildParams, ego: EgoGeometry, use_can_bus: bool,
+             extend_with_lanes: bool = True) -> Scene:
     name = scene_rec["name"]
     log_rec = nusc.get("log", scene_rec["log_token"])
     location = log_rec["location"]
@@ -269,13 +311,14 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                 map_inter = True
                 break
     tags = tags_from(scene_rec["description"], map_intersection=map_inter)
+    ahead = lane_extension(nmap, xs[-1], ys[-1], eyaw[-1]) if extend_with_lanes else None
     try:
         return assemble_scene(token=scene_rec["token"], name=name, location=location,
                               description=scene_rec["description"], tags=tags,
                               timestamps_us=np.array(ts, dtype=np.int64), ego_x=xs, ego_y=ys,
                               ego_yaw=np.array(eyaw), tracks=raw_tracks,
                               stop_line_polygons=sl_polys, images=images, can_speed=can_speed,
-                              ego=ego, params=params, source="nuscenes")
+                              ego=ego, params=params, path_ahead=ahead, source="nuscenes")
     except PathError as exc:
         raise SceneDataError(f"{name}: {exc}") from exc
 

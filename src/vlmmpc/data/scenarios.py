@@ -175,7 +175,8 @@ def make_scenario(kind: str, curved: bool, law: LawParams, rng: np.random.Genera
         far = _vehicle("far_leader", _integrate_speed(t, 60.0, np.full_like(t, v_far)), 0.0, t=t)
         tc = j(5.5, 7.0)
         v_in = law.v_d * j(0.7, 0.78)
-        s_in = _integrate_speed(t, 30.0 + 3.0, np.full_like(t, v_in))
+        # about 20 m of bumper gap when the lane change starts: a tight but survivable cut-in
+        s_in = _integrate_speed(t, 26.0 + (law.v_d - v_in) * tc, np.full_like(t, v_in))
         d_in = 3.5 * (1 - _smoothstep((t - tc) / 3.0))
         sc.objects += [far, _vehicle("cut_in", s_in, d_in, t=t)]
         sc.phrases = ["following a car", "car cuts in from the left"]

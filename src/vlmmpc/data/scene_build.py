@@ -135,17 +135,18 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
                    stop_line_polygons: list[tuple[str, str, object]] | None = None,
                    images: list[str | None], can_speed: tuple[np.ndarray, np.ndarray] | None = None,
                    ego: EgoGeometry | None = None, params: SceneBuildParams | None = None,
-                   source: str = "nuscenes") -> Scene:
+                   path_ahead: np.ndarray | None = None, source: str = "nuscenes") -> Scene:
     """Build the scene. ``timestamps_us``: keyframe times (µs, int). ``can_speed``: ``(t, v)``,
     CAN-bus speed (m/s) at scene times (s), used for ego speed when given. ``stop_line_polygons``:
-    ``(token, type, shapely polygon)`` whose entry edge along the path is computed here."""
+    ``(token, type, shapely polygon)`` whose entry edge along the path is computed here.
+    ``path_ahead``: points continuing the path beyond the last pose (see ``build_path``)."""
     params = params or SceneBuildParams()
     ego = ego or EgoGeometry()
     ts = np.asarray(timestamps_us, dtype=np.int64)
     t = (ts - ts[0]) / 1e6
     ex, ey = np.asarray(ego_x, dtype=float), np.asarray(ego_y, dtype=float)
     yaw = np.asarray(ego_yaw, dtype=float) if ego_yaw is not None else None
-    path = build_path(ex, ey, yaw)
+    path = build_path(ex, ey, yaw, ahead=path_ahead)
     es, ed = path.project(np.column_stack([ex, ey]))
     if yaw is None:
         yaw = path.heading_at(es)

@@ -1,0 +1,133 @@
+"""The ``vlmmpc`` command line (Typer)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import warnings
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from vlmmpc.config import ConfigError, ScenesFileConfig, load_config
+from vlmmpc.data.errors import DataError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="VLM-MPC: a vision-language model tunes a longitudinal MPC, replayed in "
+                       "closed loop on nuScenes scenes.")
+console = Console(stderr=True)
+
+
+def _fail(msg: str) -> None:
+    console.print(f"[bold red]error:[/] {msg}", highlight=False)
+    raise typer.Exit(code=2)
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[item]}"), TimeRemainingColumn(), console=console,
+                    transient=False)
+
+
+@app.callback()
+def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log more.")) -> None:
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+@app.command()
+def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Dataset root to write."),
+          scenes: int = typer.Option(16, "--scenes", min=1, help="Number of scenes (cycles the 8 cells)."),
+          seed: int = typer.Option(0, "--seed", help="Seed: same seed, byte-identical output."),
+          version: str = typer.Option("v1.0-mini", "--version", help="Table folder name."),
+          noise: float = typer.Option(1.0, "--noise", min=0.0, help="Driver/annotation noise scale (0 = none)."),
+          no_images: bool = typer.Option(False, "--no-images", help="Skip the CAM_FRONT JPEGs.")) -> None:
+    """Write a synthetic dataset in the exact nuScenes on-disk format (loads with the real devkit)."""
+    from vlmmpc.data.synthetic import SynthError, generate
+
+    try:
+        with _progress() as prog:
+            task = prog.add_task("synthesising scenes", total=scenes, item="")
+            summary = generate(out, n_scenes=scenes, seed=seed, version=version, noise=noise,
+                               images=not no_images,
+                               progress=lambda i, n, name: prog.update(task, completed=i, item=name))
+    except SynthError as exc:
+        _fail(str(exc))
+    console.print(f"wrote {len(summary.scene_names)} scenes and {summary.n_images} CAM_FRONT images "
+                  f"to {summary.root} ({version}); ground truth in {summary.root}/synthetic_ground_truth.json")
+
+
+@app.command()
+def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML with a `scenes:` section."),
+           dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (overrides the config)."),
+           version: Optional[str] = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-mini."),
+           source: Optional[str] = typer.Option(None, "--source", help="synthetic | nuscenes | authors."),
+           name: list[str] = typer.Option([], "--name", help="Only this scene (repeatable)."),
+           set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value."),
+           as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+           plot: Optional[Path] = typer.Option(None, "--plot", help="Write one PNG per scene into this folder.")) -> None:
+    """List scenes with tags, duration, leader and stop-line counts (and plot them)."""
+    from vlmmpc.data.sources import load_configured_scenes
+    from vlmmpc.report import plot_scene, scene_summary
+
+    overrides = list(set_)
+    if dataroot is not None:
+        overrides.append(f"scenes.dataroot={dataroot}")
+        if source is None and config is None:
+            source = "authors" if _looks_like_authors(dataroot) else "nuscenes"
+    if source is not None:
+        overrides.append(f"scenes.source={source}")
+    if version is not None:
+        overrides.append(f"scenes.version={version}")
+    if name:
+        overrides.append(f"scenes.names={json.dumps(list(name))}")
+    try:
+        cfg = load_config(config, ScenesFileConfig, overrides).scenes
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with _progress() as prog:
+                task = prog.add_task("loading scenes", total=None, item="")
+                loaded = load_configured_scenes(
+                    cfg, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
+                prog.update(task, total=max(len(loaded), 1), completed=max(len(loaded), 1))
+        for w in caught:
+            console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
+    except (ConfigError, DataError) as exc:
+        _fail(str(exc))
+    rows = [scene_summary(s) for s in loaded]
+    if plot is not None:
+        for s in loaded:
+            plot_scene(s, plot / f"{s.name}.png", corridor_half_width=cfg.build.corridor_half_width)
+        console.print(f"wrote {len(loaded)} figures to {plot}")
+    if as_json:
+        sys.stdout.write(json.dumps(rows, indent=1) + "\n")
+        return
+    table = Table(title=f"{len(rows)} scenes ({cfg.source})")
+    for col in ("name", "location", "tags", "duration (s)", "keyframes", "leaders", "stop lines (binding)",
+                "images", "speed"):
+        table.add_column(col)
+    for r in rows:
+        tags = "".join(ch if r[k] else "·" for k, ch in (("rain", "R"), ("night", "N"),
+                                                        ("intersection", "I"), ("parking_lot", "P")))
+        table.add_row(r["name"], r["location"], tags, f"{r['duration_s']:.1f}", str(r["keyframes"]),
+                      str(r["leaders"]), f"{r['stop_lines']} ({r['binding_stop_lines']})", str(r["images"]),
+                      r["speed_source"])
+    out = Console(width=None if sys.stdout.isatty() else 150)
+    out.print(table)
+    out.print("tags: R rain, N night, I intersection, P parking lot")
+
+
+def _looks_like_authors(root: Path) -> bool:
+    from vlmmpc.data.authors_csv import CSV_NAME
+
+    root = Path(root)
+    return (root / CSV_NAME).is_file() or (root.is_dir() and any((p / CSV_NAME).is_file() for p in root.iterdir()))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,161 @@
+"""Pydantic models of the YAML configs, and loading with ``--set dotted.key=value`` overrides.
+
+Unknown keys are errors; every validation error is reported as one message listing each bad
+key by its dotted path, e.g. ``scenes.build.corridor_half_width: Input should be a valid
+number (got 'wide')``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from vlmmpc.data.scene_build import SceneBuildParams
+from vlmmpc.types import EgoGeometry
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be read or validated."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SceneBuildConfig(_Model):
+    """Mirrors :class:`vlmmpc.data.scene_build.SceneBuildParams` (m, m/s, s)."""
+
+    corridor_half_width: float = Field(1.5, gt=0)
+    stop_speed: float = Field(0.5, gt=0)
+    queue_distance: float = Field(25.0, ge=0)
+    overshoot: float = Field(1.5, ge=0)
+    track_speed_window: float = Field(1.6, gt=0)
+    ego_speed_window: float = Field(2.5, gt=0)
+
+    def params(self) -> SceneBuildParams:
+        return SceneBuildParams(**self.model_dump())
+
+
+class EgoConfig(_Model):
+    """Ego box, m: length, and the rear axle (pose origin) to front bumper distance."""
+
+    length: float = Field(4.8, gt=0)
+    rear_axle_to_front: float = Field(3.8, gt=0)
+    width: float = Field(1.9, gt=0)
+
+    def geometry(self) -> EgoGeometry:
+        return EgoGeometry(**self.model_dump())
+
+
+class SyntheticConfig(_Model):
+    """How the synthetic set is generated when it is absent."""
+
+    n_scenes: int = Field(16, ge=1)
+    seed: int = 0
+    noise: float = Field(1.0, ge=0)
+    duration: float = Field(20.0, ge=5.0, le=60.0)
+    images: bool = True
+
+
+class ScenesConfig(_Model):
+    """Which scenes to load.
+
+    ``source``: ``synthetic`` (generated into ``dataroot`` on first use, default
+    ``data/synthetic``), ``nuscenes`` (a real copy at ``dataroot``), or ``authors`` (the
+    authors' scene folders under ``dataroot``). ``names``: scene names to keep (all if empty).
+    """
+
+    source: Literal["synthetic", "nuscenes", "authors"] = "synthetic"
+    dataroot: Path | None = None
+    version: str = "v1.0-mini"
+    names: list[str] = Field(default_factory=list)
+    use_can_bus: bool = True
+    cache_dir: Path | None = None
+    use_cache: bool = True
+    strict: bool = False
+    synthetic: SyntheticConfig = SyntheticConfig()
+    build: SceneBuildConfig = SceneBuildConfig()
+    ego: EgoConfig = EgoConfig()
+
+    def resolved_dataroot(self) -> Path:
+        if self.dataroot is not None:
+            return Path(self.dataroot)
+        if self.source == "synthetic":
+            return Path("data/synthetic")
+        raise ConfigError(f"scenes.dataroot: required for source {self.source!r} "
+                          f"(the folder holding your nuScenes copy or the authors' scenes)")
+
+
+class ScenesFileConfig(_Model):
+    """A config with only the scenes section (``configs/scenes.yaml``)."""
+
+    scenes: ScenesConfig = ScenesConfig()
+
+
+def _format_errors(exc: ValidationError, source: str) -> str:
+    lines = [f"invalid config {source}:"]
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key (check its spelling and level)"
+        got = err.get("input")
+        detail = f" (got {got!r})" if err["type"] != "extra_forbidden" and not isinstance(got, dict) else ""
+        lines.append(f"  {loc}: {msg}{detail}")
+    return "\n".join(lines)
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``"a.b.c=value"`` → (["a","b","c"], YAML-parsed value)."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+    key, raw = item.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ConfigError(f"--set {item!r}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {item!r}: value is not valid YAML ({exc})") from exc
+    return parts, value
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    for item in overrides:
+        parts, value = parse_override(item)
+        node = data
+        for p in parts[:-1]:
+            nxt = node.get(p)
+            if nxt is None:
+                nxt = node[p] = {}
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {item!r}: {p} is not a section")
+            node = nxt
+        node[parts[-1]] = value
+    return data
+
+
+def read_yaml(path: Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist — see configs/ for examples")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {path} is not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: the top level must be a mapping of keys")
+    return data
+
+
+def load_config(path: Path | None, model: type[BaseModel], overrides: list[str] | None = None):
+    """Read, override and validate a config; raises :class:`ConfigError` with key paths."""
+    data = read_yaml(path) if path is not None else {}
+    data = apply_overrides(data, list(overrides or []))
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(exc, str(path) if path else "(defaults)")) from None

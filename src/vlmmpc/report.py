@@ -1,0 +1,93 @@
+"""Tables and figures. So far: the scene summary table and the per-scene figure."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from vlmmpc.types import Scene
+
+
+def scene_summary(scene: Scene) -> dict:
+    """One row of ``vlmmpc scenes``: tags, duration, leaders, stop lines, images."""
+    return {
+        "name": scene.name, "token": scene.token, "location": scene.location,
+        "description": scene.description, **scene.tags.as_dict(),
+        "duration_s": round(scene.duration, 2), "keyframes": scene.n_keyframes,
+        "path_length_m": round(float(scene.ego_s[-1] - scene.ego_s[0]), 1),
+        "leaders": len(scene.leader_ids),
+        "obstacles": len(scene.obstacles),
+        "stop_lines": len(scene.stop_lines),
+        "binding_stop_lines": sum(1 for s in scene.stop_lines if s.binds),
+        "images": sum(1 for im in scene.images if im is not None),
+        "speed_source": scene.speed_source, "source": scene.source,
+    }
+
+
+def plot_scene(scene: Scene, path: str | Path, *, corridor_half_width: float = 1.5) -> Path:
+    """PNG: s(t) of the logged ego front bumper and of the objects in the corridor (rear bumper),
+    stop lines with their binding interval, ego speed, and the first camera frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig = plt.figure(figsize=(15, 6.2), layout="constrained")
+    gs = fig.add_gridspec(2, 2, width_ratios=[1.25, 1], height_ratios=[2.2, 1])
+    ax = fig.add_subplot(gs[0, 0])
+    axv = fig.add_subplot(gs[1, 0], sharex=ax)
+    axi = fig.add_subplot(gs[:, 1])
+    front = scene.ego_s + scene.ego.rear_axle_to_front
+    ax.plot(scene.t, front, "k-", lw=2.2, label="ego front bumper (log)")
+    leaders = set(scene.leader_ids)
+    colours = plt.cm.tab10(np.linspace(0, 1, 10))
+    n = 0
+    for ob in scene.obstacles:
+        in_corr = np.abs(ob.d) - ob.width / 2 < corridor_half_width
+        ahead = ob.s > scene.ego_s.min() - 10
+        if not np.any(in_corr & ahead):
+            continue
+        rear = np.where(in_corr, ob.s - ob.length / 2, np.nan)
+        c = colours[n % 10]
+        n += 1
+        lab = f"{ob.category.split('.')[-1]} {ob.instance_token[:6]}" + (" (leader)" if ob.instance_token in leaders else "")
+        ax.plot(ob.t, rear, "-", color=c, lw=1.6 if ob.instance_token in leaders else 1.0, label=lab)
+        ax.plot(ob.t, ob.s - ob.length / 2, ":", color=c, lw=0.8)
+    for sl in scene.stop_lines:
+        ax.axhline(sl.s, color="tab:red" if sl.binds else "0.6", ls="--", lw=1)
+        if sl.binds:
+            ax.plot([sl.bind_start, min(sl.bind_end, scene.t[-1])], [sl.s, sl.s], color="tab:red",
+                    lw=4, alpha=0.6, solid_capstyle="butt")
+        ax.annotate(f"stop line {sl.stop_line_type}{' (binds)' if sl.binds else ''}",
+                    (scene.t[0], sl.s), fontsize=7, va="bottom", color="tab:red" if sl.binds else "0.4")
+    ax.set_ylabel("s along the ego path (m)")
+    tags = ", ".join(k for k, v in scene.tags.as_dict().items() if v) or "no tags"
+    ax.set_title(f"{scene.name} — {scene.location} — {tags}\n{scene.description}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.grid(alpha=0.3)
+    axv.plot(scene.t, scene.ego_v, "k-", label=f"ego speed ({scene.speed_source})")
+    gap = scene.leader_gap
+    if np.isfinite(gap).any():
+        ax2 = axv.twinx()
+        ax2.plot(scene.t, gap, "tab:blue", lw=1, label="leader bumper gap")
+        ax2.set_ylabel("gap (m)", color="tab:blue")
+    axv.set_xlabel("t (s)")
+    axv.set_ylabel("v (m/s)")
+    axv.legend(fontsize=7, loc="upper left")
+    axv.grid(alpha=0.3)
+    first = next((im for im in scene.images if im is not None), None)
+    if first is not None:
+        from PIL import Image
+
+        with Image.open(first) as im:
+            axi.imshow(np.asarray(im.convert("RGB")))
+        axi.set_title(f"first CAM_FRONT frame: {Path(first).name}", fontsize=7)
+    else:
+        axi.text(0.5, 0.5, "no CAM_FRONT image", ha="center", va="center")
+    axi.axis("off")
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

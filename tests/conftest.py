@@ -1,0 +1,53 @@
+"""Shared fixtures: a synthetic nuScenes-format dataset generated once per test session.
+
+The authors' two real scenes are read from ``../shared/data/authors-example-scenes`` beside the
+repository (nuScenes, CC BY-NC-SA 4.0; never copied into the package).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from vlmmpc.data.synthetic import GROUND_TRUTH_FILE, generate
+
+AUTHORS_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "authors-example-scenes"
+
+
+def pytest_configure(config):
+    # never write the scene cache into the user's home during tests
+    import tempfile
+
+    os.environ["VLMMPC_CACHE"] = tempfile.mkdtemp(prefix="vlmmpc-test-cache-")
+    if os.environ.get("CI") and not AUTHORS_DIR.is_dir():
+        raise pytest.UsageError(f"CI run without the authors' example scenes at {AUTHORS_DIR}")
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory) -> Path:
+    """The default synthetic set (16 scenes, images) — what `vlmmpc synth` writes."""
+    root = tmp_path_factory.mktemp("synth16")
+    generate(root, n_scenes=16, seed=0)
+    return root
+
+
+@pytest.fixture(scope="session")
+def synth_truth(synth_root) -> dict:
+    data = json.loads((synth_root / GROUND_TRUTH_FILE).read_text())
+    return {s["token"]: s for s in data["scenes"]}
+
+
+@pytest.fixture(scope="session")
+def small_synth(tmp_path_factory) -> Path:
+    """Three scenes without images, to copy and corrupt."""
+    root = tmp_path_factory.mktemp("synth3")
+    generate(root, n_scenes=3, seed=7, images=False)
+    return root
+
+
+@pytest.fixture()
+def cache_dir(tmp_path) -> Path:
+    return tmp_path / "cache"
