@@ -24,7 +24,7 @@ console = Console(stderr=True)
 
 
 def _fail(msg: str) -> None:
-    console.print(f"[bold red]error:[/] {msg}", highlight=False)
+    console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=2)
 
 
@@ -96,7 +96,7 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
                     cfg, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
                 prog.update(task, total=max(len(loaded), 1), completed=max(len(loaded), 1))
         for w in caught:
-            console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
+            console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
     except (ConfigError, DataError) as exc:
         _fail(str(exc))
     rows = [scene_summary(s) for s in loaded]

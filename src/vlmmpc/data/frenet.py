@@ -56,7 +56,8 @@ def build_path(x: np.ndarray, y: np.ndarray, yaw: np.ndarray | None = None, *,
         c, s = np.cos(heading), np.sin(heading)
         xy = np.array([[x[0] - extend_behind * c, y[0] - extend_behind * s],
                        [x[0] + extend_ahead * c, y[0] + extend_ahead * s]])
-        return _make_path(xy)
+        path = _make_path(xy)
+        return FrenetPath(xy=path.xy, s=path.s - extend_behind)
     chord = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(px), np.diff(py)))])
     total = chord[-1]
     if len(px) >= 4:

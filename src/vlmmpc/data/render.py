@@ -315,26 +315,30 @@ def _zebra(img, cam, poly):
 
 
 def _light_ground(img: Image.Image, look: _Look, lamps_e: np.ndarray) -> None:
-    """Ground rows (below the horizon) times ambient + headlight + lamp pools (a 1/8-resolution
-    map, upsampled), then per-row depth fog and, when wet, a grazing-angle sky sheen; in place."""
-    v = _HZ + 8.0 * np.arange((H - _HZ + 7) // 8) + 4.0
-    u = 8.0 * np.arange(W // 8) + 4.0
-    zc = _FX * CAM_T[2] / (v - _CY)
-    xe = np.broadcast_to((zc + CAM_T[0])[:, None], (len(v), len(u)))
-    ye = -(u[None, :] - _CX) * zc[:, None] / _FX
-    lit = look.amb * (0.7 if look.wet else 1.0) + _headlight(xe, ye, look.head)[..., None] * _HEAD_COL
-    if look.lamp and len(lamps_e):
-        lit = lit + _pool(lamps_e, xe, ye, look.lamp)[..., None] * _LAMP_COL
+    """Ground rows (below the horizon): times ambient + headlight + lamp pools and (1 - fog), plus
+    fog colour and, when wet, a grazing-angle sky sheen; maps at 1/8 resolution, in place."""
     size = (W, H - _HZ)
-    m = Image.fromarray((np.clip(lit, 0, 1) * 255).astype(np.uint8)).resize(size, Image.BILINEAR)
+    col = lambda a: Image.fromarray(np.clip(np.round(a), 0, 255).astype(np.uint8)[:, None]).resize(size)
+    fog_at = lambda dv: 1.0 - np.exp(-_FX * CAM_T[2] / dv / look.fog)
+    amb = look.amb * (0.7 if look.wet else 1.0)
     rows = np.arange(_HZ, H) + 0.5 - _CY
-    fog = 1.0 - np.exp(-_FX * CAM_T[2] / rows / look.fog)
-    col = lambda a: Image.fromarray(np.round(a).astype(np.uint8)[:, None]).resize(size, Image.NEAREST)
-    low = ImageChops.multiply(img.crop((0, _HZ, W, H)), m)
-    low = Image.composite(Image.new("RGB", size, look.sky_hor), low, col(fog * 255))
-    if look.wet:
-        low = ImageChops.add(low, col((1 - fog)[:, None] * np.exp(-rows / 70.0)[:, None] * np.array(look.sky_hor) * 0.4))
-    img.paste(low, (0, _HZ))
+    if look.head or (look.lamp and len(lamps_e)):
+        v = 8.0 * np.arange((H - _HZ + 7) // 8) + 4.0 + _HZ - _CY
+        u = 8.0 * np.arange(W // 8) + 4.0
+        zc = _FX * CAM_T[2] / v
+        xe = np.broadcast_to((zc + CAM_T[0])[:, None], (len(v), len(u)))
+        ye = -(u[None, :] - _CX) * zc[:, None] / _FX
+        lit = amb + _headlight(xe, ye, look.head)[..., None] * _HEAD_COL
+        if look.lamp and len(lamps_e):
+            lit = lit + _pool(lamps_e, xe, ye, look.lamp)[..., None] * _LAMP_COL
+        lit = np.clip(lit, 0, 1) * (1 - fog_at(v))[:, None, None] * 255
+        m = Image.fromarray(np.round(lit).astype(np.uint8)).resize(size, Image.BILINEAR)
+    else:
+        m = col((1 - fog_at(rows))[:, None] * np.clip(amb, 0, 1) * 255)
+    fog = fog_at(rows)[:, None]
+    add = fog * np.array(look.sky_hor) + ((1 - fog) * np.exp(-rows / 70.0)[:, None] * np.array(look.sky_hor) * 0.4
+                                          if look.wet else 0.0)
+    img.paste(ImageChops.add(ImageChops.multiply(img.crop((0, _HZ, W, H)), m), col(add)), (0, _HZ))
 
 
 # ----------------------------------------------------------------------------- solid things
@@ -600,21 +604,26 @@ def _visible_glows(img: Image.Image, pt: _Painter):
     return out
 
 
-def _rain_streaks(img: Image.Image, look: _Look, rng: np.random.Generator) -> None:
-    """Paste ~1200 short slanted semi-transparent streaks (1-2 px wide) onto ``img``."""
-    n, k = 1200, 40
-    x0, y0 = rng.uniform(-80, W, n), rng.uniform(-60, H, n)
-    ln, ang = rng.uniform(14, 46, n), rng.normal(0.22, 0.05) + rng.normal(0, 0.03, n)
-    alpha, wide = rng.integers(56, 140, n).astype(np.uint8), rng.random(n) < 0.4
-    t = np.linspace(0, 1, k)[None, :] * ln[:, None]
-    xs, ys = x0[:, None] + t * np.sin(ang)[:, None], y0[:, None] + t * np.cos(ang)[:, None]
-    xs = np.r_[xs.ravel(), (xs[wide] + 1).ravel()].astype(int)     # wide streaks: a second column
-    ys = np.r_[ys.ravel(), ys[wide].ravel()].astype(int)
-    a = np.r_[np.repeat(alpha, k), np.repeat(alpha[wide], k)]
-    ok = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
-    mask = np.zeros((H, W), np.uint8)
-    mask[ys[ok], xs[ok]] = a[ok]
-    img.paste((212, 216, 224) if not look.night else (120, 122, 132), mask=Image.fromarray(mask))
+def _grain(f: RenderFrame, look: _Look, rng: np.random.Generator) -> Image.Image:
+    """Image to add with offset -128: sensor noise (a 400x225 tile repeated 4x4) plus, in rain,
+    ~1200 short slanted light streaks (1-2 px wide)."""
+    tile = rng.standard_normal((H // 4, W // 4, 3), dtype=np.float32) * look.noise + 128.5
+    g = np.tile(np.clip(tile, 0, 255).astype(np.uint8), (4, 4, 1))
+    if f.rain:
+        n, k = 1200, 40
+        x0, y0 = rng.uniform(-80, W, n), rng.uniform(-60, H, n)
+        ln, ang = rng.uniform(14, 46, n), rng.normal(0.22, 0.05) + rng.normal(0, 0.03, n)
+        alpha, wide = rng.uniform(0.22, 0.55, n), rng.random(n) < 0.4
+        t = np.linspace(0, 1, k)[None, :] * ln[:, None]
+        xs, ys = x0[:, None] + t * np.sin(ang)[:, None], y0[:, None] + t * np.cos(ang)[:, None]
+        xs = np.r_[xs.ravel(), (xs[wide] + 1).ravel()].astype(int)     # wide streaks: a second column
+        ys = np.r_[ys.ravel(), ys[wide].ravel()].astype(int)
+        a = np.r_[np.repeat(alpha, k), np.repeat(alpha[wide], k)]
+        ok = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
+        streak = np.array((212, 216, 224) if not look.night else (120, 122, 132)) - np.array(look.sky_hor)
+        add = np.clip(a[ok, None] * np.maximum(streak, 40), 0, 110)
+        g[ys[ok], xs[ok]] = np.minimum(g[ys[ok], xs[ok]] + add, 255).astype(np.uint8)
+    return Image.fromarray(g)
 
 
 def render_cam_front(frame: RenderFrame) -> Image.Image:
@@ -653,14 +662,7 @@ def render_cam_front(frame: RenderFrame) -> Image.Image:
     elif frame.lighting == "dusk":
         img = Image.blend(img, Image.new("RGB", (W, H), (120, 95, 90)), 0.12)
     img = _bloom(img, pt, glows)
-    if frame.rain:
-        _rain_streaks(img, look, rng)
-    tile = rng.standard_normal((H // 4, W // 4, 3), dtype=np.float32) * look.noise + 128.5
-    tile = Image.fromarray(np.clip(tile, 0, 255).astype(np.uint8))
-    noise = Image.new("RGB", (W, H))
-    for i in range(16):
-        noise.paste(tile, (i % 4 * (W // 4), i // 4 * (H // 4)))
-    return ImageChops.add(img, noise, 1.0, -128)
+    return ImageChops.add(img, _grain(frame, look, rng), 1.0, -128)
 
 
 def save_jpeg(img: Image.Image, path) -> None:

@@ -1,0 +1,17 @@
+from vlmmpc.data.tags import description_flags, tags_from
+
+
+def test_real_descriptions():
+    assert description_flags("Night, after rain, many peds, PMD, ped with bag, jaywalker") == {
+        "rain": False, "night": True, "intersection": False, "parking_lot": False}
+    assert description_flags("Rain, night, intersection, following a car")["rain"]
+    assert description_flags("Parking lot, parked cars, jaywalker, bendy bus")["parking_lot"]
+    assert not description_flags("Parked truck, construction, turn left")["parking_lot"]
+    assert description_flags("Wait at intersection, bicycle, large truck")["intersection"]
+    assert not description_flags("Nightlife district, rainbow crossing")["night"]  # whole words only
+
+
+def test_map_intersection_is_or_ed():
+    assert tags_from("Following a car", map_intersection=True).intersection
+    assert not tags_from("Following a car", map_intersection=False).intersection
+    assert tags_from("Rain, night, intersection").cell == (True, True, True)
