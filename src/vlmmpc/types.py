@@ -257,3 +257,71 @@ class Scene:
             if ob.instance_token == instance_token:
                 return ob
         raise KeyError(f"scene {self.name} has no obstacle {instance_token!r}")
+
+
+class InvalidParamsError(ValueError):
+    """Driving parameters outside their bounds (SPEC §4); never passed to the solver."""
+
+
+@dataclass(frozen=True)
+class DrivingParams:
+    """The six MPC parameters θ = [N, Q, R, Q_h, v_d, h_d] (paper eq. 6).
+
+    ``N``: horizon, steps of Δt^l (integer). ``Q``: speed-tracking weight (the paper fixes it
+    at 1). ``R``: input weight. ``Q_h``: headway weight. ``v_d``: desired speed, m/s.
+    ``h_d``: desired time headway, s. Bounds (SPEC §4): N ∈ [5, 30], Q > 0, R ∈ (0, 10],
+    Q_h ∈ [0, 10], v_d ∈ [0, v_max], h_d ∈ [0.5, 5].
+    """
+
+    N: int
+    Q: float
+    R: float
+    Q_h: float
+    v_d: float
+    h_d: float
+
+    FIELDS = ("N", "Q", "R", "Q_h", "v_d", "h_d")
+
+    def as_list(self) -> list[float]:
+        return [self.N, self.Q, self.R, self.Q_h, self.v_d, self.h_d]
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in self.FIELDS}
+
+    def problems(self, v_max: float = 20.0) -> list[str]:
+        """Human-readable bound violations (empty when valid)."""
+        out = []
+        if not (isinstance(self.N, (int, np.integer)) and not isinstance(self.N, bool)):
+            out.append(f"N must be an integer, got {self.N!r}")
+        elif not 5 <= self.N <= 30:
+            out.append(f"N must be in [5, 30], got {self.N}")
+        checks = [("Q", self.Q, lambda x: x > 0, "> 0"), ("R", self.R, lambda x: 0 < x <= 10, "in (0, 10]"),
+                  ("Q_h", self.Q_h, lambda x: 0 <= x <= 10, "in [0, 10]"),
+                  ("v_d", self.v_d, lambda x: 0 <= x <= v_max, f"in [0, {v_max:g}]"),
+                  ("h_d", self.h_d, lambda x: 0.5 <= x <= 5, "in [0.5, 5]")]
+        for name, val, ok, desc in checks:
+            try:
+                fv = float(val)
+            except (TypeError, ValueError):
+                out.append(f"{name} must be a number, got {val!r}")
+                continue
+            if not np.isfinite(fv) or not ok(fv):
+                out.append(f"{name} must be {desc}, got {val!r}")
+        return out
+
+    def validated(self, v_max: float = 20.0) -> "DrivingParams":
+        """Self, or :class:`InvalidParamsError` listing every violated bound."""
+        probs = self.problems(v_max)
+        if probs:
+            raise InvalidParamsError("invalid driving parameters: " + "; ".join(probs))
+        return self
+
+    @classmethod
+    def from_list(cls, values) -> "DrivingParams":
+        v = list(values)
+        if len(v) != 6:
+            raise InvalidParamsError(f"expected 6 values [N, Q, R, Q_h, v_d, h_d], got {len(v)}")
+        n = v[0]
+        if isinstance(n, float) and n.is_integer():
+            n = int(n)
+        return cls(N=n, Q=float(v[1]), R=float(v[2]), Q_h=float(v[3]), v_d=float(v[4]), h_d=float(v[5]))

@@ -1,0 +1,270 @@
+"""Longitudinal MPC (paper eq. 14–18, SPEC §3), built once per horizon with CasADi.
+
+Decision variables: the inputs u_0…u_{N−1} (m/s²) and non-negative slacks. The states x_1…x_N
+follow the exact ZOH plant (:mod:`vlmmpc.control.plant`) from the measured x_0, so the problem
+is a convex QP in the inputs. Cost (state terms on the predicted states x_1…x_N; the term of
+the fixed x_0 is a constant and omitted):
+
+    J = Σ Q (v_k − v_d)² + Σ R u_k² + has_obs · Σ Q_h (Δx_k)² + ρ (ε_v² + ε_u²) [+ ρ_g ε_g²]
+    Δx_k = x⁻¹_k − front_k − (h_d v_k + d₀)
+
+``x⁻¹_k`` is the predicted obstacle position (eq. 14: the minimum of the constant-speed
+predicted rear bumpers of the obstacles and the binding stop line), passed in as a parameter
+vector together with x_0 and θ; without an obstacle the Q_h term is switched off (eq. 16).
+Soft bounds: v_min − ε_v ≤ v_k ≤ v_max + ε_v, u_min − ε_u ≤ u_k ≤ u_max + ε_u. The optional
+soft minimum gap ``gap_k + ε_g ≥ d_min`` is off by default; its weight must stay below ρ.
+
+Backends: ``ipopt`` (CasADi ``nlpsol``, the reference), ``qpoases`` and ``osqp`` (CasADi
+``qpsol``; OSQP with tight tolerances and polishing). Each call warm-starts from the shifted
+previous solution.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from vlmmpc.control.plant import discretize
+from vlmmpc.types import DrivingParams
+
+Backend = Literal["ipopt", "qpoases", "osqp"]
+N_PARAMS_FIXED = 9  # s0, v0, a0, Q, R, Q_h, v_d, h_d, has_obs
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Lower-layer constants (SI). ``front_offset``: rear axle (pose) to front bumper, m."""
+
+    backend: Backend = "ipopt"
+    dt: float = 0.1
+    tau: float = 0.5
+    d0: float = 2.0
+    v_min: float = 0.0
+    v_max: float = 20.0
+    u_min: float = -3.5
+    u_max: float = 3.0
+    rho: float = 1e4
+    front_offset: float = 3.8
+    soft_min_gap: bool = False
+    d_min: float = 1.0
+    rho_gap: float = 1e3
+    osqp_eps: float = 1e-9
+    ipopt_tol: float = 1e-9
+
+    def __post_init__(self) -> None:
+        if self.soft_min_gap and self.rho_gap >= self.rho:
+            raise ValueError("mpc.rho_gap must be below mpc.rho: otherwise the solver trades "
+                             "input-bound violations for gap violations (up to −10 m/s²)")
+        if self.backend not in ("ipopt", "qpoases", "osqp"):
+            raise ValueError(f"unknown MPC backend {self.backend!r}: use ipopt, qpoases or osqp")
+
+
+@dataclass
+class MPCResult:
+    """One solve: ``u0`` to apply (m/s²), the plan (N,), status text, success and solve time
+    (s, including parameter packing and warm start)."""
+
+    u0: float
+    plan: np.ndarray
+    status: str
+    success: bool
+    solve_time: float
+    slack: float = 0.0
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """qpOASES prints a banner from C++ on first use; keep it off the user's terminal."""
+    try:
+        fd = os.dup(1)
+    except OSError:  # no real stdout (e.g. captured): nothing to silence
+        yield
+        return
+    import ctypes
+
+    libc = ctypes.CDLL(None)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+            libc.fflush(None)  # flush C stdio while it still points at /dev/null
+    finally:
+        os.dup2(fd, 1)
+        os.close(fd)
+
+
+class LongitudinalMPC:
+    """The parametric problem for one horizon ``N``; call :meth:`solve` every control step."""
+
+    def __init__(self, N: int, cfg: MPCConfig):
+        self.N, self.cfg = int(N), cfg
+        a_d, b_d = discretize(cfg.tau, cfg.dt)
+        n = self.N
+        n_slack = 3 if cfg.soft_min_gap else 2
+        u = ca.SX.sym("u", n)
+        eps = ca.SX.sym("eps", n_slack)
+        p = ca.SX.sym("p", N_PARAMS_FIXED + n)
+        s0, v0, a0, Q, R, Qh, vd, hd, has_obs = (p[i] for i in range(N_PARAMS_FIXED))
+        limit = p[N_PARAMS_FIXED:]
+        A = ca.DM(a_d)
+        B = ca.DM(b_d)
+        x = ca.vertcat(s0, v0, a0)
+        J = 0
+        g, lbg, ubg = [], [], []
+        for k in range(n):
+            J += R * u[k] ** 2
+            g += [u[k] + eps[1], u[k] - eps[1]]
+            lbg += [cfg.u_min, -ca.inf]
+            ubg += [ca.inf, cfg.u_max]
+            x = ca.mtimes(A, x) + B * u[k]
+            sk, vk = x[0], x[1]
+            gap = limit[k] - (sk + cfg.front_offset)
+            J += Q * (vk - vd) ** 2 + has_obs * Qh * (gap - (hd * vk + cfg.d0)) ** 2
+            g += [vk + eps[0], vk - eps[0]]
+            lbg += [cfg.v_min, -ca.inf]
+            ubg += [ca.inf, cfg.v_max]
+            if cfg.soft_min_gap:
+                g += [has_obs * gap + (1 - has_obs) * 1e3 + eps[2]]
+                lbg += [cfg.d_min]
+                ubg += [ca.inf]
+        J += cfg.rho * (eps[0] ** 2 + eps[1] ** 2)
+        if cfg.soft_min_gap:
+            J += cfg.rho_gap * eps[2] ** 2
+        z = ca.vertcat(u, eps)
+        prob = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}
+        self._lbg = np.array(lbg, dtype=float)
+        self._ubg = np.array(ubg, dtype=float)
+        self._lbx = np.r_[np.full(n, -np.inf), np.zeros(n_slack)]
+        self._ubx = np.full(n + n_slack, np.inf)
+        self._nz = n + n_slack
+        if cfg.backend == "ipopt":
+            opts = {"print_time": False, "error_on_fail": False,
+                    "ipopt": {"print_level": 0, "sb": "yes", "tol": cfg.ipopt_tol,
+                              "hessian_constant": "yes", "jac_c_constant": "yes",
+                              "jac_d_constant": "yes", "warm_start_init_point": "yes",
+                              "mu_strategy": "adaptive", "max_iter": 200}}
+            self._solver = ca.nlpsol(f"mpc_ipopt_N{n}", "ipopt", prob, opts)
+        elif cfg.backend == "qpoases":
+            opts = {"printLevel": "none", "error_on_fail": False, "sparse": False}
+            with _quiet_stdout():
+                self._solver = ca.qpsol(f"mpc_qpoases_N{n}", "qpoases", prob, opts)
+        else:
+            opts = {"error_on_fail": False, "warm_start_primal": True,
+                    "osqp": {"verbose": False, "eps_abs": cfg.osqp_eps, "eps_rel": cfg.osqp_eps,
+                             "eps_prim_inf": 1e-9, "eps_dual_inf": 1e-9, "max_iter": 100_000,
+                             "polish": True, "adaptive_rho": True}}
+            self._solver = ca.qpsol(f"mpc_osqp_N{n}", "osqp", prob, opts)
+        self._z_prev: np.ndarray | None = None
+        self._lam_g_prev: np.ndarray | None = None
+        self._warmed = False
+
+    def reset(self) -> None:
+        """Forget the warm start (new scene)."""
+        self._z_prev = None
+        self._lam_g_prev = None
+
+    def solve(self, x0: np.ndarray, theta: DrivingParams, limit: np.ndarray | None) -> MPCResult:
+        """``x0`` = [s, v, a]; ``limit`` (N,): predicted obstacle position x⁻¹_k (m, along the
+        path) for the predicted states x_1…x_N, or None when there is no obstacle."""
+        t0 = time.perf_counter()
+        n = self.N
+        p = np.empty(N_PARAMS_FIXED + n)
+        p[0:3] = x0
+        p[3:8] = (theta.Q, theta.R, theta.Q_h, theta.v_d, theta.h_d)
+        if limit is None:
+            p[8] = 0.0
+            p[N_PARAMS_FIXED:] = 0.0
+        else:
+            p[8] = 1.0
+            p[N_PARAMS_FIXED:] = limit[:n]
+        args = {"p": p, "lbg": self._lbg, "ubg": self._ubg, "lbx": self._lbx, "ubx": self._ubx}
+        if self._z_prev is not None:
+            z0 = self._z_prev.copy()
+            z0[: n - 1] = self._z_prev[1:n]
+            args["x0"] = z0
+            if self.cfg.backend == "ipopt" and self._lam_g_prev is not None:
+                args["lam_g0"] = self._lam_g_prev
+        if not self._warmed:
+            with _quiet_stdout():
+                sol = self._solver(**args)
+            self._warmed = True
+        else:
+            sol = self._solver(**args)
+        stats = self._solver.stats()
+        z = np.asarray(sol["x"], dtype=float).ravel()
+        success = bool(stats.get("success", False)) and np.all(np.isfinite(z))
+        status = str(stats.get("return_status", "unknown"))
+        if success:
+            self._z_prev = z
+            self._lam_g_prev = np.asarray(sol["lam_g"], dtype=float).ravel()
+        return MPCResult(u0=float(z[0]), plan=z[:n].copy(), status=status, success=success,
+                         solve_time=time.perf_counter() - t0, slack=float(np.max(z[n:])) if success else np.nan)
+
+
+@dataclass
+class ControlOutput:
+    """What the lower layer applies at one step, with its provenance."""
+
+    u: float
+    status: str
+    success: bool
+    fallback: str  # "" | "shifted_plan" | "max_brake" | "coast"
+    solve_time: float
+
+
+@dataclass
+class MPCBank:
+    """One :class:`LongitudinalMPC` per horizon, built on first use and cached; applies the
+    failure fallbacks (SPEC §3) and counts them."""
+
+    cfg: MPCConfig = field(default_factory=MPCConfig)
+    failures: int = 0
+
+    def __post_init__(self) -> None:
+        self._mpcs: dict[int, LongitudinalMPC] = {}
+        self._plan: np.ndarray | None = None
+        self._plan_age = 0
+
+    def get(self, N: int) -> LongitudinalMPC:
+        if N not in self._mpcs:
+            self._mpcs[N] = LongitudinalMPC(N, self.cfg)
+        return self._mpcs[N]
+
+    def reset(self) -> None:
+        for m in self._mpcs.values():
+            m.reset()
+        self._plan, self._plan_age, self.failures = None, 0, 0
+
+    def control(self, x0: np.ndarray, theta: DrivingParams, limit: np.ndarray | None,
+                gap0: float = np.nan) -> ControlOutput:
+        """Solve and return the input to apply. ``theta`` is validated first (an invalid θ
+        raises :class:`~vlmmpc.types.InvalidParamsError`); ``gap0``: current bumper gap to the
+        obstacle (m) for the braking fallback."""
+        theta.validated(self.cfg.v_max)
+        try:
+            res = self.get(theta.N).solve(x0, theta, limit)
+        except RuntimeError as exc:  # CasADi evaluation error: treat as a failed solve
+            res = MPCResult(u0=np.nan, plan=np.zeros(0), status=f"error: {exc}", success=False,
+                            solve_time=0.0)
+        if res.success:
+            self._plan, self._plan_age = res.plan, 0
+            return ControlOutput(u=float(np.clip(res.u0, -1e3, 1e3)), status=res.status, success=True,
+                                 fallback="", solve_time=res.solve_time)
+        self.failures += 1
+        self._plan_age += 1
+        if self._plan is not None and self._plan_age < len(self._plan):
+            return ControlOutput(u=float(self._plan[self._plan_age]), status=res.status, success=False,
+                                 fallback="shifted_plan", solve_time=res.solve_time)
+        v = float(x0[1])
+        stopping = v * v / (2 * abs(self.cfg.u_min)) + self.cfg.d0
+        if np.isfinite(gap0) and gap0 < stopping + v * self.cfg.tau:
+            return ControlOutput(u=self.cfg.u_min, status=res.status, success=False,
+                                 fallback="max_brake", solve_time=res.solve_time)
+        return ControlOutput(u=0.0, status=res.status, success=False, fallback="coast",
+                             solve_time=res.solve_time)
