@@ -150,3 +150,13 @@ def test_traffic_light_shows_its_state():
         (u, v), = project_points(frame(), np.array([[x, y, z]]))[0]
         px = im[int(v) - 1:int(v) + 2, int(u) - 1:int(u) + 2].reshape(-1, 3).mean(axis=0)
         assert px[ch] > 200 and px[ch] > px[other] + 100
+
+
+def test_nearer_car_occludes_farther_truck():
+    near = car(10.0)
+    truck = RenderObject("vehicle.truck", *ahead(1.70 + 25.0 + 4.0), YAW, 8.0, 2.5, 3.4)
+    both, alone = arr(render_cam_front(frame(objects=(truck, near)))), arr(render_cam_front(frame(objects=(near,))))
+    u0, u1, v0, v1 = (int(x) for x in _corner_box(near))
+    region = (slice(v0 + 12, v1 - 12), slice(u0 + 12, u1 - 12))   # inside the near car's silhouette
+    assert np.array_equal(both[region], alone[region])
+    assert np.abs(both - alone).max() > 50                        # the truck itself is drawn

@@ -16,6 +16,7 @@ from rich.table import Table
 
 from vlmmpc.config import ConfigError, ScenesFileConfig, load_config
 from vlmmpc.data.errors import DataError
+from vlmmpc.types import InvalidParamsError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="VLM-MPC: a vision-language model tunes a longitudinal MPC, replayed in "
@@ -120,6 +121,46 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
     out = Console(width=None if sys.stdout.isatty() else 150)
     out.print(table)
     out.print("tags: R rain, N night, I intersection, P parking lot")
+
+
+@app.command()
+def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g. configs/mpc.yaml."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Output directory (default runs/<name>)."),
+        set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value.")) -> None:
+    """Run the configured controllers over the configured scenes and write metrics, tables,
+    figures, trajectories, manifest.json and report.md."""
+    from vlmmpc.data.sources import load_configured_scenes
+    from vlmmpc.experiment import RunConfig, run_experiment
+
+    try:
+        cfg = load_config(config, RunConfig, list(set_))
+        out_dir = out or cfg.out_dir or Path("runs") / cfg.name
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with _progress() as prog:
+                task = prog.add_task("loading scenes", total=None, item="")
+                scenes_ = load_configured_scenes(
+                    cfg.scenes, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
+                prog.update(task, total=max(len(scenes_), 1), completed=max(len(scenes_), 1), item="")
+                task2 = prog.add_task("scene × controller", total=len(scenes_) * len(cfg.controllers), item="")
+                df = run_experiment(cfg, out_dir, scenes=scenes_,
+                                    progress=lambda i, n, nm: prog.update(task2, completed=i, item=nm))
+        for w in caught:
+            if "CAM_FRONT files are missing" not in str(w.message):
+                console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
+    except (ConfigError, DataError, KeyError, InvalidParamsError) as exc:
+        _fail(str(exc).strip('"'))
+    summary = df.groupby("controller", sort=False).agg(
+        scenes=("scene_name", "count"), min_pet=("min_pet", "min"), rms_acc=("rms_acc", "mean"),
+        collisions=("collision", "sum"), solver_failures=("solver_failures", "sum"))
+    table = Table(title=f"{cfg.name}: {len(df)} runs → {out_dir}")
+    for col in ("controller", "scenes", "min PET (s)", "mean RMS a (m/s²)", "collisions", "solver failures"):
+        table.add_column(col)
+    for name, r in summary.iterrows():
+        table.add_row(str(name), str(r.scenes), f"{r.min_pet:.2f}", f"{r.rms_acc:.3f}", str(int(r.collisions)),
+                      str(int(r.solver_failures)))
+    Console(width=None if sys.stdout.isatty() else 150).print(table)
+    console.print(f"report: {out_dir / 'report.md'}")
 
 
 def _looks_like_authors(root: Path) -> bool:

@@ -8,9 +8,17 @@ frame unless a function says otherwise. No I/O here: loaders (e.g.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
+
 import numpy as np
 
-__all__ = ["pet_paper"]
+__all__ = [
+    "METRICS", "comfort", "completion_summary", "drac", "first_collision", "jerk", "jerk_rms",
+    "latency_summary", "max_abs", "min_headway", "min_pet", "pet_paper", "pet_profile",
+    "progress_ratio", "register", "rms", "rms_acc_logged", "scalar_metrics", "time_headway",
+    "ttc",
+]
 
 
 def pet_paper(t: np.ndarray, ego_xy: np.ndarray, lead_xy: np.ndarray, *,
@@ -70,3 +78,488 @@ def pet_paper(t: np.ndarray, ego_xy: np.ndarray, lead_xy: np.ndarray, *,
     if not ok.any():
         return float("nan")
     return float(np.min(dist[ok] / speed[ok]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Post-encroachment time (car following)
+# ---------------------------------------------------------------------------------------------
+
+PET_STEP = 0.25
+"""Spacing of the path points at which :func:`pet_profile` evaluates PET, m."""
+
+
+def _track(t: np.ndarray, pos: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validated ``(t, pos)`` with non-finite samples dropped (raw positions, not monotone)."""
+    t = np.asarray(t, dtype=float)
+    pos = np.asarray(pos, dtype=float)
+    if t.ndim != 1 or pos.shape != t.shape:
+        raise ValueError(f"{name}: time and position must be 1-D of the same length, got "
+                         f"{t.shape} and {pos.shape}")
+    ok = np.isfinite(t) & np.isfinite(pos)
+    t, pos = t[ok], pos[ok]
+    if len(t) >= 2 and not np.all(np.diff(t) > 0):
+        raise ValueError(f"{name}: times must be strictly increasing")
+    return t, pos
+
+
+def _first_reach(t: np.ndarray, pos: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Time a non-decreasing ``pos(t)`` first reaches each ``p`` (``pos[0] <= p <= pos[-1]``),
+    by linear interpolation between the samples that bracket it."""
+    if len(pos) == 1:
+        return np.full(p.shape, t[0])
+    i = np.searchsorted(pos, p, side="left")  # first sample with pos >= p
+    j = np.clip(i, 1, len(pos) - 1)
+    lo, hi = pos[j - 1], pos[j]
+    den = np.where(hi > lo, hi - lo, 1.0)  # i >= 1 implies pos[i-1] < p <= pos[i], so hi > lo
+    out = t[j - 1] + (p - lo) / den * (t[j] - t[j - 1])
+    return np.where(i == 0, t[0], out)
+
+
+def pet_profile(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray, rear_s: np.ndarray,
+                *, step: float = PET_STEP) -> tuple[np.ndarray, np.ndarray]:
+    """Car-following post-encroachment time along the path.
+
+    For path points ``p`` (every ``step`` m, plus the far end of the range) over the stretch
+    that *both* the leader's rear bumper and the ego's front bumper passed within their time
+    windows,
+
+        PET(p) = t_ego_front_reaches(p) − t_leader_rear_passes(p),
+
+    where each crossing time is found by linear interpolation of the *monotone* (cumulative
+    maximum) position, so a noisy track that jitters backwards still has one crossing time per
+    point. A leader's rear bumper passing ``p`` is the moment the leader has left ``p``.
+    Negative values mean the ego front reached ``p`` before the leader had left it — the boxes
+    overlapped (a collision).
+
+    Parameters
+    ----------
+    t_ego : (T,) ego times, s, strictly increasing.
+    front_s : (T,) along-path position of the ego front bumper, m.
+    t_lead : (K,) leader times, s, strictly increasing (one followed segment of its track).
+    rear_s : (K,) along-path position of the leader's rear bumper, m.
+    step : spacing of the evaluation points, m.
+
+    Non-finite samples are dropped. Points the leader had passed before its window started
+    (``p < rear_s[0]``) are excluded: their crossing time is unknown. Returns ``(p, pet)``,
+    both (P,) float arrays, m and s; both empty when the two ranges do not overlap.
+    """
+    if not (np.isfinite(step) and step > 0):
+        raise ValueError(f"step must be a positive number, got {step!r}")
+    te, fe = _track(t_ego, front_s, "ego")
+    tl, rl = _track(t_lead, rear_s, "leader")
+    empty = (np.empty(0), np.empty(0))
+    if len(te) == 0 or len(tl) == 0:
+        return empty
+    fe = np.maximum.accumulate(fe)
+    rl = np.maximum.accumulate(rl)
+    lo = max(fe[0], rl[0])
+    hi = min(fe[-1], rl[-1])
+    if hi < lo:
+        return empty
+    p = lo + step * np.arange(int(np.floor((hi - lo) / step + 1e-9)) + 1)
+    if hi - p[-1] > 1e-9:
+        p = np.append(p, hi)
+    return p, _first_reach(te, fe, p) - _first_reach(tl, rl, p)
+
+
+def _overlaps(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray,
+              rear_s: np.ndarray) -> bool:
+    """Whether the ego front bumper is at or beyond the leader's rear bumper at any common
+    time (either track's samples inside both windows; positions interpolated linearly)."""
+    te, fe = _track(t_ego, front_s, "ego")
+    tl, rl = _track(t_lead, rear_s, "leader")
+    if len(te) == 0 or len(tl) == 0:
+        return False
+    a, b = max(te[0], tl[0]), min(te[-1], tl[-1])
+    if b < a:
+        return False
+    tt = np.union1d(te[(te >= a) & (te <= b)], tl[(tl >= a) & (tl <= b)])
+    if len(tt) == 0:
+        return False
+    return bool(np.any(np.interp(tt, tl, rl) - np.interp(tt, te, fe) <= 0.0))
+
+
+def min_pet(t_ego: np.ndarray, front_s: np.ndarray,
+            leaders: Iterable[tuple[np.ndarray, np.ndarray]], *, collided: bool = False,
+            step: float = PET_STEP) -> float:
+    """Scene PET: the minimum of :func:`pet_profile` over every followed leader segment, s.
+
+    ``leaders`` yields ``(t_lead, rear_s)`` pairs of (K,) arrays — one per leader *segment*:
+    a followed object's track restricted to the times it was followed (the same object
+    followed twice gives two segments). The result is clamped at 0. It is 0 when
+    ``collided`` is true (any collision of the run, whatever it hit) and also when, within a
+    segment, the ego front bumper is at or beyond the leader's rear bumper at some common time
+    (a drive-through is never missed, even without the flag).
+
+    Returns NaN — "no car-following" — when there is no leader segment or no segment overlaps
+    the ego's path range (and there was no collision).
+    """
+    if collided:
+        return 0.0
+    best = float("nan")
+    for t_lead, rear_s in leaders:
+        if _overlaps(t_ego, front_s, t_lead, rear_s):
+            return 0.0
+        _, pet = pet_profile(t_ego, front_s, t_lead, rear_s, step=step)
+        if len(pet):
+            m = float(np.min(pet))
+            best = m if np.isnan(best) else min(best, m)
+    return best if np.isnan(best) else max(best, 0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Surrogate safety measures
+# ---------------------------------------------------------------------------------------------
+
+
+def time_headway(gap: np.ndarray, v_ego: np.ndarray, *, v_min: float = 0.1) -> np.ndarray:
+    """Bumper time-headway ``gap / v_ego``, s, elementwise (arrays broadcast).
+
+    ``gap``: bumper-to-bumper gap to the followed obstacle, m (NaN where none).
+    ``v_ego``: ego speed, m/s. Where ``v_ego < v_min`` the headway is ``inf`` (standing still);
+    where ``gap`` or ``v_ego`` is NaN it is NaN. A negative gap (overlap) gives a negative
+    headway: collisions are reported separately (:func:`first_collision`).
+    """
+    gap = np.asarray(gap, dtype=float)
+    v = np.asarray(v_ego, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(v < v_min, np.inf, gap / np.where(v < v_min, 1.0, v))
+    return np.where(np.isnan(gap) | np.isnan(v), np.nan, out)
+
+
+def min_headway(gap: np.ndarray, v_ego: np.ndarray, *, v_min: float = 0.1) -> float:
+    """Minimum of :func:`time_headway` over the samples, s; NaN when no sample has an obstacle,
+    ``inf`` when the ego stood still whenever it had one."""
+    h = time_headway(gap, v_ego, v_min=v_min)
+    return float(np.nanmin(h)) if np.any(~np.isnan(h)) else float("nan")
+
+
+def ttc(gap: np.ndarray, v_ego: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
+    """Time to collision ``gap / (v_ego − v_lead)``, s, where the ego closes in (closing speed
+    > 0), else ``inf``; elementwise, arrays broadcast.
+
+    ``gap``: bumper gap, m; ``v_ego``/``v_lead``: along-path speeds, m/s. NaN inputs (no
+    obstacle) give NaN. A gap ≤ 0 while closing gives 0 (already in contact).
+    """
+    gap = np.asarray(gap, dtype=float)
+    closing = np.asarray(v_ego, dtype=float) - np.asarray(v_lead, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(closing > 0, np.maximum(gap, 0.0) / np.where(closing > 0, closing, 1.0),
+                       np.inf)
+    return np.where(np.isnan(gap) | np.isnan(closing), np.nan, out)
+
+
+def drac(gap: np.ndarray, v_ego: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
+    """Deceleration rate to avoid a crash ``(v_ego − v_lead)² / (2·gap)``, m/s², where the ego
+    closes in and ``gap > 0``, else 0; elementwise, arrays broadcast.
+
+    NaN inputs (no obstacle) give NaN. A gap ≤ 0 gives 0 here (no finite deceleration helps):
+    collisions are reported separately (:func:`first_collision`), never through DRAC.
+    """
+    gap = np.asarray(gap, dtype=float)
+    closing = np.asarray(v_ego, dtype=float) - np.asarray(v_lead, dtype=float)
+    ok = (closing > 0) & (gap > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(ok, closing**2 / (1.0 * np.where(ok, gap, 1.0)), 0.0)
+    return np.where(np.isnan(gap) | np.isnan(closing), np.nan, out)
+
+
+# ---------------------------------------------------------------------------------------------
+# Smoothness and comfort
+# ---------------------------------------------------------------------------------------------
+
+NUPLAN_LON_ACC_MIN = -4.05
+NUPLAN_LON_ACC_MAX = 2.40
+NUPLAN_LON_JERK_MAX = 4.13
+
+
+def rms(a: np.ndarray) -> float:
+    """Root mean square ``sqrt(mean(a²))`` of the finite samples (equal weights: meant for a
+    uniform control rate), in the unit of ``a``; NaN when there is none."""
+    a = np.asarray(a, dtype=float).ravel()
+    a = a[np.isfinite(a)]
+    return float(np.sqrt(np.mean(a**2))) if len(a) else float("nan")
+
+
+def jerk(t: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Jerk by first difference ``diff(a) / diff(t)``, m/s³, shape (T−1,) for (T,) inputs
+    (``t`` in s, strictly increasing; ``a`` in m/s²). Value ``k`` belongs to the interval
+    ``[t[k], t[k+1]]``."""
+    t = np.asarray(t, dtype=float)
+    a = np.asarray(a, dtype=float)
+    if t.ndim != 1 or a.shape != t.shape:
+        raise ValueError(f"t and a must be 1-D of the same length, got {t.shape} and {a.shape}")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        raise ValueError("t must be strictly increasing")
+    return np.diff(a) / dt
+
+
+def jerk_rms(t: np.ndarray, a: np.ndarray) -> float:
+    """RMS of :func:`jerk`, m/s³; NaN with fewer than two samples."""
+    return rms(jerk(t, a))
+
+
+def max_abs(a: np.ndarray) -> float:
+    """``max |a|`` over the finite samples; NaN when there is none."""
+    a = np.abs(np.asarray(a, dtype=float).ravel())
+    a = a[np.isfinite(a)]
+    return float(a.max()) if len(a) else float("nan")
+
+
+def rms_acc_logged(t: np.ndarray, v: np.ndarray, *, window: float = 2.5) -> float:
+    """RMS acceleration of a *logged* trajectory, m/s², from its smoothed speed.
+
+    ``t`` (T,) keyframe times, s (non-uniform, ~2 Hz); ``v`` (T,) speed, m/s. The acceleration
+    is the first derivative of a local quadratic (non-uniform Savitzky–Golay) fit of ``v`` over
+    ``±window/2`` s (:func:`vlmmpc.data.frenet.local_poly_derivatives`), then :func:`rms`.
+
+    This is the true value. The authors divided second differences of position by ``dt``
+    instead of ``dt²`` (with ``dt = 0.5`` s) and so reported half of it (SPEC §7): compare
+    with their "Real-world" row accordingly.
+    """
+    from vlmmpc.data.frenet import local_poly_derivatives
+
+    t = np.asarray(t, dtype=float)
+    v = np.asarray(v, dtype=float)
+    if t.ndim != 1 or v.shape != t.shape:
+        raise ValueError(f"t and v must be 1-D of the same length, got {t.shape} and {v.shape}")
+    ok = np.isfinite(t) & np.isfinite(v)
+    if ok.sum() < 2:
+        return float("nan")
+    _, acc, _ = local_poly_derivatives(t[ok], v[ok], window=window, order=2)
+    return rms(acc)
+
+
+def comfort(t: np.ndarray, a: np.ndarray, *, lon_min: float = NUPLAN_LON_ACC_MIN,
+            lon_max: float = NUPLAN_LON_ACC_MAX, jerk_max: float = NUPLAN_LON_JERK_MAX
+            ) -> dict[str, Any]:
+    """nuPlan longitudinal comfort check of an acceleration trace.
+
+    ``t`` (T,) s; ``a`` (T,) m/s². Bounds are inclusive: ``lon_min ≤ a ≤ lon_max`` (m/s²) and
+    ``|jerk| ≤ jerk_max`` (m/s³), jerk by first difference (:func:`jerk`, unfiltered, at the
+    sample rate). Returns ``lon_acc_ok``, ``jerk_ok``, ``comfortable`` (bools; a check with no
+    samples passes vacuously) and ``max_lon_acc``, ``min_lon_acc``, ``max_abs_jerk`` (floats,
+    NaN with no samples).
+    """
+    a = np.asarray(a, dtype=float)
+    fa = a[np.isfinite(a)]
+    j = jerk(t, a)
+    mx = float(fa.max()) if len(fa) else float("nan")
+    mn = float(fa.min()) if len(fa) else float("nan")
+    mj = max_abs(j)
+    lon_ok = not (mx > lon_max or mn < lon_min)
+    jerk_ok = not (mj > jerk_max)
+    return {"lon_acc_ok": bool(lon_ok), "jerk_ok": bool(jerk_ok),
+            "comfortable": bool(lon_ok and jerk_ok),
+            "max_lon_acc": mx, "min_lon_acc": mn, "max_abs_jerk": mj}
+
+
+# ---------------------------------------------------------------------------------------------
+# Collisions, progress
+# ---------------------------------------------------------------------------------------------
+
+
+def first_collision(t: np.ndarray, gap: np.ndarray, v: np.ndarray) -> tuple[float, float] | None:
+    """``(time, ego speed)`` — s, m/s — of the first sample with bumper ``gap ≤ 0`` m (NaN gaps,
+    i.e. no obstacle, are ignored); ``None`` when the gap never closes. Inputs (T,)."""
+    t = np.asarray(t, dtype=float)
+    gap = np.asarray(gap, dtype=float)
+    v = np.asarray(v, dtype=float)
+    if not (t.shape == gap.shape == v.shape) or t.ndim != 1:
+        raise ValueError(f"t, gap and v must be 1-D of the same length, got {t.shape}, "
+                         f"{gap.shape}, {v.shape}")
+    hit = np.flatnonzero(gap <= 0.0)  # NaN compares False
+    if len(hit) == 0:
+        return None
+    i = int(hit[0])
+    return float(t[i]), float(v[i])
+
+
+def progress_ratio(s_sim: np.ndarray, s_log: np.ndarray, *, min_log_distance: float = 1.0
+                   ) -> float:
+    """Distance driven in simulation over distance driven in the log,
+    ``(s_sim[-1] − s_sim[0]) / (s_log[-1] − s_log[0])`` (dimensionless; along-path m over m).
+
+    NaN when the log moved less than ``min_log_distance`` m (a standing log has no meaningful
+    ratio) or either array is empty.
+    """
+    s_sim = np.asarray(s_sim, dtype=float)
+    s_log = np.asarray(s_log, dtype=float)
+    if len(s_sim) == 0 or len(s_log) == 0:
+        return float("nan")
+    d_log = float(s_log[-1] - s_log[0])
+    if not np.isfinite(d_log) or d_log < min_log_distance:
+        return float("nan")
+    return float(s_sim[-1] - s_sim[0]) / d_log
+
+
+# ---------------------------------------------------------------------------------------------
+# Upper-layer calls: latency and completion
+# ---------------------------------------------------------------------------------------------
+
+
+def latency_summary(latencies: Iterable[float]) -> dict[str, float]:
+    """Response-time summary of upper-layer calls, s: ``mean``, ``median``, ``p95`` (numpy's
+    default linear percentile), ``max`` and ``n`` (the number of finite values). NaN values
+    are ignored; with none left every statistic is NaN and ``n`` is 0."""
+    x = np.asarray(list(latencies), dtype=float).ravel()
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        nan = float("nan")
+        return {"mean": nan, "median": nan, "p95": nan, "max": nan, "n": 0}
+    return {"mean": float(np.mean(x)), "median": float(np.median(x)),
+            "p95": float(np.percentile(x, 95)), "max": float(np.max(x)), "n": int(len(x))}
+
+
+def completion_summary(first_attempt_valid: Iterable[bool],
+                       final_valid_per_scene: Mapping[str, Iterable[bool]]) -> dict[str, Any]:
+    """Completion rates of the upper layer (paper TABLES 6–7, SPEC §7).
+
+    ``first_attempt_valid``: one bool per call — did the first answer parse into valid
+    parameters. ``final_valid_per_scene``: scene token → one bool per call of that scene —
+    valid after the retries (``False`` = the fallback parameters were used). Both describe the
+    same calls, so their lengths must agree (``ValueError`` otherwise).
+
+    Returns ``call_completion`` (share of calls valid on the first attempt, NaN with no calls),
+    ``scene_completion`` (share of scenes whose every call was valid after retries; a scene
+    with no calls counts as complete; NaN with no scenes), ``n_calls``, ``n_scenes`` and
+    ``fallbacks`` (calls still invalid after retries).
+    """
+    first = [bool(x) for x in first_attempt_valid]
+    final = {k: [bool(x) for x in v] for k, v in final_valid_per_scene.items()}
+    n_final = sum(len(v) for v in final.values())
+    if n_final != len(first):
+        raise ValueError(f"{len(first)} first-attempt flags but {n_final} per-scene flags: "
+                         "both must describe the same calls")
+    n_calls, n_scenes = len(first), len(final)
+    return {
+        "call_completion": sum(first) / n_calls if n_calls else float("nan"),
+        "scene_completion": (sum(all(v) for v in final.values()) / n_scenes
+                             if n_scenes else float("nan")),
+        "n_calls": n_calls,
+        "n_scenes": n_scenes,
+        "fallbacks": sum(v.count(False) for v in final.values()),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Registry of scalar per-run metrics
+# ---------------------------------------------------------------------------------------------
+
+RunMapping = Mapping[str, Any]
+METRICS: dict[str, Callable[[RunMapping], float | bool]] = {}
+"""Registered scalar per-run metrics, name → function of a run mapping (see
+:func:`scalar_metrics`), in registration order."""
+
+
+def register(name: str) -> Callable[[Callable[[RunMapping], float | bool]],
+                                    Callable[[RunMapping], float | bool]]:
+    """Decorator: add a scalar per-run metric ``fn(data) -> float | bool`` to :data:`METRICS`
+    under ``name`` (a ``metrics.csv`` column). Names are unique (``ValueError`` otherwise)."""
+    def deco(fn: Callable[[RunMapping], float | bool]) -> Callable[[RunMapping], float | bool]:
+        if name in METRICS:
+            raise ValueError(f"metric {name!r} is already registered")
+        METRICS[name] = fn
+        return fn
+    return deco
+
+
+def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
+    """Evaluate every registered metric on one closed-loop run.
+
+    ``data`` maps (arrays (T,) at the control rate, SI units):
+
+    - ``t``: time, s; ``s``: ego rear-axle along-path position, m; ``front_s``: ego front
+      bumper, m; ``v``: speed, m/s; ``a``: acceleration, m/s²;
+    - ``gap``: bumper gap to the followed obstacle, m (NaN when none); ``lead_v``: its speed,
+      m/s (NaN when none);
+    - ``leaders``: list of ``(t_lead, rear_s)`` followed-leader segments (see :func:`min_pet`);
+    - ``s_log``: the logged ego rear-axle along-path position over the same span, m;
+    - optional ``collision_at``: ``(time, speed)`` or ``None`` from the simulator's own
+      collision check (all obstacles); when present it replaces the check on ``gap``.
+
+    Returns (in registration order) ``min_pet`` (s, NaN = no car-following, 0 on collision),
+    ``min_headway`` (s), ``min_ttc`` (s, NaN = never an obstacle, inf = never closing),
+    ``max_drac`` (m/s², NaN = never an obstacle), ``rms_acc`` (m/s²), ``rms_jerk`` (m/s³),
+    ``max_abs_acc`` (m/s²), ``max_abs_jerk`` (m/s³), ``comfortable`` (bool, nuPlan bounds),
+    ``collision`` (bool), ``collision_time`` (s, NaN if none), ``collision_speed`` (m/s, NaN
+    if none), ``progress`` (simulated over logged distance).
+    """
+    return {name: fn(data) for name, fn in METRICS.items()}
+
+
+def _collision(data: RunMapping) -> tuple[float, float] | None:
+    if "collision_at" in data:
+        hit = data["collision_at"]
+        return None if hit is None else (float(hit[0]), float(hit[1]))
+    return first_collision(data["t"], data["gap"], data["v"])
+
+
+@register("min_pet")
+def _m_min_pet(d: RunMapping) -> float:
+    return min_pet(d["t"], d["front_s"], d["leaders"], collided=_collision(d) is not None)
+
+
+@register("min_headway")
+def _m_min_headway(d: RunMapping) -> float:
+    return min_headway(d["gap"], d["v"])
+
+
+@register("min_ttc")
+def _m_min_ttc(d: RunMapping) -> float:
+    x = ttc(d["gap"], d["v"], d["lead_v"])
+    return float(np.nanmin(x)) if np.any(~np.isnan(x)) else float("nan")
+
+
+@register("max_drac")
+def _m_max_drac(d: RunMapping) -> float:
+    x = drac(d["gap"], d["v"], d["lead_v"])
+    return float(np.nanmax(x)) if np.any(~np.isnan(x)) else float("nan")
+
+
+@register("rms_acc")
+def _m_rms_acc(d: RunMapping) -> float:
+    return rms(d["a"])
+
+
+@register("rms_jerk")
+def _m_rms_jerk(d: RunMapping) -> float:
+    return jerk_rms(d["t"], d["a"])
+
+
+@register("max_abs_acc")
+def _m_max_abs_acc(d: RunMapping) -> float:
+    return max_abs(d["a"])
+
+
+@register("max_abs_jerk")
+def _m_max_abs_jerk(d: RunMapping) -> float:
+    return max_abs(jerk(d["t"], d["a"]))
+
+
+@register("comfortable")
+def _m_comfortable(d: RunMapping) -> bool:
+    return bool(comfort(d["t"], d["a"])["comfortable"])
+
+
+@register("collision")
+def _m_collision(d: RunMapping) -> bool:
+    return _collision(d) is not None
+
+
+@register("collision_time")
+def _m_collision_time(d: RunMapping) -> float:
+    hit = _collision(d)
+    return float("nan") if hit is None else hit[0]
+
+
+@register("collision_speed")
+def _m_collision_speed(d: RunMapping) -> float:
+    hit = _collision(d)
+    return float("nan") if hit is None else hit[1]
+
+
+@register("progress")
+def _m_progress(d: RunMapping) -> float:
+    return progress_ratio(d["s"], d["s_log"])

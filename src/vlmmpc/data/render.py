@@ -6,10 +6,11 @@ Units: metres, radians; global frame x east, y north, z up, ground at z = 0; hea
 looking straight ahead: ego (x fwd, y left, z up) maps to camera (x right, y down, z forward),
 so the horizon is image row 491.5. Polygons are clipped in camera space against a near plane
 (0.5 m), a far plane (150 m) and a widened frustum before projection, so geometry reaching
-behind the camera never flips. Drawing is PIL (painter's algorithm, far to near) plus numpy maps
-at 1/4 resolution for lighting; randomness (rain streaks, sensor noise) comes only from
-``np.random.default_rng(frame.seed)``, while per-thing looks (car colour, building shape) are
-hashed from the object's own fields or the road arclength, so they are stable across frames.
+behind the camera never flips. Drawing is PIL (painter's algorithm, far to near) plus small
+numpy maps (ground lighting and bloom at 1/8 resolution, a 1/4-size noise tile). Randomness
+(rain streaks, sensor noise) comes only from ``np.random.default_rng(frame.seed)``; per-thing
+looks (car colour, building shape) are hashed from the object's own fields or the road
+arclength, so they are stable across the frames of a scene.
 The output is a pure function of the :class:`RenderFrame`.
 """
 
@@ -85,6 +86,7 @@ class _Look:
     lamp: float          # street-lamp strength (0 = off)
     glow: float          # bloom gain
     fog: float           # fog distance, m
+    haze: float          # fog fraction at zero distance (low contrast in rain / at dusk)
     noise: float         # sensor noise sigma, grey levels
     wet: bool
     night: bool
@@ -102,17 +104,17 @@ def _look(f: RenderFrame) -> _Look:
     if f.lighting not in table:
         raise ValueError(f"lighting must be day, dusk or night, got {f.lighting!r}")
     top, hor, amb, head, lamp, glow, noise, grey = table[f.lighting]
-    amb, fog = np.array(amb), 700.0
+    amb, fog, haze = np.array(amb), 700.0, 0.12 if f.lighting == "dusk" else 0.0
     if f.rain or f.cloudy:
         t = 0.9 if f.rain else 0.75
         top, hor = mix(top, grey[0], t), mix(hor, grey[1], t)
         if f.rain:
             top, hor = mix(top, (0, 0, 0), 0.22), mix(hor, (0, 0, 0), 0.18)
         amb = amb * (0.7 if f.rain else 0.84) if f.lighting != "night" else amb
-        fog = 85.0 if f.rain else 300.0
+        fog, haze = (85.0, 0.14) if f.rain else (300.0, haze)
         head = max(head, 0.12 if f.rain else 0.0)
         glow *= 1.35 if f.rain else 1.0
-    return _Look(top, hor, amb, head, lamp, glow, fog, noise, f.rain, f.lighting == "night")
+    return _Look(top, hor, amb, head, lamp, glow, fog, haze, noise, f.rain, f.lighting == "night")
 
 
 def _clip(pc: np.ndarray) -> np.ndarray:
@@ -156,6 +158,8 @@ class _Cam:
     def polys(self, d: ImageDraw.ImageDraw, polys, fills) -> None:
         """Draw polygons (n,k,3) world (or (n,k,2) on the ground) in order; clip only if needed."""
         pc = self.to_cam(polys)
+        if pc.shape[1] < 3:
+            return
         ok = pc @ _PA.T + _PB >= 0                          # (n, k, planes)
         full, gone = ok.all(axis=(1, 2)), (~ok).all(axis=1).any(axis=1)
         uv = _proj(np.where(full[:, None, None], pc, 1.0))
@@ -201,7 +205,7 @@ def _scale(col, k) -> tuple:
 
 
 def _fog(col, dist: float, look: _Look) -> tuple:
-    f = 1.0 - math.exp(-dist / look.fog)
+    f = 1.0 - (1.0 - look.haze) * math.exp(-dist / look.fog)
     return tuple(int(c * (1 - f) + h * f) for c, h in zip(col, look.sky_hor))
 
 
@@ -318,8 +322,9 @@ def _light_ground(img: Image.Image, look: _Look, lamps_e: np.ndarray) -> None:
     """Ground rows (below the horizon): times ambient + headlight + lamp pools and (1 - fog), plus
     fog colour and, when wet, a grazing-angle sky sheen; maps at 1/8 resolution, in place."""
     size = (W, H - _HZ)
-    col = lambda a: Image.fromarray(np.clip(np.round(a), 0, 255).astype(np.uint8)[:, None]).resize(size)
-    fog_at = lambda dv: 1.0 - np.exp(-_FX * CAM_T[2] / dv / look.fog)
+    col = lambda a: Image.fromarray(np.clip(np.round(a), 0, 255).astype(np.uint8)[:, None]).resize(
+        size, Image.NEAREST)                                        # one colour per image row
+    fog_at = lambda dv: 1.0 - (1.0 - look.haze) * np.exp(-_FX * CAM_T[2] / dv / look.fog)
     amb = look.amb * (0.7 if look.wet else 1.0)
     rows = np.arange(_HZ, H) + 0.5 - _CY
     if look.head or (look.lamp and len(lamps_e)):
@@ -336,8 +341,8 @@ def _light_ground(img: Image.Image, look: _Look, lamps_e: np.ndarray) -> None:
     else:
         m = col((1 - fog_at(rows))[:, None] * np.clip(amb, 0, 1) * 255)
     fog = fog_at(rows)[:, None]
-    add = fog * np.array(look.sky_hor) + ((1 - fog) * np.exp(-rows / 70.0)[:, None] * np.array(look.sky_hor) * 0.4
-                                          if look.wet else 0.0)
+    sheen = (1 - fog) * np.exp(-rows / 70.0)[:, None] * 0.4 if look.wet else 0.0
+    add = (fog + sheen) * np.array(look.sky_hor)
     img.paste(ImageChops.add(ImageChops.multiply(img.crop((0, _HZ, W, H)), m), col(add)), (0, _HZ))
 
 
@@ -424,11 +429,11 @@ def _hash(*vals) -> int:
 
 
 def _vehicle(pt: _Painter, o: RenderObject):
-    cat, night = o.category, pt.look.lamp > 0
+    cat, lights_on = o.category, pt.look.lamp > 0
     col = _CAR_COLS[_hash(cat, o.length, o.width, o.height) % len(_CAR_COLS)]
-    tail = (1.0, 0.25) if o.braking else ((0.35, 0.2) if night else None)
-    tail_col = (255, 40, 35) if o.braking else ((200, 30, 30) if night else (120, 18, 18))
-    head_col = (255, 246, 215) if night else (205, 205, 200)
+    tail = (1.0, 0.25) if o.braking else ((0.35, 0.2) if lights_on else None)
+    tail_col = (255, 40, 35) if o.braking else ((200, 30, 30) if lights_on else (120, 18, 18))
+    head_col = (255, 246, 215) if lights_on else (205, 205, 200)
     c, s = math.cos(o.yaw), math.sin(o.yaw)
     if cat.startswith(("vehicle.bicycle", "vehicle.motorcycle")):
         pt.box(o.x, o.y, o.yaw, o.length, max(o.width, 0.3) * 0.5, 0.0, o.height * 0.6, (35, 35, 38))
@@ -436,6 +441,9 @@ def _vehicle(pt: _Painter, o: RenderObject):
         return
 
     def deco(parts, zb, win=None):
+        """Face details of a box of height zb: wheels, bumper, tail/head lights, glass."""
+        zb = max(zb, 0.05)
+
         def f(name, q):
             if name in ("left", "right") and "wheels" in parts:
                 for s0 in (0.1, 0.72):
@@ -446,7 +454,7 @@ def _vehicle(pt: _Painter, o: RenderObject):
                     yield _sub(q, s0, s0 + 0.17, 0.65 / zb, 0.85 / zb), tail_col, tail or (0, 0)
             if name == "front" and "front" in parts:
                 for s0 in (0.04, 0.78):
-                    yield _sub(q, s0, s0 + 0.18, 0.6 / zb, 0.8 / zb), head_col, (0.9 if night else 0.0, 0.3)
+                    yield _sub(q, s0, s0 + 0.18, 0.6 / zb, 0.8 / zb), head_col, (0.9 * lights_on, 0.3)
             if win and name in win:
                 yield _sub(q, *win[name]), _GLASS, None
         return f
@@ -487,8 +495,8 @@ def _traffic_light(pt: _Painter, x, y, state):
                  [_fog(_scale(c, lit), dist, pt.look) for c in ((70, 72, 74), (28, 30, 26))])
     for i, name in enumerate(("red", "yellow", "green")):
         on = name == state
-        pt.disc(x, y, 5.15 - 0.36 * i, 0.12, _TL_COLS[name] if on else _scale(_TL_COLS[name], 0.18),
-                (1.4, 0.5) if on else None)
+        col = _TL_COLS[name] if on else _fog(_scale(_TL_COLS[name], 0.18 * lit), dist, pt.look)
+        pt.disc(x, y, 5.15 - 0.36 * i, 0.12, col, (1.4, 0.5) if on else None)
 
 
 def _street_lamp(pt: _Painter, x, y, hx, hy):
@@ -521,15 +529,17 @@ def _lamps(f: RenderFrame, road):
 
 
 def _buildings(pt: _Painter, f: RenderFrame, road):
-    """Road-side blocks, one per 22 m arclength slot and side, shaped by a hash of the slot."""
+    """Road-side blocks, one per 22 m arclength slot and side, shaped by a hash of the slot and of
+    the (rounded) first centreline point, so each road gets its own street."""
     if road is None:
         return
     g, p, n = road
     dl, dr = _edges(f)
+    base = _hash(*(int(round(v)) for v in np.asarray(f.road_xy, float).reshape(-1, 2)[0]))
     todo = []
     for k in range(int(g[0] // 22), int(g[-1] // 22) + 1):
         for side in (1, -1):
-            r = np.random.default_rng([k, side + 1, 17])
+            r = np.random.default_rng([base, k, side + 1, 17])
             length, depth, height = r.uniform(12, 20), r.uniform(8, 14), r.uniform(6, 24)
             fac, gap = r.integers(len(_FACADES)), r.random()
             j = int(round((k + 0.5) * 22 - g[0]))
@@ -540,7 +550,7 @@ def _buildings(pt: _Painter, f: RenderFrame, road):
                 yaw = math.atan2(n[j][0], -n[j][1])
                 todo.append((pt.dist(cx, cy), cx, cy, yaw, length, depth, height, fac, k, side))
     for _, cx, cy, yaw, length, depth, height, fac, k, side in sorted(todo, reverse=True):
-        rw = np.random.default_rng([k, side + 1, 29])
+        rw = np.random.default_rng([base, k, side + 1, 29])
         lit_p = (0.4 if pt.look.night else 0.2) if pt.look.lamp else 0.0
 
         def deco(name, q, height=height, rw=rw, lit_p=lit_p):
@@ -564,30 +574,43 @@ def _background(look: _Look) -> Image.Image:
     return Image.fromarray(col[:, None, :]).resize((W, H), Image.NEAREST)
 
 
-def _bloom(img: Image.Image, pt: _Painter, glows) -> Image.Image:
-    """Add blurred halos (and, when wet, vertical road reflections) of the visible lights."""
+def _bloom(img: Image.Image, pt: _Painter, glows, s: int = 8) -> Image.Image:
+    """Add blurred halos (and, when wet, vertical road reflections) of the visible lights, drawn
+    at 1/s resolution and upsampled box by box (overlapping boxes merged)."""
     if not glows:
         return img
     pos = np.array([g[0] for g in glows])
     uv, zc, _ = pt.cam.project(pos)
     gr = pt.cam.project(pos * [1, 1, 0])[0]
     mir = pt.cam.project(pos * [1, 1, -1])
-    g = Image.new("RGB", (W // 4, H // 4))
-    gd = ImageDraw.Draw(g)
+    g = Image.new("RGB", (W // s, H // s))
+    gd, boxes = ImageDraw.Draw(g), []
     for i, (_, col, radius, strength, _) in enumerate(glows):
-        u, v = uv[i] / 4
+        u, v = uv[i] / s
         c = _scale(col, strength * pt.look.glow * (1.0 - min(0.8, zc[i] / FAR)))
-        r = 1.0 + _FX * radius / zc[i] / 4
-        gd.ellipse([u - r, v - r, u + r, v + r], fill=c)
+        r = 0.5 + _FX * radius / zc[i] / s
+        box = [u - r, v - r, u + r, v + r]
+        gd.ellipse(box, fill=c)
         if pt.look.wet and mir[2][i]:
-            gd.ellipse([u - r * 0.5, gr[i, 1] / 4, u + r * 0.5, mir[0][i, 1] / 4 + r], fill=_scale(c, 0.4))
-    g = g.filter(ImageFilter.GaussianBlur(2.5))
-    box = g.getbbox()
-    if box is None:
-        return img
-    full = tuple(4 * b for b in box)
-    up = g.crop(box).resize((full[2] - full[0], full[3] - full[1]), Image.BILINEAR)
-    img.paste(ImageChops.add(img.crop(full), up), full[:2])
+            box[3] = mir[0][i, 1] / s + r
+            gd.ellipse([u - r * 0.5, gr[i, 1] / s, u + r * 0.5, box[3]], fill=_scale(c, 0.4))
+        boxes.append([max(0, int(box[0]) - 5), max(0, int(box[1]) - 5),
+                      min(W // s, int(box[2]) + 6), min(H // s, int(box[3]) + 6)])
+    g = g.filter(ImageFilter.GaussianBlur(10.0 / s))
+    merged = []             # pairwise disjoint boxes, so no pixel gets its halo twice
+    for b in (b for b in boxes if b[0] < b[2] and b[1] < b[3]):
+        hit = True
+        while hit:
+            hit = next((m for m in merged if m[0] < b[2] and b[0] < m[2] and m[1] < b[3] and b[1] < m[3]),
+                       None)
+            if hit:
+                merged.remove(hit)
+                b = [min(b[0], hit[0]), min(b[1], hit[1]), max(b[2], hit[2]), max(b[3], hit[3])]
+        merged.append(b)
+    for b in merged:
+        full = tuple(s * x for x in b)
+        up = g.crop(tuple(b)).resize((full[2] - full[0], full[3] - full[1]), Image.BILINEAR)
+        img.paste(ImageChops.add(img.crop(full), up), full[:2])
     return img
 
 
@@ -610,19 +633,20 @@ def _grain(f: RenderFrame, look: _Look, rng: np.random.Generator) -> Image.Image
     tile = rng.standard_normal((H // 4, W // 4, 3), dtype=np.float32) * look.noise + 128.5
     g = np.tile(np.clip(tile, 0, 255).astype(np.uint8), (4, 4, 1))
     if f.rain:
-        n, k = 1200, 40
+        n, k = 1200, 32
         x0, y0 = rng.uniform(-80, W, n), rng.uniform(-60, H, n)
-        ln, ang = rng.uniform(14, 46, n), rng.normal(0.22, 0.05) + rng.normal(0, 0.03, n)
+        ln, ang = rng.uniform(14, 42, n), rng.normal(0.22, 0.05) + rng.normal(0, 0.03, n)
         alpha, wide = rng.uniform(0.22, 0.55, n), rng.random(n) < 0.4
         t = np.linspace(0, 1, k)[None, :] * ln[:, None]
-        xs, ys = x0[:, None] + t * np.sin(ang)[:, None], y0[:, None] + t * np.cos(ang)[:, None]
-        xs = np.r_[xs.ravel(), (xs[wide] + 1).ravel()].astype(int)     # wide streaks: a second column
-        ys = np.r_[ys.ravel(), ys[wide].ravel()].astype(int)
+        xs = (x0[:, None] + t * np.sin(ang)[:, None]).astype(np.int64)
+        ys = (y0[:, None] + t * np.cos(ang)[:, None]).astype(np.int64)
+        xs, ys = np.r_[xs.ravel(), xs[wide].ravel() + 1], np.r_[ys.ravel(), ys[wide].ravel()]  # 2 px wide
         a = np.r_[np.repeat(alpha, k), np.repeat(alpha[wide], k)]
         ok = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
+        idx = ys[ok] * W + xs[ok]
         streak = np.array((212, 216, 224) if not look.night else (120, 122, 132)) - np.array(look.sky_hor)
-        add = np.clip(a[ok, None] * np.maximum(streak, 40), 0, 110)
-        g[ys[ok], xs[ok]] = np.minimum(g[ys[ok], xs[ok]] + add, 255).astype(np.uint8)
+        flat = g.reshape(-1, 3)
+        flat[idx] = np.minimum(flat[idx] + a[ok, None] * np.clip(streak, 40, 110), 255).astype(np.uint8)
     return Image.fromarray(g)
 
 
@@ -656,11 +680,8 @@ def render_cam_front(frame: RenderFrame) -> Image.Image:
         else:
             _street_lamp(pt, *lamps[i])
     glows = _visible_glows(img, pt)
-    if frame.rain:      # wet lens / spray: slight blur and haze
+    if frame.rain:      # wet lens / spray: slight blur
         img = Image.blend(img, ImageChops.offset(img, 1, 1), 0.5)
-        img = Image.blend(img, Image.new("RGB", (W, H), look.sky_hor), 0.14)
-    elif frame.lighting == "dusk":
-        img = Image.blend(img, Image.new("RGB", (W, H), (120, 95, 90)), 0.12)
     img = _bloom(img, pt, glows)
     return ImageChops.add(img, _grain(frame, look, rng), 1.0, -128)
 

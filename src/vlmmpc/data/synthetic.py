@@ -612,8 +612,6 @@ def _render_frame(sc: Scenario, road: Road, grid: np.ndarray, tc: float, ex: flo
     from vlmmpc.data.render import RenderFrame, RenderObject
 
     s_e = road.s[int(np.argmin(np.hypot(road.x - ex, road.y - ey)))]
-    ss = np.arange(s_e - 10.0, min(s_e + 170.0, ROAD_S[1]), 1.0)
-    rx, ry = road.to_xy(ss, np.zeros_like(ss))
     objs = []
     kk = int(np.clip(np.searchsorted(grid, tc), 0, len(grid) - 1))
     for ob in sc.objects:
@@ -641,7 +639,9 @@ def _render_frame(sc: Scenario, road: Road, grid: np.ndarray, tc: float, ex: flo
         crossing.append((float(cx), float(cy), float(road.heading(mid)) + math.pi / 2, 7.0))
     rain, night, _ = cell
     lighting = "night" if night else ("dusk" if scene_idx % 8 == 3 else "day")
-    return RenderFrame(ego_x=ex, ego_y=ey, ego_yaw=eh, road_xy=np.column_stack([rx, ry]),
+    # the whole centreline: the renderer places dashes, lamps and buildings by distance from
+    # its first point, so it must be the same in every frame of a scene
+    return RenderFrame(ego_x=ex, ego_y=ey, ego_yaw=eh, road_xy=np.column_stack([road.x, road.y]),
                        lane_width=LANE_WIDTH, lanes_left=1, lanes_right=0,
                        crossing_roads=tuple(crossing), crosswalks=tuple(crosswalks),
                        stop_lines=tuple(stop_lines), traffic_lights=tuple(lights), objects=tuple(objs),

@@ -1,0 +1,29 @@
+# The MPC baseline (paper §3.1.3): the memory θ̄ of each scene's (rain, night, intersection)
+# cell, fixed for the whole scene, against the logged real-world trajectory.
+#   vlmmpc run --config configs/mpc.yaml [--out DIR] [--set mpc.backend=qpoases ...]
+name: mpc
+scenes:
+  source: synthetic            # generated into data/synthetic on first use
+  dataroot: data/synthetic
+  version: v1.0-mini
+controllers:
+  - {name: real_world}
+  - {name: mpc}
+memory: configs/memory/paper_table2.yaml
+mpc:
+  backend: ipopt               # ipopt (reference) | qpoases | osqp
+  tau: 0.5                     # s, engine lag
+  d0: 2.0                      # m, standstill gap
+  v_min: 0.0
+  v_max: 20.0                  # m/s, a limit, not the desired speed
+  u_min: -3.5                  # m/s²
+  u_max: 3.0
+  rho: 10000.0                 # quadratic slack weight
+  soft_min_gap: false          # optional gap_k >= d_min (off in the paper configuration)
+sim:
+  dt: 0.1                      # s, control step (Δt^l)
+  upper_dt: 5.0                # s, upper-layer period (Δt^u)
+  latency: measured            # measured | fixed | none
+  crossing_yield: true         # yield to crossing traffic (beyond the paper; SPEC §2)
+  look_ahead: 2.0              # s
+  stop_on_collision: false

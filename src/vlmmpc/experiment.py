@@ -1,0 +1,253 @@
+"""Config → scenes × controllers → results on disk (``vlmmpc run``).
+
+Every scene × controller result is written as soon as it finishes (its trajectory as parquet
+and its metrics row as JSON, each atomically), then ``metrics.csv``, the paper's tables,
+figures, ``manifest.json`` and ``report.md`` are rebuilt from what is on disk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+import pandas as pd
+from pydantic import Field, field_validator
+
+from vlmmpc import metrics as M
+from vlmmpc.config import ScenesConfig, _Model
+from vlmmpc.control.mpc import MPCConfig
+from vlmmpc.controllers import CONTROLLERS, MemoryMPC, RealWorld
+from vlmmpc.data.errors import DataError
+from vlmmpc.data.sources import load_configured_scenes
+from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
+from vlmmpc.sim import SimConfig, SimResult
+from vlmmpc.types import Scene
+
+
+class MPCSection(_Model):
+    """Lower layer (SPEC §3): SI units; ``backend`` ipopt (reference) | qpoases | osqp."""
+
+    backend: Literal["ipopt", "qpoases", "osqp"] = "ipopt"
+    tau: float = Field(0.5, gt=0)
+    d0: float = Field(2.0, ge=0)
+    v_min: float = 0.0
+    v_max: float = Field(20.0, gt=0)
+    u_min: float = Field(-3.5, lt=0)
+    u_max: float = Field(3.0, gt=0)
+    rho: float = Field(1e4, gt=0)
+    soft_min_gap: bool = False
+    d_min: float = 1.0
+    rho_gap: float = 1e3
+
+
+class SimSection(_Model):
+    """Closed loop (SPEC §2, §4)."""
+
+    dt: float = Field(0.1, gt=0)
+    upper_dt: float = Field(5.0, gt=0)
+    latency: Literal["measured", "fixed", "none"] = "measured"
+    fixed_latency: float = Field(1.0, ge=0)
+    crossing_yield: bool = True
+    look_ahead: float = Field(2.0, ge=0)
+    stop_on_collision: bool = False
+
+
+class ControllerSpec(_Model):
+    """One controller to run. ``name``: a registered controller; ``label``: column name in the
+    tables (default: the name)."""
+
+    name: str
+    label: str | None = None
+
+    @field_validator("name")
+    @classmethod
+    def _known(cls, v: str) -> str:
+        if v not in CONTROLLERS:
+            raise ValueError(f"unknown controller {v!r}; available: {', '.join(CONTROLLERS)}")
+        return v
+
+    @property
+    def key(self) -> str:
+        return self.label or self.name
+
+
+class RunConfig(_Model):
+    """``vlmmpc run`` config: scenes, controllers, memory, lower layer and loop settings."""
+
+    name: str = "run"
+    scenes: ScenesConfig = ScenesConfig()
+    controllers: list[ControllerSpec] = Field(
+        default_factory=lambda: [ControllerSpec(name="real_world"), ControllerSpec(name="mpc")])
+    memory: Path = DEFAULT_MEMORY
+    mpc: MPCSection = MPCSection()
+    sim: SimSection = SimSection()
+    out_dir: Path | None = None
+    seed: int = 0
+
+    def mpc_config(self) -> MPCConfig:
+        return MPCConfig(dt=self.sim.dt, front_offset=self.scenes.ego.rear_axle_to_front,
+                         **self.mpc.model_dump())
+
+    def sim_config(self) -> SimConfig:
+        return SimConfig(corridor_half_width=self.scenes.build.corridor_half_width,
+                         **self.sim.model_dump())
+
+    def config_hash(self) -> str:
+        blob = self.model_dump_json(exclude={"out_dir"})
+        return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def build_controllers(cfg: RunConfig) -> dict[str, object]:
+    memory = ReferenceMemory.load(cfg.memory)
+    mpc, sim = cfg.mpc_config(), cfg.sim_config()
+    out = {}
+    for spec in cfg.controllers:
+        if spec.name == "real_world":
+            out[spec.key] = RealWorld(sim=sim, name=spec.key)
+        elif spec.name == "mpc":
+            out[spec.key] = MemoryMPC(memory=memory, mpc=mpc, sim=sim, name=spec.key)
+    return out
+
+
+def pet_paper_of_run(scene: Scene, traj: pd.DataFrame) -> float:
+    """The authors' "PET" (centre distance / forward-difference speed at the keyframes) of a
+    run, along the path: ego rear axle to the followed vehicle's centre."""
+    t = scene.t
+    k = np.clip(np.searchsorted(traj["t"].to_numpy(), t - 1e-9), 0, len(traj) - 1)
+    rows = traj.iloc[k]
+    ego = np.column_stack([rows["s"].to_numpy(), np.zeros(len(k))])
+    lengths = {o.instance_token: o.length for o in scene.obstacles}
+    centre = np.where(rows["obstacle_kind"].to_numpy() == "vehicle",
+                      rows["front_s"].to_numpy() + rows["gap"].to_numpy()
+                      + np.array([lengths.get(i, 0.0) / 2 for i in rows["obstacle_id"]]), np.nan)
+    lead = np.column_stack([centre, np.zeros(len(k))])
+    lead[np.isnan(centre)] = np.nan
+    return M.pet_paper(t, ego, lead)
+
+
+def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
+    """One row of metrics.csv for a scene × controller result."""
+    tr = res.trajectory
+    t = tr["t"].to_numpy()
+    data = {"t": t, "s": tr["s"].to_numpy(), "front_s": tr["front_s"].to_numpy(),
+            "v": tr["v"].to_numpy(), "a": tr["a"].to_numpy(), "gap": tr["gap"].to_numpy(),
+            "lead_v": tr["obstacle_v"].to_numpy(), "leaders": res.leader_segments,
+            "s_log": scene.ego_s, "collided": bool(res.collisions)}
+    row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
+           **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}
+    row.update(M.scalar_metrics(data))
+    if controller == "real_world" or res.trajectory["u"].isna().all():
+        row["rms_acc"] = M.rms_acc_logged(scene.t, scene.ego_v)
+    row["pet_paper"] = pet_paper_of_run(scene, tr)
+    row["collision"] = bool(res.collisions)
+    if res.collisions:
+        row["collision_time"] = res.collisions[0]["t"]
+        row["collision_speed"] = res.collisions[0]["speed"]
+        row["collision_object"] = res.collisions[0]["object"]
+    row["solver_failures"] = int(res.solver_failures)
+    row["n_steps"] = int(len(tr))
+    st = tr["solve_time_ms"] if "solve_time_ms" in tr else pd.Series(dtype=float)
+    row["solve_ms_median"] = float(st.median()) if st.notna().any() else float("nan")
+    row["wall_s"] = float(res.wall_time)
+    return row
+
+
+def _atomic_write_bytes(path: Path, write: Callable[[Path], None]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def result_paths(out: Path, scene: Scene, controller: str) -> tuple[Path, Path]:
+    stem = f"{_safe(scene.name)}__{_safe(controller)}"
+    return out / "trajectories" / f"{stem}.parquet", out / "results" / f"{stem}.json"
+
+
+def git_sha() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    from importlib.metadata import PackageNotFoundError, version
+
+    for pkg in ("vlmmpc", "numpy", "scipy", "pandas", "casadi", "nuscenes-devkit", "pydantic"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, str], None] | None = None,
+                   scenes: list[Scene] | None = None) -> pd.DataFrame:
+    """Run every configured controller on every scene; write all outputs under ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    t0 = time.perf_counter()
+    scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
+    if not scenes:
+        raise DataError("no scenes to run: check scenes.names and the dataset (`vlmmpc scenes`)")
+    controllers = build_controllers(cfg)
+    rows = []
+    total = len(scenes) * len(controllers)
+    i = 0
+    for scene in scenes:
+        for key, ctl in controllers.items():
+            res = ctl.run(scene)
+            traj_path, row_path = result_paths(out, scene, key)
+            tr = res.trajectory.copy()
+            tr.insert(0, "controller", key)
+            tr.insert(0, "scene_name", scene.name)
+            _atomic_write_bytes(traj_path, lambda p: tr.to_parquet(p, index=False))
+            row = metrics_row(scene, key, res)
+            _atomic_write_bytes(row_path, lambda p: p.write_text(json.dumps(row, default=_json_default)))
+            rows.append(row)
+            i += 1
+            if progress is not None:
+                progress(i, total, f"{scene.name} · {key}")
+    df = pd.DataFrame(rows)
+    df.to_csv(out / "metrics.csv", index=False)
+    from vlmmpc.report import write_report
+
+    manifest = {"name": cfg.name, "config_hash": cfg.config_hash(), "config": json.loads(cfg.model_dump_json()),
+                "versions": versions(), "git_sha": git_sha(), "seed": cfg.seed, "started": started,
+                "wall_s": round(time.perf_counter() - t0, 3), "n_scenes": len(scenes),
+                "controllers": list(controllers), "memory": str(cfg.memory),
+                "scenes": [{"name": s.name, "token": s.token, "source": s.source} for s in scenes]}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1, default=_json_default))
+    write_report(out, df, [c.key for c in cfg.controllers], scenes)
+    return df
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")

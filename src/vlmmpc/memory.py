@@ -1,0 +1,107 @@
+"""Reference memory M(E_t): scenario cell (rain, night, intersection) → θ̄ with provenance.
+
+Stored as YAML (``configs/memory/paper_table2.yaml`` is the paper's TABLE 2, the default;
+``vlmmpc build-memory`` writes the same format with counts, spreads and p-values).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from vlmmpc.config import ConfigError
+from vlmmpc.types import DrivingParams, SceneTags
+
+Cell = tuple[bool, bool, bool]
+DEFAULT_MEMORY = Path(__file__).resolve().parents[2] / "configs" / "memory" / "paper_table2.yaml"
+
+
+class _CellModel(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    rain: bool
+    night: bool
+    intersection: bool
+    N: int = Field(ge=5, le=30)
+    Q: float = Field(gt=0)
+    R: float = Field(gt=0, le=10)
+    Q_h: float = Field(ge=0, le=10)
+    v_d: float = Field(ge=0)
+    h_d: float = Field(ge=0.5, le=5)
+
+
+class _MemoryModel(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    name: str
+    source: str = ""
+    cells: list[_CellModel]
+
+
+class ReferenceMemory:
+    """Lookup table of θ̄ per cell. ``cells[(rain, night, intersection)]`` → DrivingParams;
+    ``extra[(...)]`` keeps per-cell provenance (n scenes, std, p-values…)."""
+
+    def __init__(self, name: str, cells: dict[Cell, DrivingParams], *, source: str = "",
+                 extra: dict[Cell, dict] | None = None, meta: dict | None = None,
+                 path: Path | None = None):
+        self.name, self.cells, self.source = name, dict(cells), source
+        self.extra = extra or {}
+        self.meta = meta or {}
+        self.path = path
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> "ReferenceMemory":
+        """Read a memory YAML (default: the paper's TABLE 2)."""
+        path = Path(path) if path is not None else DEFAULT_MEMORY
+        if not path.is_file():
+            raise ConfigError(f"memory file {path} does not exist — use "
+                              f"configs/memory/paper_table2.yaml or run `vlmmpc build-memory`")
+        try:
+            raw = yaml.safe_load(path.read_text())
+            model = _MemoryModel.model_validate(raw)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"memory file {path} is not valid YAML: {exc}") from exc
+        except ValidationError as exc:
+            errs = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+            raise ConfigError(f"memory file {path}: {errs}") from None
+        cells: dict[Cell, DrivingParams] = {}
+        extra: dict[Cell, dict] = {}
+        for c in model.cells:
+            key = (c.rain, c.night, c.intersection)
+            if key in cells:
+                raise ConfigError(f"memory file {path}: cell rain={key[0]} night={key[1]} "
+                                  f"intersection={key[2]} appears twice")
+            cells[key] = DrivingParams(N=c.N, Q=c.Q, R=c.R, Q_h=c.Q_h, v_d=c.v_d, h_d=c.h_d)
+            extra[key] = dict(c.model_extra or {})
+        meta = {k: v for k, v in (model.model_extra or {}).items()}
+        return cls(model.name, cells, source=model.source, extra=extra, meta=meta, path=path)
+
+    def lookup(self, key: SceneTags | Cell) -> DrivingParams:
+        """θ̄ for a cell (or the cell of some tags). A cell the memory lacks is an error."""
+        cell = key.cell if isinstance(key, SceneTags) else tuple(bool(k) for k in key)
+        if cell not in self.cells:
+            have = ", ".join(_cell_name(c) for c in sorted(self.cells))
+            raise KeyError(f"memory {self.name!r} has no cell {_cell_name(cell)} (has: {have}); "
+                           f"rebuild it with `vlmmpc build-memory` on data covering that cell")
+        return self.cells[cell]
+
+    def to_yaml(self) -> str:
+        rows: list[dict[str, Any]] = []
+        for cell in sorted(self.cells):
+            th = self.cells[cell]
+            rows.append({"rain": cell[0], "night": cell[1], "intersection": cell[2], **th.as_dict(),
+                         **self.extra.get(cell, {})})
+        doc = {"name": self.name, "source": self.source, **self.meta, "cells": rows}
+        return yaml.safe_dump(doc, sort_keys=False)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(self.to_yaml())
+        return path
+
+
+def _cell_name(cell: Cell) -> str:
+    return f"(rain={int(cell[0])}, night={int(cell[1])}, intersection={int(cell[2])})"
