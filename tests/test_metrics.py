@@ -132,6 +132,12 @@ def test_pet_robust_to_nan_and_backward_jitter():
     got = min_pet(t, 10.0 * t, [(t, rear)])
     assert got == pytest.approx(2.0, abs=0.3 / 10.0 + 1e-9)
     assert got < 2.0  # the jitter is seen (conservatively), not hidden
+    # a 5 m positioning glitch backwards at t = 8.0 s: the monotone track holds 99 m from 7.9
+    # to 8.0 s, then reaches 101 m at 8.1 s; at p = 99.25 m the leader left at
+    # 8.0 + 0.25/2 * 0.1 s and the ego arrives at 9.925 s: PET 1.9125 s (min over the grid)
+    rear = 20.0 + 10.0 * t
+    rear[80] -= 5.0
+    assert min_pet(t, 10.0 * t, [(t, rear)]) == pytest.approx(1.9125, abs=1e-9)
 
 
 def test_pet_rejects_unordered_time():
@@ -330,6 +336,12 @@ def test_scalar_metrics_collision_run():
     assert m2["collision"] is True and m2["collision_time"] == 4.2 and m2["min_pet"] == 0.0
     d2["collision_at"] = None
     assert scalar_metrics(d2)["collision"] is False
+    # the simulator's flag alone (e.g. a crossing pedestrian the gap never saw)
+    d3 = _follow_run()
+    d3["collided"] = True
+    m3 = scalar_metrics(d3)
+    assert m3["collision"] is True and m3["min_pet"] == 0.0
+    assert math.isnan(m3["collision_time"])
 
 
 def test_scalar_metrics_without_leader():

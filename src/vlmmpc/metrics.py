@@ -260,7 +260,7 @@ def drac(gap: np.ndarray, v_ego: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
     closing = np.asarray(v_ego, dtype=float) - np.asarray(v_lead, dtype=float)
     ok = (closing > 0) & (gap > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.where(ok, closing**2 / (1.0 * np.where(ok, gap, 1.0)), 0.0)
+        out = np.where(ok, closing**2 / (2.0 * np.where(ok, gap, 1.0)), 0.0)
     return np.where(np.isnan(gap) | np.isnan(closing), np.nan, out)
 
 
@@ -361,8 +361,8 @@ def comfort(t: np.ndarray, a: np.ndarray, *, lon_min: float = NUPLAN_LON_ACC_MIN
 
 
 def first_collision(t: np.ndarray, gap: np.ndarray, v: np.ndarray) -> tuple[float, float] | None:
-    """``(time, ego speed)`` — s, m/s — of the first sample with bumper ``gap ≤ 0`` m (NaN gaps,
-    i.e. no obstacle, are ignored); ``None`` when the gap never closes. Inputs (T,)."""
+    """``(time, ego speed)`` — s, m/s — of the first sample with bumper ``gap ≤ 0`` m (NaN
+    gaps, i.e. no obstacle, are ignored); ``None`` when the gap never closes. Inputs (T,)."""
     t = np.asarray(t, dtype=float)
     gap = np.asarray(gap, dtype=float)
     v = np.asarray(v, dtype=float)
@@ -477,7 +477,9 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
     - ``leaders``: list of ``(t_lead, rear_s)`` followed-leader segments (see :func:`min_pet`);
     - ``s_log``: the logged ego rear-axle along-path position over the same span, m;
     - optional ``collision_at``: ``(time, speed)`` or ``None`` from the simulator's own
-      collision check (all obstacles); when present it replaces the check on ``gap``.
+      collision check (all obstacles); when present it replaces the check on ``gap``;
+    - optional ``collided``: bool from the simulator (any obstacle), OR-ed into ``collision``
+      and ``min_pet`` (time/speed then come from ``collision_at`` or the gap, else NaN).
 
     Returns (in registration order) ``min_pet`` (s, NaN = no car-following, 0 on collision),
     ``min_headway`` (s), ``min_ttc`` (s, NaN = never an obstacle, inf = never closing),
@@ -496,9 +498,13 @@ def _collision(data: RunMapping) -> tuple[float, float] | None:
     return first_collision(data["t"], data["gap"], data["v"])
 
 
+def _collided(data: RunMapping) -> bool:
+    return _collision(data) is not None or bool(data.get("collided", False))
+
+
 @register("min_pet")
 def _m_min_pet(d: RunMapping) -> float:
-    return min_pet(d["t"], d["front_s"], d["leaders"], collided=_collision(d) is not None)
+    return min_pet(d["t"], d["front_s"], d["leaders"], collided=_collided(d))
 
 
 @register("min_headway")
@@ -545,7 +551,7 @@ def _m_comfortable(d: RunMapping) -> bool:
 
 @register("collision")
 def _m_collision(d: RunMapping) -> bool:
-    return _collision(d) is not None
+    return _collided(d)
 
 
 @register("collision_time")

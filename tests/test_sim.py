@@ -1,0 +1,145 @@
+"""The closed loop: safety on all scenes, crossing-traffic yield, asynchronous latency."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from conftest import AUTHORS_DIR
+from vlmmpc.control.mpc import MPCConfig
+from vlmmpc.data.authors_csv import load_authors_scene
+from vlmmpc.data.nuscenes import load_scenes
+from vlmmpc.memory import ReferenceMemory
+from vlmmpc.sim import SimConfig, UpperLayerAnswer, replay_log, simulate
+from vlmmpc.types import DrivingParams
+
+MEM = ReferenceMemory.load()
+QP = MPCConfig(backend="qpoases")
+
+
+@pytest.fixture(scope="module")
+def synth_scenes(synth_root, tmp_path_factory):
+    return load_scenes(synth_root, cache_dir=tmp_path_factory.mktemp("c"))
+
+
+@pytest.fixture(scope="module")
+def authors_scenes():
+    return [load_authors_scene(p) for p in sorted(AUTHORS_DIR.iterdir()) if p.is_dir()]
+
+
+def _check_safe(scene, res):
+    tr = res.trajectory
+    assert not res.collisions, (scene.name, res.collisions)
+    assert res.solver_failures == 0
+    assert tr["a"].min() >= -3.5 - 1e-6 and tr["a"].max() <= 3.0 + 1e-6, scene.name
+    assert tr["v"].min() >= 0.0
+    assert len(tr) == int(scene.t[-1] / 0.1 + 1e-9) + 1
+
+
+def test_mpc_baseline_never_collides_on_the_synthetic_set(synth_scenes):
+    for sc in synth_scenes:
+        _check_safe(sc, simulate(sc, MEM.lookup(sc.tags), mpc=QP))
+
+
+def test_mpc_baseline_never_collides_on_the_authors_scenes(authors_scenes):
+    """Their own saved MPC run drove through the stopped truck of 28e4134b; ours stops."""
+    for sc in authors_scenes:
+        for backend in ("ipopt", "qpoases"):
+            res = simulate(sc, MEM.lookup(sc.tags), mpc=MPCConfig(backend=backend))
+            _check_safe(sc, res)
+    truck = next(s for s in authors_scenes if s.name.startswith("28e4134b"))
+    tr = simulate(truck, MEM.lookup(truck.tags), mpc=QP).trajectory
+    assert tr["v"].iloc[-1] < 0.2 and tr["gap"].iloc[-1] > 0.5
+
+
+def test_crossing_traffic_is_yielded_to(synth_scenes):
+    """Without the yield rule the MPC only sees a crossing pedestrian once it is in the
+    corridor and runs into it in one synthetic scene; with it (the default) nothing collides."""
+    hits = []
+    for sc in synth_scenes:
+        res = simulate(sc, MEM.lookup(sc.tags), mpc=QP, cfg=SimConfig(crossing_yield=False))
+        hits += [(sc.name, c["object"]) for c in res.collisions]
+        if any(k == "crossing" for k in res.trajectory["obstacle_kind"]):
+            assert "crossing" in res.trajectory["obstacle_kind"].values
+    assert hits, "expected a collision with crossing traffic when yielding is off"
+
+
+def test_followed_obstacle_is_reselected_against_the_simulated_ego(synth_scenes):
+    sc = next(s for s in synth_scenes if "cuts in" in s.description)
+    tr = simulate(sc, MEM.lookup(sc.tags), mpc=QP).trajectory
+    followed = [i for i in dict.fromkeys(tr["obstacle_id"]) if i]
+    assert len(followed) == 2  # far leader, then the car that cut in
+    assert (tr["gap"].dropna() > 0).all()
+
+
+def test_red_light_stop_then_release(synth_scenes):
+    sc = next(s for s in synth_scenes if "red light" in s.description.lower())
+    sl = sc.stop_lines[0]
+    tr = simulate(sc, MEM.lookup(sc.tags), mpc=QP).trajectory
+    before = tr[tr.t < sl.bind_end]
+    assert (before["front_s"] <= sl.s + 0.05).all()  # never past the line while it binds
+    assert before["v"].iloc[-1] < 0.3
+    assert tr["v"].iloc[-1] > 1.0  # moves off once released
+
+
+def test_replay_of_the_log_matches_the_scene(synth_scenes):
+    sc = synth_scenes[0]
+    res = replay_log(sc)
+    tr = res.trajectory
+    inside = sc.t <= tr.t.iloc[-1]
+    # the 10 Hz grid does not hit the keyframes: linear reading of the PCHIP resampling
+    np.testing.assert_allclose(np.interp(sc.t[inside], tr.t, tr.s), sc.ego_s[inside], atol=0.05)
+    assert not res.collisions and res.leader_segments
+
+
+@dataclass
+class ScriptedPolicy:
+    """Answers θ at each call with a fixed reported latency."""
+
+    theta: DrivingParams
+    latency: float
+    name: str = "scripted"
+    update_interval: float | None = 5.0
+    calls: int = 0
+
+    def __call__(self, ctx):
+        self.calls += 1
+        assert ctx.history["t"][-1] == pytest.approx(ctx.t)
+        return UpperLayerAnswer(theta=self.theta, latency=self.latency, log={"n": self.calls})
+
+
+SLOW = DrivingParams(N=12, Q=1.0, R=2.0, Q_h=1.0, v_d=3.0, h_d=3.0)
+
+
+def test_answers_take_effect_after_their_latency(synth_scenes):
+    sc = synth_scenes[5]
+    mem = MEM.lookup(sc.tags)
+    pol = ScriptedPolicy(SLOW, latency=1.25)
+    res = simulate(sc, mem, pol, mpc=QP, cfg=SimConfig(latency="measured"))
+    tr = res.trajectory
+    assert (tr.loc[tr.t < 1.25 - 1e-9, "v_d"] == mem.v_d).all()  # memory until the answer arrives
+    assert (tr.loc[tr.t >= 1.25 + 0.1 - 1e-9, "v_d"] == SLOW.v_d).all()
+    assert [c["t_call"] for c in res.calls] == [0.0, 5.0, 10.0, 15.0]
+    assert res.calls[0]["t_effective"] == pytest.approx(1.25)
+    res0 = simulate(sc, mem, ScriptedPolicy(SLOW, 1.25), mpc=QP, cfg=SimConfig(latency="none"))
+    assert (res0.trajectory["v_d"] == SLOW.v_d).all()
+    resf = simulate(sc, mem, ScriptedPolicy(SLOW, 1.25), mpc=QP, cfg=SimConfig(latency="fixed", fixed_latency=3.0))
+    t = resf.trajectory
+    assert (t.loc[t.t < 3.0 - 1e-9, "v_d"] == mem.v_d).all() and t["v_d"].iloc[-1] == SLOW.v_d
+
+
+def test_a_busy_upper_layer_skips_calls(synth_scenes):
+    sc = synth_scenes[5]
+    res = simulate(sc, MEM.lookup(sc.tags), ScriptedPolicy(SLOW, latency=7.0), mpc=QP)
+    assert [c.get("skipped") for c in res.calls] == [None, "upper layer busy", None, "upper layer busy"]
+
+
+def test_invalid_answers_are_rejected(synth_scenes):
+    from vlmmpc.types import InvalidParamsError
+
+    sc = synth_scenes[5]
+    with pytest.raises(InvalidParamsError):
+        simulate(sc, MEM.lookup(sc.tags), ScriptedPolicy(DrivingParams(3, 1, 1, 1, 5, 2), 0.0), mpc=QP)
