@@ -8,6 +8,9 @@ import numpy as np
 
 from vlmmpc.types import Scene
 
+if False:  # pragma: no cover - typing only
+    import pandas as pd  # noqa: F401
+
 
 def scene_summary(scene: Scene) -> dict:
     """One row of ``vlmmpc scenes``: tags, duration, leaders, stop lines, images."""
@@ -90,4 +93,86 @@ def plot_scene(scene: Scene, path: str | Path, *, corridor_half_width: float = 1
     axi.axis("off")
     fig.savefig(path, dpi=90)
     plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# run report: tables, figures and report.md from what a run wrote to disk
+
+def load_trajectories(out: Path, controllers: list[str]) -> dict[str, "pd.DataFrame"]:
+    """All control-rate samples of each controller, concatenated over scenes."""
+    import pandas as pd
+
+    trajs: dict[str, list] = {c: [] for c in controllers}
+    for p in sorted((Path(out) / "trajectories").glob("*.parquet")):
+        df = pd.read_parquet(p, columns=["controller", "v", "a"])
+        c = str(df["controller"].iloc[0]) if len(df) else None
+        if c in trajs:
+            trajs[c].append(df)
+    return {c: pd.concat(v, ignore_index=True) for c, v in trajs.items() if v}
+
+
+def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | None = None) -> Path:
+    """TABLE 4 (min PET) and TABLE 5 (RMS^a) as CSV + Markdown, Fig. 7, and ``report.md``."""
+    import json
+
+    from vlmmpc import tables as T
+
+    out = Path(out)
+    order = [c for c in controllers if c in set(df["controller"])]
+    specs = [  # (stem, metric, aggregation, title, row label)
+        ("table4_min_pet", "min_pet", "min", "TABLE 4 — minimum PET (s)", "Minimum PET (s)"),
+        ("table5_rms_acc", "rms_acc", "mean", "TABLE 5 — smoothness RMS^a (m/s²)", "Mean RMS^a (m/s²)"),
+        ("min_headway", "min_headway", "min", "Minimum bumper time headway (s) — also defined "
+         "behind stopped vehicles and stop lines, where PET is not", "Minimum headway (s)"),
+    ]
+    tabs = {}
+    for stem, metric, agg, title, label in specs:
+        tabs[stem] = (T.cell_table(df, metric, agg, controllers=order), title, label)
+        T.write_table(tabs[stem][0], out / "tables", stem, title, row_label=label)
+    counts = T.cell_counts(df, controllers=order[:1])
+    fig7 = None
+    trajs = load_trajectories(out, order)
+    if trajs:
+        fig7 = T.plot_va_distribution(trajs, out / "figures" / "fig7_va.png",
+                                      title="Fig. 7 — speed and acceleration distributions")
+    manifest = {}
+    if (out / "manifest.json").is_file():
+        manifest = json.loads((out / "manifest.json").read_text())
+    paper = T.paper_numbers()
+    lines = [f"# Run report: {manifest.get('name', out.name)}", ""]
+    if manifest:
+        lines += [f"- config hash `{manifest.get('config_hash')}`, git `{manifest.get('git_sha')}`, "
+                  f"started {manifest.get('started')}, {manifest.get('wall_s')} s",
+                  f"- {manifest.get('n_scenes')} scenes × {len(order)} controllers; memory "
+                  f"`{manifest.get('memory')}`; MPC backend `{manifest['config']['mpc']['backend']}`", ""]
+    n_coll = int(df["collision"].sum())
+    lines += ["## Summary", "",
+              f"- collisions: **{n_coll}**" + (" — " + ", ".join(
+                  f"{r.scene_name} ({r.controller}, t={r.collision_time:.1f} s)"
+                  for r in df[df.collision].itertuples()) if n_coll else ""),
+              f"- MPC solver failures (fallbacks used): {int(df['solver_failures'].sum())}",
+              "- PET here is the car-following post-encroachment time (SPEC §7); `pet_paper` in "
+              "metrics.csv is the authors' centre time-headway, kept for comparison only.",
+              "- RMS^a of simulated runs is over the 10 Hz control samples; of the real-world "
+              "trajectory, from its smoothed speed (the authors' code reported half the true value).",
+              "", "Scenes per cell: " + ", ".join(
+                  f"S{k + 1}={int(v)}" for k, v in enumerate(counts.iloc[0].to_numpy())), ""]
+    published = {"table4_min_pet": "TABLE 4 as published (paper; their PET was a centre "
+                                   "time-headway, not comparable with ours)",
+                 "table5_rms_acc": "TABLE 5 as published (paper; their RMS was half the true value)"}
+    for stem, (tab, title, label) in tabs.items():
+        lines += [T.to_markdown(tab, title=f"### {title} — this run", row_label=label), ""]
+        if stem in published:
+            lines += [T.to_markdown(paper[stem], title=f"### {published[stem]}", row_label=label), ""]
+    if fig7 is not None:
+        lines += ["## Fig. 7", "", f"![v–a distributions]({fig7.relative_to(out)})", ""]
+    lines += ["## Files", "", "- `metrics.csv` — one row per scene × controller",
+              "- `trajectories/*.parquet` — control-rate trajectories (t, s, v, a, u, θ, gap, "
+              "obstacle, solver status, solve time)",
+              "- `tables/` — TABLE 4, TABLE 5 and the minimum headway as CSV and Markdown",
+              "- `figures/` — Fig. 7",
+              "- `manifest.json` — config, versions, git SHA, seed", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
     return path

@@ -15,7 +15,8 @@ Soft bounds: v_min − ε_v ≤ v_k ≤ v_max + ε_v, u_min − ε_u ≤ u_k ≤
 soft minimum gap ``gap_k + ε_g ≥ d_min`` is off by default; its weight must stay below ρ.
 
 Backends: ``ipopt`` (CasADi ``nlpsol``, the reference), ``qpoases`` and ``osqp`` (CasADi
-``qpsol``; OSQP with tight tolerances and polishing). Each call warm-starts from the shifted
+``qpsol``; OSQP with tight 1e-9 tolerances — polishing is off: it prints to stdout on every
+solve, and the test agreement with IPOPT holds without it). Each call warm-starts from the shifted
 previous solution.
 """
 
@@ -158,7 +159,7 @@ class LongitudinalMPC:
             opts = {"error_on_fail": False, "warm_start_primal": True,
                     "osqp": {"verbose": False, "eps_abs": cfg.osqp_eps, "eps_rel": cfg.osqp_eps,
                              "eps_prim_inf": 1e-9, "eps_dual_inf": 1e-9, "max_iter": 100_000,
-                             "polish": True, "adaptive_rho": True}}
+                             "polish": False, "adaptive_rho": True}}
             self._solver = ca.qpsol(f"mpc_osqp_N{n}", "osqp", prob, opts)
         self._z_prev: np.ndarray | None = None
         self._lam_g_prev: np.ndarray | None = None

@@ -1,0 +1,96 @@
+"""`vlmmpc run` end to end with the real CLI on the synthetic set and the authors' scenes."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from conftest import AUTHORS_DIR
+from vlmmpc.cli import app
+from vlmmpc.config import load_config, ConfigError
+from vlmmpc.experiment import RunConfig
+
+runner = CliRunner()
+REQUIRED = ["scene_token", "scene_name", "controller", "rain", "night", "intersection", "min_pet",
+            "min_headway", "pet_paper", "rms_acc", "collision", "solver_failures"]
+
+
+@pytest.fixture(scope="module")
+def mpc_run(synth_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--out", str(out),
+                              "--set", f"scenes.dataroot={synth_root}", "--set", "mpc.backend=qpoases"])
+    assert res.exit_code == 0, res.output
+    return out, res
+
+
+def test_outputs_exist_and_hold_every_run(mpc_run):
+    out, res = mpc_run
+    df = pd.read_csv(out / "metrics.csv")
+    assert set(REQUIRED) <= set(df.columns)
+    assert len(df) == 32 and set(df.controller) == {"real_world", "mpc"}
+    assert not df.collision.any() and (df.solver_failures == 0).all()
+    assert df.groupby("controller").size().tolist() == [16, 16]
+    for stem in ("table4_min_pet", "table5_rms_acc", "min_headway"):
+        assert (out / "tables" / f"{stem}.csv").is_file() and (out / "tables" / f"{stem}.md").is_file()
+    t4 = pd.read_csv(out / "tables" / "table4_min_pet.csv", header=[0, 1, 2, 3], index_col=0)
+    assert list(t4.index) == ["real_world", "mpc"] and t4.shape[1] == 8
+    assert (out / "figures" / "fig7_va.png").stat().st_size > 20_000
+    traj = sorted((out / "trajectories").glob("*.parquet"))
+    assert len(traj) == 32
+    tr = pd.read_parquet(traj[0])
+    assert {"t", "s", "v", "a", "u", "N", "Q", "R", "Q_h", "v_d", "h_d", "gap", "solver_status",
+            "solve_time_ms"} <= set(tr.columns) or "real_world" in traj[0].name
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["config"]["mpc"]["backend"] == "qpoases" and man["versions"]["casadi"]
+    assert len(man["config_hash"]) == 12 and man["n_scenes"] == 16
+    rep = (out / "report.md").read_text()
+    assert "TABLE 4" in rep and "TABLE 5" in rep and "fig7_va.png" in rep and "as published" in rep
+    assert "real_world" in res.stdout and "collisions" in res.stdout
+
+
+def test_mpc_keeps_acceleration_inside_bounds(mpc_run):
+    out, _ = mpc_run
+    for p in (out / "trajectories").glob("*__mpc.parquet"):
+        tr = pd.read_parquet(p)
+        assert tr.a.min() >= -3.5 - 1e-6 and tr.a.max() <= 3.0 + 1e-6, p.name
+        # θ in force is the memory's for the scene's cell, for the whole scene
+        assert tr[["N", "R", "Q_h", "v_d", "h_d"]].nunique().max() == 1
+
+
+@pytest.mark.skipif(not AUTHORS_DIR.is_dir(), reason="authors' scenes absent")
+def test_run_on_the_authors_scenes(tmp_path):
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--out", str(tmp_path),
+                              "--set", "scenes.source=authors", "--set", f"scenes.dataroot={AUTHORS_DIR}"])
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(tmp_path / "metrics.csv")
+    assert len(df) == 4 and not df.collision.any()
+    real = df[df.controller == "real_world"].set_index("scene_name")
+    # the run's pet_paper of the logged trajectory is the authors' number, along the path
+    assert real.loc["28e4134bcd664522907277f1ceec2893", "pet_paper"] == pytest.approx(5.778, abs=0.1)
+
+
+def test_bad_run_configs_give_one_clear_message(tmp_path):
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--set", "mpc.backend=cvxpy"])
+    assert res.exit_code == 2 and "mpc.backend" in res.output and "Traceback" not in res.output
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--set", "controllers=[{name: magic}]"])
+    assert res.exit_code == 2 and "unknown controller 'magic'" in res.output
+    res = runner.invoke(app, ["run", "--config", str(tmp_path / "none.yaml")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--set",
+                              f"memory={tmp_path / 'nomem.yaml'}", "--set", "scenes.synthetic.images=false",
+                              "--set", f"scenes.dataroot={tmp_path / 'syn'}", "--set", "scenes.synthetic.n_scenes=1"])
+    assert res.exit_code == 2 and "memory file" in res.output
+
+
+def test_shipped_run_configs_validate():
+    from pathlib import Path
+
+    for p in sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml")):
+        if p.name.startswith("scenes"):
+            continue
+        load_config(p, RunConfig)
