@@ -157,7 +157,7 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
     for col in ("controller", "scenes", "min PET (s)", "mean RMS a (m/s²)", "collisions", "solver failures"):
         table.add_column(col)
     for name, r in summary.iterrows():
-        table.add_row(str(name), str(r.scenes), f"{r.min_pet:.2f}", f"{r.rms_acc:.3f}", str(int(r.collisions)),
+        table.add_row(str(name), str(int(r.scenes)), f"{r.min_pet:.2f}", f"{r.rms_acc:.3f}", str(int(r.collisions)),
                       str(int(r.solver_failures)))
     Console(width=None if sys.stdout.isatty() else 150).print(table)
     console.print(f"report: {out_dir / 'report.md'}")
