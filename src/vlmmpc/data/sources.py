@@ -68,7 +68,11 @@ def load_configured_scenes(cfg: ScenesConfig, progress: Progress | None = None) 
     """Load the scenes ``cfg`` names (see :class:`~vlmmpc.config.ScenesConfig`)."""
     if cfg.source == "authors":
         return load_authors_dir(cfg.resolved_dataroot(), cfg)
-    root = ensure_synthetic(cfg) if cfg.source == "synthetic" else cfg.resolved_dataroot()
+    if cfg.source == "synthetic":
+        gen = (lambda i, n, name: progress(i, n, f"generating {name}")) if progress else None
+        root = ensure_synthetic(cfg, gen)
+    else:
+        root = cfg.resolved_dataroot()
     return load_scenes(root, cfg.version, scene_names=cfg.names or None,
                        params=cfg.build.params(), ego=cfg.ego.geometry(),
                        use_can_bus=cfg.use_can_bus, cache_dir=cfg.cache_dir,
