@@ -27,6 +27,8 @@ def synth_scenes(synth_root, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def authors_scenes():
+    if not AUTHORS_DIR.is_dir():
+        pytest.skip(f"authors' scenes absent: {AUTHORS_DIR}")
     return [load_authors_scene(p) for p in sorted(AUTHORS_DIR.iterdir()) if p.is_dir()]
 
 
