@@ -163,6 +163,59 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
     console.print(f"report: {out_dir / 'report.md'}")
 
 
+@app.command("build-memory")
+def build_memory_cmd(
+        config: Path = typer.Option(Path("configs/build_memory.yaml"), "--config", help="Calibration YAML."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Memory YAML to write (default <out_dir>/memory.yaml)."),
+        out_dir: Optional[Path] = typer.Option(None, "--out-dir", help="Folder for calibration.csv, figures (default runs/<name>)."),
+        dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (overrides scenes.dataroot)."),
+        force: bool = typer.Option(False, "--force", help="Refit scenes that already have a result."),
+        set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value.")) -> None:
+    """Calibrate the reference memory: fit θ per scene, test factors, merge cells, write memory YAML."""
+    from vlmmpc.calibrate import BuildMemoryConfig, build_memory
+    from vlmmpc.data.sources import load_configured_scenes
+
+    overrides = list(set_)
+    if dataroot is not None:
+        overrides.append(f"scenes.dataroot={dataroot}")
+        if _looks_like_authors(dataroot):
+            overrides.append("scenes.source=authors")
+    try:
+        cfg = load_config(config, BuildMemoryConfig, overrides)
+        folder = out_dir or cfg.out_dir or Path("runs") / cfg.name
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with _progress() as prog:
+                task = prog.add_task("loading scenes", total=None, item="")
+                scenes_ = load_configured_scenes(
+                    cfg.scenes, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
+                prog.update(task, total=max(len(scenes_), 1), completed=max(len(scenes_), 1), item="")
+                task2 = prog.add_task(f"fitting θ ({cfg.calibration.budget} evals/scene)", total=len(scenes_), item="")
+                res = build_memory(cfg, folder, memory_path=out, force=force, scenes=scenes_,
+                                   progress=lambda i, n, nm: prog.update(task2, completed=i, item=nm))
+        for w in caught:
+            if "CAM_FRONT files are missing" not in str(w.message):
+                console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
+    except (ConfigError, DataError, InvalidParamsError, RuntimeError) as exc:
+        _fail(str(exc))
+    mem = res["memory"]
+    table = Table(title=f"memory {mem.name!r} → {res['memory_path']}")
+    for col in ("cell (R N I)", "N", "R", "Q_h", "v_d", "h_d", "scenes in cell"):
+        table.add_column(col)
+    for cell in sorted(mem.cells):
+        th = mem.cells[cell]
+        table.add_row(" ".join(str(int(c)) for c in cell), str(th.N), f"{th.R:.2f}", f"{th.Q_h:.2f}",
+                      f"{th.v_d:.2f}", f"{th.h_d:.2f}", str(mem.extra.get(cell, {}).get("n_scenes", "")))
+    Console(width=None if sys.stdout.isatty() else 150).print(table)
+    for d in res["dropped"]:
+        console.print(f"[yellow]dropped[/] {d}", highlight=False, soft_wrap=True)
+    for e in mem.meta.get("empty_cells", []):
+        console.print(f"[yellow]empty cell[/] {e} (no usable scene; not in the memory)", highlight=False)
+    if res["authors"] is not None:
+        Console(width=None if sys.stdout.isatty() else 150).print(res["authors"].to_string(index=False))
+    console.print(f"calibration: {folder / 'calibration.csv'}; figures: {folder / 'figures'}")
+
+
 def _looks_like_authors(root: Path) -> bool:
     from vlmmpc.data.authors_csv import CSV_NAME
 

@@ -23,7 +23,7 @@ import pandas as pd
 from pydantic import Field, field_validator
 
 from vlmmpc import metrics as M
-from vlmmpc.config import ScenesConfig, _Model
+from vlmmpc.config import ConfigError, ScenesConfig, _Model
 from vlmmpc.control.mpc import MPCConfig
 from vlmmpc.controllers import CONTROLLERS, MemoryMPC, RealWorld
 from vlmmpc.data.errors import DataError
@@ -107,10 +107,18 @@ class RunConfig(_Model):
 
 
 def build_controllers(cfg: RunConfig) -> dict[str, object]:
-    memory = ReferenceMemory.load(cfg.memory)
+    """The configured controllers by label; ``real_world`` is always present (first) so every
+    table has the logged trajectory to compare with."""
+    try:
+        memory = ReferenceMemory.load(cfg.memory)
+    except ConfigError as exc:
+        raise ConfigError(f"memory: {exc}") from None
     mpc, sim = cfg.mpc_config(), cfg.sim_config()
+    specs = list(cfg.controllers)
+    if not any(s.name == "real_world" for s in specs):
+        specs.insert(0, ControllerSpec(name="real_world"))
     out = {}
-    for spec in cfg.controllers:
+    for spec in specs:
         if spec.name == "real_world":
             out[spec.key] = RealWorld(sim=sim, name=spec.key)
         elif spec.name == "mpc":
@@ -239,7 +247,7 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
                 "controllers": list(controllers), "memory": str(cfg.memory),
                 "scenes": [{"name": s.name, "token": s.token, "source": s.source} for s in scenes]}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1, default=_json_default))
-    write_report(out, df, [c.key for c in cfg.controllers], scenes)
+    write_report(out, df, list(controllers), scenes)
     return df
 
 

@@ -218,9 +218,11 @@ def _grid(scene: Scene, dt: float) -> np.ndarray:
 
 def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy | None = None, *,
              mpc: MPCConfig | None = None, cfg: SimConfig | None = None,
-             bank: MPCBank | None = None,
+             bank: MPCBank | None = None, tracks: SceneTracks | None = None,
              on_step: Callable[[int, int], None] | None = None) -> SimResult:
-    """Run the closed loop over ``scene`` from the logged initial state to the last keyframe."""
+    """Run the closed loop over ``scene`` from the logged initial state to the last keyframe.
+    ``tracks``: the scene's obstacles resampled on the control grid, when the caller reuses them
+    across many runs of the same scene (calibration)."""
     wall0 = time.perf_counter()
     cfg = cfg or SimConfig()
     mpc = mpc or MPCConfig(dt=cfg.dt, front_offset=scene.ego.rear_axle_to_front)
@@ -230,7 +232,8 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     bank.reset()
     policy = policy or FixedParamsPolicy()
     grid = _grid(scene, cfg.dt)
-    tracks = SceneTracks(scene, grid)
+    if tracks is None or tracks.s.shape[1:] != (len(grid),):
+        tracks = SceneTracks(scene, grid)
     plant = Plant(tau=mpc.tau, dt=cfg.dt, x=np.array([scene.ego_s[0], scene.ego_v[0], scene.ego_a[0]]))
     theta = memory_theta.validated(mpc.v_max)
     if policy.update_interval is None:

@@ -1,0 +1,31 @@
+# Calibrate the reference memory from data (SPEC §6):
+#   vlmmpc build-memory --config configs/build_memory.yaml [--out runs/memory/memory.yaml]
+# Per scene, θ is fitted so that the closed-loop MPC replay reproduces the logged ego; then
+# Welch t / Mann-Whitney U tests per parameter and factor decide which cells are merged.
+name: memory
+scenes:
+  source: synthetic            # synthetic | nuscenes (set dataroot) | authors
+  dataroot: data/synthetic
+  version: v1.0-mini
+mpc:
+  backend: qpoases             # the QP backend: ~0.13 ms a step, agrees with ipopt to 1e-3
+sim:
+  crossing_yield: true
+calibration:
+  bounds: {N: [5, 15], R: [0.1, 5.0], Q_h: [0.1, 5.0], v_d: [0.5, 15.0], h_d: [0.5, 4.0]}
+  Q: 1.0                       # fixed, as in the paper
+  weight_s: 1.0                # loss = weight_s * RMSE(s) [m] + weight_v * RMSE(v) [m/s]
+  weight_v: 1.0
+  popsize: 8                   # differential evolution; budget = popsize * 5 * (maxiter + 1)
+  maxiter: 8
+  seed: 0
+  max_rmse: 2.0                # quality filter: scenes fitted worse are dropped (and listed)
+  ident_delta: 0.15            # identifiability probe: ± this share of each parameter's range
+  ident_tol: 0.02              # ... must raise the loss by more than this
+  min_excitation_s: 4.0        # v_d needs this long free, h_d / Q_h this long following
+statistics:
+  alpha: 0.05
+  test: welch                  # welch | mannwhitney | either | both: which p decides a merge
+executor:
+  kind: process                # serial | process
+  workers: 2

@@ -1,0 +1,304 @@
+"""Reference-memory calibration (``vlmmpc build-memory``, SPEC §6).
+
+Per scene, θ = [N, Q = 1, R, Q_h, v_d, h_d] is fitted so that the closed-loop MPC replay of the
+scene (the same simulator as ``vlmmpc run``) reproduces the logged ego: the loss is
+``w_s · RMSE(s) + w_v · RMSE(v)`` over the keyframes, minimised by seeded SciPy differential
+evolution (N integer) with a fixed budget of ``popsize · 5 · (maxiter + 1)`` evaluations. After
+the fit each parameter is probed at ±``ident_delta`` of its range: a parameter whose moves change
+the loss by less than ``ident_tol`` is *insensitive*; a parameter is *identified* from a scene
+only when it is sensitive and the log excites it for at least ``min_excitation_s``: v_d while the
+driver is free (with an obstacle ahead the MPC's headway term and v_d trade off, so a v_d fitted
+there is biased), h_d and Q_h while it follows a moving vehicle. Unidentified parameters are
+reported as such (not given fake precision) and left out of that parameter's statistics. Scenes whose fit is worse than
+``max_rmse`` are dropped and listed. The statistics and the memory itself come from
+:mod:`vlmmpc.calibration_stats`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+import pandas as pd
+from pydantic import Field, model_validator
+
+from vlmmpc.config import ScenesConfig, _Model
+from vlmmpc.control.mpc import MPCBank, MPCConfig
+from vlmmpc.executors import TaskError, run_tasks
+from vlmmpc.experiment import MPCSection, SimSection, _json_default, git_sha, versions
+from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
+from vlmmpc.types import DrivingParams, Scene
+
+FIT_PARAMS = ("N", "R", "Q_h", "v_d", "h_d")
+
+# The authors' published fit quality (straight-line simulation, their best random-search row in
+# best_MPC_parameter.csv), quoted in the project's issue for comparison: MSE of position, m².
+AUTHORS_FIT_MSE = {"19640fe4b6894f97b16e0faad51432b4": 94.6, "28e4134bcd664522907277f1ceec2893": 8.45}
+
+
+class CalibrationSection(_Model):
+    """Fit settings. Bounds per SPEC §6; weights in 1/m and s/m; budget via popsize/maxiter."""
+
+    bounds: dict[str, tuple[float, float]] = Field(default_factory=lambda: {
+        "N": (5, 15), "R": (0.1, 5.0), "Q_h": (0.1, 5.0), "v_d": (0.5, 15.0), "h_d": (0.5, 4.0)})
+    Q: float = Field(1.0, gt=0)
+    weight_s: float = Field(1.0, ge=0)
+    weight_v: float = Field(1.0, ge=0)
+    popsize: int = Field(8, ge=2)
+    maxiter: int = Field(8, ge=1)
+    seed: int = 0
+    max_rmse: float = Field(2.0, gt=0)
+    ident_delta: float = Field(0.15, gt=0, le=0.5)
+    ident_tol: float = Field(0.02, ge=0)
+    min_excitation_s: float = Field(4.0, ge=0)
+
+    @model_validator(mode="after")
+    def _check_bounds(self):
+        missing = [p for p in FIT_PARAMS if p not in self.bounds]
+        extra = [p for p in self.bounds if p not in FIT_PARAMS]
+        if missing or extra:
+            raise ValueError(f"calibration.bounds needs exactly {FIT_PARAMS}; missing {missing}, unknown {extra}")
+        for p, (lo, hi) in self.bounds.items():
+            if not lo < hi:
+                raise ValueError(f"calibration.bounds.{p}: lower {lo} must be below upper {hi}")
+        probe = DrivingParams(N=int(self.bounds["N"][0]), Q=self.Q, R=self.bounds["R"][0],
+                              Q_h=self.bounds["Q_h"][0], v_d=self.bounds["v_d"][0], h_d=self.bounds["h_d"][0])
+        hi = DrivingParams(N=int(self.bounds["N"][1]), Q=self.Q, R=self.bounds["R"][1],
+                           Q_h=self.bounds["Q_h"][1], v_d=self.bounds["v_d"][1], h_d=self.bounds["h_d"][1])
+        probs = probe.problems() + hi.problems()
+        if probs:
+            raise ValueError("calibration.bounds outside the MPC's admissible θ: " + "; ".join(probs))
+        return self
+
+    @property
+    def budget(self) -> int:
+        return self.popsize * len(FIT_PARAMS) * (self.maxiter + 1)
+
+
+class StatisticsSection(_Model):
+    alpha: float = Field(0.05, gt=0, lt=1)
+    test: Literal["welch", "mannwhitney", "either", "both"] = "welch"
+
+
+class ExecutorSection(_Model):
+    kind: Literal["serial", "process"] = "serial"
+    workers: int = Field(2, ge=1)
+
+
+class BuildMemoryConfig(_Model):
+    """``vlmmpc build-memory`` config."""
+
+    name: str = "memory"
+    scenes: ScenesConfig = ScenesConfig()
+    mpc: MPCSection = MPCSection(backend="qpoases")
+    sim: SimSection = SimSection()
+    calibration: CalibrationSection = CalibrationSection()
+    statistics: StatisticsSection = StatisticsSection()
+    executor: ExecutorSection = ExecutorSection()
+    out_dir: Path | None = None
+
+    def mpc_config(self) -> MPCConfig:
+        return MPCConfig(dt=self.sim.dt, front_offset=self.scenes.ego.rear_axle_to_front, **self.mpc.model_dump())
+
+    def sim_config(self) -> SimConfig:
+        return SimConfig(corridor_half_width=self.scenes.build.corridor_half_width, **self.sim.model_dump())
+
+    def config_hash(self) -> str:
+        import hashlib
+
+        blob = self.model_dump_json(exclude={"out_dir", "executor"})
+        return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+class SceneObjective:
+    """Loss of θ on one scene: closed-loop replay vs the log at the keyframes."""
+
+    def __init__(self, scene: Scene, mpc: MPCConfig, sim: SimConfig, cal: CalibrationSection):
+        self.scene, self.sim, self.cal = scene, sim, cal
+        self.bank = MPCBank(mpc)
+        self.grid = _grid(scene, sim.dt)
+        self.tracks = SceneTracks(scene, self.grid)
+        self.keep = scene.t <= self.grid[-1] + 1e-9
+        self.evaluations = 0
+
+    def theta(self, x: np.ndarray) -> DrivingParams:
+        return DrivingParams(N=int(round(x[0])), Q=self.cal.Q, R=float(x[1]), Q_h=float(x[2]),
+                             v_d=float(x[3]), h_d=float(x[4]))
+
+    def errors(self, theta: DrivingParams) -> tuple[float, float, int]:
+        """(RMSE of s in m, RMSE of v in m/s, collisions) of the replay with θ."""
+        res = simulate(self.scene, theta, mpc=self.bank.cfg, cfg=self.sim, bank=self.bank, tracks=self.tracks)
+        tr = res.trajectory
+        t = self.scene.t[self.keep]
+        s = np.interp(t, tr["t"].to_numpy(), tr["s"].to_numpy())
+        v = np.interp(t, tr["t"].to_numpy(), tr["v"].to_numpy())
+        rs = float(np.sqrt(np.mean((s - self.scene.ego_s[self.keep]) ** 2)))
+        rv = float(np.sqrt(np.mean((v - self.scene.ego_v[self.keep]) ** 2)))
+        return rs, rv, len(res.collisions)
+
+    def __call__(self, x: np.ndarray) -> float:
+        self.evaluations += 1
+        rs, rv, _ = self.errors(self.theta(x))
+        return self.cal.weight_s * rs + self.cal.weight_v * rv
+
+
+def fit_scene(scene: Scene, cfg: BuildMemoryConfig) -> dict:
+    """Fit θ on one scene; returns one calibration.csv row (see the module docstring)."""
+    from scipy.optimize import differential_evolution
+
+    t0 = time.perf_counter()
+    cal = cfg.calibration
+    obj = SceneObjective(scene, cfg.mpc_config(), cfg.sim_config(), cal)
+    bounds = [tuple(map(float, cal.bounds[p])) for p in FIT_PARAMS]
+    res = differential_evolution(obj, bounds, integrality=[True, False, False, False, False],
+                                 seed=cal.seed, popsize=cal.popsize, maxiter=cal.maxiter, tol=0.0,
+                                 atol=0.0, polish=False, init="latinhypercube", updating="immediate")
+    x = np.asarray(res.x, dtype=float)
+    best = float(res.fun)
+    n_fit = obj.evaluations
+    identified = {}
+    for i, p in enumerate(FIT_PARAMS):
+        lo, hi = bounds[i]
+        step = cal.ident_delta * (hi - lo)
+        if p == "N":
+            step = max(1.0, round(step))
+        losses = []
+        for sgn in (-1, 1):
+            xx = x.copy()
+            xx[i] = float(np.clip(x[i] + sgn * step, lo, hi))
+            if xx[i] != x[i]:
+                losses.append(obj(xx))
+        identified[p] = bool(losses) and min(losses) - best > cal.ident_tol
+    # excitation from the log: v_d shows only while the driver is free, h_d / Q_h only while it
+    # follows a moving vehicle (with an obstacle ahead the MPC's gap term and v_d trade off)
+    log = replay_log(scene, obj.sim).trajectory
+    dt = obj.sim.dt
+    free_time = float((log["obstacle_kind"] == "").sum() * dt)
+    follow_time = float(((log["obstacle_kind"] == "vehicle") & (log["obstacle_v"] > 1.0)).sum() * dt)
+    sensitive = dict(identified)
+    need = cal.min_excitation_s
+    identified["v_d"] = identified["v_d"] and free_time >= need
+    identified["h_d"] = identified["h_d"] and follow_time >= need
+    identified["Q_h"] = identified["Q_h"] and follow_time >= need
+    theta = obj.theta(x)
+    rs, rv, n_coll = obj.errors(theta)
+    row = {"scene_token": scene.token, "scene_name": scene.name, "source": scene.source,
+           **{k: bool(v) for k, v in scene.tags.as_dict().items()}, **theta.as_dict(),
+           "rmse": best, "rmse_s": rs, "rmse_v": rv, "mse_s": rs * rs, "collisions": n_coll,
+           "evaluations": obj.evaluations, "fit_evaluations": n_fit,
+           **{f"identified_{p}": identified[p] for p in FIT_PARAMS},
+           **{f"sensitive_{p}": sensitive[p] for p in FIT_PARAMS},
+           "identified_any": any(identified.values()), "free_time": free_time,
+           "following_time": follow_time, "fit_seconds": time.perf_counter() - t0,
+           "leaders": len(scene.leader_ids), "binding_stop_lines": sum(s.binds for s in scene.stop_lines)}
+    return row
+
+
+def _fit_task(args: tuple[Scene, BuildMemoryConfig]) -> dict:
+    return fit_scene(*args)
+
+
+def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
+              progress: Callable[[int, int, str], None] | None = None, force: bool = False) -> pd.DataFrame:
+    """Fit every scene (resuming from per-scene results of the same config), in parallel per
+    ``cfg.executor``; each result is written to ``out/calibration/<scene>.json`` as it finishes."""
+    out = Path(out)
+    cdir = out / "calibration"
+    cdir.mkdir(parents=True, exist_ok=True)
+    h = cfg.config_hash()
+    rows: dict[str, dict] = {}
+    todo = []
+    for sc in scenes:
+        p = cdir / f"{sc.name}.json"
+        if p.is_file() and not force:
+            try:
+                rec = json.loads(p.read_text())
+            except json.JSONDecodeError:
+                rec = {}
+            if rec.get("config_hash") == h and rec.get("scene_token") == sc.token:
+                rows[sc.token] = rec
+                continue
+        todo.append(sc)
+    done = len(rows)
+    if progress is not None:
+        progress(done, len(scenes), "resumed" if done else "")
+    errors = []
+    for i, result in run_tasks(_fit_task, [(sc, cfg) for sc in todo], kind=cfg.executor.kind,
+                               workers=cfg.executor.workers):
+        sc = todo[i]
+        if isinstance(result, TaskError):
+            errors.append(f"{sc.name}: {result.message}")
+        else:
+            result["config_hash"] = h
+            p = cdir / f"{sc.name}.json"
+            tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(result, default=_json_default))
+            os.replace(tmp, p)
+            rows[sc.token] = result
+        done += 1
+        if progress is not None:
+            progress(done, len(scenes), sc.name)
+    if errors:
+        raise RuntimeError("calibration failed for: " + "; ".join(errors))
+    df = pd.DataFrame([rows[sc.token] for sc in scenes])
+    df["kept"] = (df["rmse"] <= cfg.calibration.max_rmse) & df["identified_any"]
+    df["drop_reason"] = np.where(df["rmse"] > cfg.calibration.max_rmse,
+                                 [f"fit rmse {r:.2f} > max_rmse {cfg.calibration.max_rmse}" for r in df["rmse"]],
+                                 np.where(~df["identified_any"], "no parameter identifiable from this scene", ""))
+    return df
+
+
+def authors_comparison(df: pd.DataFrame, scenes_dir: Path) -> pd.DataFrame | None:
+    """Our fit beside the authors' best row of ``best_MPC_parameter.csv`` and their MSE."""
+    rows = []
+    for r in df.itertuples():
+        f = Path(scenes_dir) / r.scene_token / "best_MPC_parameter.csv"
+        if not f.is_file():
+            continue
+        best = pd.read_csv(f).iloc[-1].to_numpy(dtype=float)
+        rows.append({"scene": r.scene_token, "theirs_theta": [round(float(v), 3) for v in best],
+                     "theirs_mse_m2 (straight line)": AUTHORS_FIT_MSE.get(r.scene_token, math.nan),
+                     "ours_theta": [r.N, r.Q, round(r.R, 3), round(r.Q_h, 3), round(r.v_d, 3), round(r.h_d, 3)],
+                     "ours_mse_m2 (curved Frenet path)": round(r.mse_s, 3)})
+    return pd.DataFrame(rows) if rows else None
+
+
+def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None = None,
+                 progress: Callable[[int, int, str], None] | None = None, force: bool = False,
+                 scenes: list[Scene] | None = None) -> dict:
+    """The whole command: calibrate, test, merge, write memory + calibration.csv + figures."""
+    from vlmmpc import calibration_stats as CS
+    from vlmmpc.data.sources import load_configured_scenes
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
+    df = calibrate(cfg, scenes, out, progress=progress, force=force)
+    df.to_csv(out / "calibration.csv", index=False)
+    tests = CS.factor_tests(df)
+    tests.to_csv(out / "factor_tests.csv", index=False)
+    dropped = [f"{r.scene_name}: {r.drop_reason}" for r in df.itertuples() if not r.kept]
+    dataset = f"{cfg.scenes.source}:{cfg.scenes.resolved_dataroot()}:{cfg.scenes.version}"
+    memory = CS.build_memory(df, alpha=cfg.statistics.alpha, test=cfg.statistics.test, name=cfg.name,
+                             source=f"vlmmpc build-memory (git {git_sha()})", dataset=dataset,
+                             config_hash=cfg.config_hash(), dropped=dropped)
+    mem_path = memory.save(memory_path or out / "memory.yaml")
+    figs = out / "figures"
+    CS.plot_pvalue_heatmap(tests, figs / "fig4_pvalues.png", alpha=cfg.statistics.alpha)
+    CS.plot_cell_histograms(df, figs / "cell_histograms.png")
+    comp = authors_comparison(df, cfg.scenes.resolved_dataroot()) if cfg.scenes.source == "authors" else None
+    if comp is not None:
+        comp.to_csv(out / "authors_comparison.csv", index=False)
+    manifest = {"name": cfg.name, "config_hash": cfg.config_hash(), "config": json.loads(cfg.model_dump_json()),
+                "versions": versions(), "git_sha": git_sha(), "wall_s": round(time.perf_counter() - t0, 2),
+                "budget_per_scene": cfg.calibration.budget, "memory": str(mem_path), "n_scenes": len(scenes),
+                "dropped": dropped}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1, default=_json_default))
+    return {"calibration": df, "tests": tests, "memory": memory, "memory_path": mem_path,
+            "dropped": dropped, "authors": comp}

@@ -1,0 +1,139 @@
+"""`vlmmpc build-memory`: recovery of the known law, identifiability, the authors' scenes, CLI."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from conftest import AUTHORS_DIR
+from vlmmpc.calibrate import AUTHORS_FIT_MSE, BuildMemoryConfig, build_memory, calibrate, fit_scene
+from vlmmpc.cli import app
+from vlmmpc.data.nuscenes import load_scenes
+from vlmmpc.data.scene_build import assemble_scene
+from vlmmpc.data.sources import load_authors_dir
+from vlmmpc.data.synthetic import GROUND_TRUTH_FILE, generate
+from vlmmpc.memory import ReferenceMemory
+from vlmmpc.types import SceneTags
+
+CFG = BuildMemoryConfig(executor={"kind": "process", "workers": 2})
+
+
+@pytest.fixture(scope="session")
+def noise_free(tmp_path_factory):
+    root = tmp_path_factory.mktemp("syn_noise_free")
+    generate(root, n_scenes=32, seed=0, noise=0.0, images=False)  # 4 scenes per cell
+    truth = {s["token"]: s for s in json.loads((root / GROUND_TRUTH_FILE).read_text())["scenes"]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scenes = load_scenes(root, cache_dir=tmp_path_factory.mktemp("c"))
+    return root, scenes, truth
+
+
+@pytest.fixture(scope="session")
+def calibrated(noise_free, tmp_path_factory):
+    """The whole noise-free set at the default budget (~5 min on 2 workers)."""
+    root, scenes, truth = noise_free
+    out = tmp_path_factory.mktemp("memory")
+    res = build_memory(CFG, out, scenes=scenes)
+    return out, res, truth
+
+
+def test_recovers_the_known_law_where_the_scene_excites_it(calibrated):
+    _, res, truth = calibrated
+    df = res["calibration"]
+    n_vd = n_hd = 0
+    for r in df[df.kept].itertuples():  # scenes the quality filter keeps
+        law = truth[r.scene_token]["law"]
+        if r.identified_v_d:
+            n_vd += 1
+            assert abs(r.v_d - law["v_d"]) < 0.5, (r.scene_name, r.v_d, law["v_d"])
+        if r.identified_h_d:
+            n_hd += 1
+            assert abs(r.h_d - law["h_d"]) < 0.3, (r.scene_name, r.h_d, law["h_d"])
+    assert n_vd >= 4 and n_hd >= 6
+    # free-road scenes always excite v_d, car-following scenes h_d
+    kinds = {t: s["scenario"] for t, s in truth.items()}
+    assert df[df.scene_token.map(kinds) == "free_road"].identified_v_d.all()
+    assert df[df.scene_token.map(kinds) == "leader_brake_accel"].identified_h_d.all()
+    assert (df[df.kept].rmse_s < 1.5).all() and not df.collisions.any()
+    # scenes the MPC cannot reproduce (yielding to crossing traffic) are dropped and listed
+    assert all("max_rmse" in d or "identifiable" in d for d in res["dropped"])
+
+
+def test_memory_ranks_the_cells_like_the_ground_truth(calibrated):
+    out, res, truth = calibrated
+    mem = ReferenceMemory.load(res["memory_path"])
+    law = {(s["rain"], s["night"], s["intersection"]): s["law"] for s in truth.values()}
+    cells = sorted(mem.cells)
+    for p in ("v_d", "h_d"):
+        got = np.array([getattr(mem.cells[c], p) for c in cells])
+        want = np.array([law[c][p] for c in cells])
+        # every pair of cells the memory tells apart is ordered as in the ground truth
+        for i in range(len(cells)):
+            for j in range(len(cells)):
+                if got[i] < got[j] - 1e-9:
+                    assert want[i] <= want[j] + 1e-9, (p, cells[i], cells[j], got[i], got[j])
+    assert (out / "figures" / "fig4_pvalues.png").stat().st_size > 10_000
+    assert (out / "figures" / "cell_histograms.png").stat().st_size > 10_000
+    calib = pd.read_csv(out / "calibration.csv")
+    assert len(calib) == 32 and {"scene_name", "rain", "N", "R", "Q_h", "v_d", "h_d", "rmse",
+                                 "evaluations", "kept"} <= set(calib.columns)
+
+
+def test_resume_reuses_finished_scenes(calibrated, noise_free, monkeypatch):
+    out, _, _ = calibrated
+    _, scenes, _ = noise_free
+    import vlmmpc.calibrate as C
+
+    monkeypatch.setattr(C, "fit_scene", lambda *a, **k: pytest.fail("refit a finished scene"))
+    df = calibrate(BuildMemoryConfig(executor={"kind": "serial"}), scenes, out)
+    assert len(df) == 32
+
+
+def test_constant_speed_without_leader_is_reported_unidentifiable():
+    t = np.arange(40) * 0.5
+    ts = (t * 1e6).astype(np.int64) + 1_500_000_000_000_000
+    x = 8.0 * t
+    scene = assemble_scene(token="const", name="scene-const", location="boston-seaport", description="",
+                           tags=SceneTags(), timestamps_us=ts, ego_x=x, ego_y=np.zeros_like(x),
+                           ego_yaw=np.zeros_like(x), tracks=[], images=[None] * len(t),
+                           can_speed=(t, np.full_like(t, 8.0)))
+    row = fit_scene(scene, BuildMemoryConfig())
+    assert abs(row["v_d"] - 8.0) < 0.3 and row["identified_v_d"]  # the speed itself is seen
+    assert not any(row[f"identified_{p}"] for p in ("N", "R", "Q_h", "h_d"))
+
+
+@pytest.mark.skipif(not AUTHORS_DIR.is_dir(), reason="authors' scenes absent")
+def test_fits_the_authors_scenes_better_than_they_did(tmp_path):
+    cfg = CFG.model_copy(update={"scenes": CFG.scenes.model_copy(update={"source": "authors",
+                                                                        "dataroot": AUTHORS_DIR})})
+    scenes = load_authors_dir(AUTHORS_DIR, cfg.scenes)
+    res = build_memory(cfg, tmp_path, scenes=scenes)
+    comp = res["authors"]
+    assert comp is not None and len(comp) == 2
+    for r in res["calibration"].itertuples():
+        assert r.mse_s < AUTHORS_FIT_MSE[r.scene_token], (r.scene_name, r.mse_s)
+    assert (tmp_path / "authors_comparison.csv").is_file()
+
+
+def test_cli_build_memory_then_run_with_it(noise_free, tmp_path):
+    root, scenes, _ = noise_free
+    runner = CliRunner()
+    names = "[" + ",".join(s.name for s in scenes[:2]) + "]"
+    res = runner.invoke(app, ["build-memory", "--out-dir", str(tmp_path / "bm"), "--dataroot", str(root),
+                              "--out", str(tmp_path / "mem.yaml"), "--set", f"scenes.names={names}",
+                              "--set", "calibration.popsize=3", "--set", "calibration.maxiter=2",
+                              "--set", "executor.kind=serial"])
+    assert res.exit_code == 0, res.output
+    mem = ReferenceMemory.load(tmp_path / "mem.yaml")
+    assert mem.cells and mem.meta["config_hash"]
+    assert "empty cell" in res.output  # 2 scenes cannot cover the 8 cells: reported, not zero-filled
+    assert len(mem.meta["empty_cells"]) >= 1
+    res = runner.invoke(app, ["build-memory", "--set", "calibration.bounds.N=[20, 10]"])
+    assert res.exit_code == 2 and "calibration" in res.output
