@@ -19,7 +19,7 @@ calibration:
   popsize: 8                   # differential evolution; budget = popsize * 5 * (maxiter + 1)
   maxiter: 8
   seed: 0
-  max_rmse: 2.0                # quality filter: scenes fitted worse are dropped (and listed)
+  max_rmse: 1.5                # quality filter (weighted m + m/s): worse fits are dropped and listed
   ident_delta: 0.15            # identifiability probe: ± this share of each parameter's range
   ident_tol: 0.02              # ... must raise the loss by more than this
   min_excitation_s: 4.0        # v_d needs this long free, h_d / Q_h this long following

@@ -27,3 +27,6 @@ sim:
   crossing_yield: true         # yield to crossing traffic (beyond the paper; SPEC §2)
   look_ahead: 2.0              # s
   stop_on_collision: false
+executor:
+  kind: serial                 # serial | process (scenes spread over worker processes)
+  workers: 2

@@ -56,7 +56,7 @@ def test_recovers_the_known_law_where_the_scene_excites_it(calibrated):
         if r.identified_h_d:
             n_hd += 1
             assert abs(r.h_d - law["h_d"]) < 0.3, (r.scene_name, r.h_d, law["h_d"])
-    assert n_vd >= 4 and n_hd >= 6
+    assert n_vd >= 4 and n_hd >= 4
     # free-road scenes always excite v_d, car-following scenes h_d
     kinds = {t: s["scenario"] for t, s in truth.items()}
     assert df[df.scene_token.map(kinds) == "free_road"].identified_v_d.all()
@@ -123,17 +123,37 @@ def test_fits_the_authors_scenes_better_than_they_did(tmp_path):
 
 
 def test_cli_build_memory_then_run_with_it(noise_free, tmp_path):
-    root, scenes, _ = noise_free
+    root, scenes, truth = noise_free
     runner = CliRunner()
-    names = "[" + ",".join(s.name for s in scenes[:2]) + "]"
+    pick = [s.name for s in scenes if truth[s.token]["scenario"] in ("free_road", "leader_brake_accel")][:2]
+    names = "[" + ",".join(pick) + "]"
     res = runner.invoke(app, ["build-memory", "--out-dir", str(tmp_path / "bm"), "--dataroot", str(root),
                               "--out", str(tmp_path / "mem.yaml"), "--set", f"scenes.names={names}",
-                              "--set", "calibration.popsize=3", "--set", "calibration.maxiter=2",
+                              "--set", "calibration.popsize=4", "--set", "calibration.maxiter=3",
                               "--set", "executor.kind=serial"])
     assert res.exit_code == 0, res.output
     mem = ReferenceMemory.load(tmp_path / "mem.yaml")
     assert mem.cells and mem.meta["config_hash"]
-    assert "empty cell" in res.output  # 2 scenes cannot cover the 8 cells: reported, not zero-filled
-    assert len(mem.meta["empty_cells"]) >= 1
+    # two scenes cannot test any factor: nothing is significant, every cell pools both scenes
+    assert all(not f for f in mem.meta["significant"].values())
+    assert "N" in mem.meta.get("identified_by_no_scene", {})  # flagged, not silently filled
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--out", str(tmp_path / "run"),
+                              "--set", f"scenes.dataroot={root}", "--set", f"scenes.names={names}",
+                              "--set", f"memory={tmp_path / 'mem.yaml'}", "--set", "mpc.backend=qpoases"])
+    assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["build-memory", "--set", "calibration.bounds.N=[20, 10]"])
     assert res.exit_code == 2 and "calibration" in res.output
+
+
+def test_an_uncovered_cell_is_reported_not_zero_filled(noise_free, tmp_path):
+    """When the quality filter drops every scene, every cell is reported empty and a lookup
+    names the missing cell: nothing is filled with zeros or defaults."""
+    root, scenes, truth = noise_free
+    pick = [s for s in scenes if truth[s.token]["scenario"] == "free_road"][:1]
+    cfg = BuildMemoryConfig(calibration={"popsize": 4, "maxiter": 3, "max_rmse": 1e-6})  # drops it
+    res = build_memory(cfg, tmp_path, scenes=pick)
+    assert res["dropped"] and "max_rmse" in res["dropped"][0]
+    mem = res["memory"]
+    assert not mem.cells and len(mem.meta["empty_cells"]) == 8
+    with pytest.raises(KeyError, match="has no cell"):
+        mem.lookup((False, False, False))

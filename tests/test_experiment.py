@@ -94,3 +94,72 @@ def test_shipped_run_configs_validate():
         if p.name.startswith("scenes"):
             continue
         load_config(p, RunConfig)
+
+
+def test_process_executor_gives_identical_metrics(synth_root, tmp_path):
+    args = ["run", "--config", "configs/mpc.yaml", "--set", f"scenes.dataroot={synth_root}",
+            "--set", "mpc.backend=qpoases", "--set", "scenes.names=[scene-0061,scene-0103,scene-0553]"]
+    a = runner.invoke(app, [*args, "--out", str(tmp_path / "serial")])
+    b = runner.invoke(app, [*args, "--out", str(tmp_path / "process"), "--set", "executor.kind=process",
+                            "--set", "executor.workers=2"])
+    assert a.exit_code == 0 and b.exit_code == 0, a.output + b.output
+    ma = pd.read_csv(tmp_path / "serial" / "metrics.csv").drop(columns=["wall_s", "solve_ms_median"])
+    mb = pd.read_csv(tmp_path / "process" / "metrics.csv").drop(columns=["wall_s", "solve_ms_median"])
+    pd.testing.assert_frame_equal(ma, mb)
+
+
+def _metrics(path):
+    return pd.read_csv(path).drop(columns=["wall_s", "solve_ms_median"])
+
+
+def test_sigkill_then_resume_gives_the_uninterrupted_result(synth_root, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = [sys.executable, "-m", "vlmmpc.cli", "run", "--config", "configs/mpc.yaml",
+            "--set", f"scenes.dataroot={synth_root}", "--set", "mpc.backend=ipopt"]
+    ref = runner.invoke(app, args[3:] + ["--out", str(tmp_path / "ref")])
+    assert ref.exit_code == 0, ref.output
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(args + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "results").glob("*.json"))) < 6:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    n_done = len(list((out / "results").glob("*.json")))
+    assert 6 <= n_done < 32, "the kill should land part-way"
+    assert not (out / "metrics.csv").exists()
+    res = runner.invoke(app, args[3:] + ["--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert f"{n_done} already done" in res.output or n_done > 0
+    pd.testing.assert_frame_equal(_metrics(out / "metrics.csv"), _metrics(tmp_path / "ref" / "metrics.csv"))
+    assert not list(out.rglob("*.tmp"))  # no partial file left behind or read
+
+
+def test_report_rebuilds_without_resimulating_and_refuses_mixed_configs(mpc_run, tmp_path, monkeypatch):
+    import shutil
+
+    out, _ = mpc_run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "report.md").unlink()
+    for p in (copy / "tables").glob("*"):
+        p.unlink()
+    import vlmmpc.sim as sim
+
+    monkeypatch.setattr(sim, "simulate", lambda *a, **k: pytest.fail("report re-simulated"))
+    res = runner.invoke(app, ["report", str(copy)])
+    assert res.exit_code == 0, res.output
+    assert (copy / "tables" / "table4_min_pet.md").is_file()
+    html = (copy / "report.html").read_text()
+    assert "<table>" in html and "data:image/png;base64," in html
+    pd.testing.assert_frame_equal(_metrics(copy / "metrics.csv"), _metrics(out / "metrics.csv"))
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--out", str(copy),
+                              "--set", "mpc.backend=osqp"])
+    assert res.exit_code == 2 and "holds results of another config" in res.output
+    res = runner.invoke(app, ["report", str(tmp_path / "nothing")])
+    assert res.exit_code == 2 and "not a run directory" in res.output

@@ -52,7 +52,7 @@ class CalibrationSection(_Model):
     popsize: int = Field(8, ge=2)
     maxiter: int = Field(8, ge=1)
     seed: int = 0
-    max_rmse: float = Field(2.0, gt=0)
+    max_rmse: float = Field(1.5, gt=0)
     ident_delta: float = Field(0.15, gt=0, le=0.5)
     ident_tol: float = Field(0.02, ge=0)
     min_excitation_s: float = Field(4.0, ge=0)
@@ -281,13 +281,27 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
     df = calibrate(cfg, scenes, out, progress=progress, force=force)
     df.to_csv(out / "calibration.csv", index=False)
-    tests = CS.factor_tests(df)
+    # A parameter that no kept scene identifies (typically N: the closed loop barely reacts to
+    # it) would leave every cell empty although any value fits equally well: pool all kept fits
+    # for it instead, and say so in the memory.
+    stats_df = df.copy()
+    unidentified = []
+    for p in FIT_PARAMS:
+        col = f"identified_{p}"
+        if not (stats_df["kept"] & stats_df[col]).any() and stats_df["kept"].any():
+            stats_df[col] = True
+            unidentified.append(p)
+    tests = CS.factor_tests(stats_df)
     tests.to_csv(out / "factor_tests.csv", index=False)
     dropped = [f"{r.scene_name}: {r.drop_reason}" for r in df.itertuples() if not r.kept]
     dataset = f"{cfg.scenes.source}:{cfg.scenes.resolved_dataroot()}:{cfg.scenes.version}"
-    memory = CS.build_memory(df, alpha=cfg.statistics.alpha, test=cfg.statistics.test, name=cfg.name,
+    memory = CS.build_memory(stats_df, alpha=cfg.statistics.alpha, test=cfg.statistics.test, name=cfg.name,
                              source=f"vlmmpc build-memory (git {git_sha()})", dataset=dataset,
                              config_hash=cfg.config_hash(), dropped=dropped)
+    if unidentified:
+        memory.meta["identified_by_no_scene"] = {
+            p: "no kept scene identifies it; mean of all kept fits (the loss is flat in it)"
+            for p in unidentified}
     mem_path = memory.save(memory_path or out / "memory.yaml")
     figs = out / "figures"
     CS.plot_pvalue_heatmap(tests, figs / "fig4_pvalues.png", alpha=cfg.statistics.alpha)

@@ -126,11 +126,12 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
 @app.command()
 def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g. configs/mpc.yaml."),
         out: Optional[Path] = typer.Option(None, "--out", help="Output directory (default runs/<name>)."),
-        set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value.")) -> None:
+        set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value."),
+        force: bool = typer.Option(False, "--force", help="Redo finished results (default: resume).")) -> None:
     """Run the configured controllers over the configured scenes and write metrics, tables,
-    figures, trajectories, manifest.json and report.md."""
+    figures, trajectories, manifest.json and report.md. Re-running resumes."""
     from vlmmpc.data.sources import load_configured_scenes
-    from vlmmpc.experiment import RunConfig, run_experiment
+    from vlmmpc.experiment import RunConfig, RunStoreError, run_experiment
 
     try:
         cfg = load_config(config, RunConfig, list(set_))
@@ -143,12 +144,12 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
                     cfg.scenes, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
                 prog.update(task, total=max(len(scenes_), 1), completed=max(len(scenes_), 1), item="")
                 task2 = prog.add_task("scene × controller", total=len(scenes_) * len(cfg.controllers), item="")
-                df = run_experiment(cfg, out_dir, scenes=scenes_,
+                df = run_experiment(cfg, out_dir, scenes=scenes_, force=force,
                                     progress=lambda i, n, nm: prog.update(task2, completed=i, item=nm))
         for w in caught:
             if "CAM_FRONT files are missing" not in str(w.message):
                 console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
-    except (ConfigError, DataError, KeyError, InvalidParamsError) as exc:
+    except (ConfigError, DataError, KeyError, InvalidParamsError, RuntimeError, RunStoreError) as exc:
         _fail(str(exc).strip('"'))
     summary = df.groupby("controller", sort=False).agg(
         scenes=("scene_name", "count"), min_pet=("min_pet", "min"), rms_acc=("rms_acc", "mean"),
@@ -161,6 +162,19 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
                       str(int(r.solver_failures)))
     Console(width=None if sys.stdout.isatty() else 150).print(table)
     console.print(f"report: {out_dir / 'report.md'}")
+
+
+@app.command()
+def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmmpc run`.")) -> None:
+    """Rebuild metrics.csv, tables, figures, report.md and report.html from stored results
+    (no re-simulation)."""
+    from vlmmpc.experiment import rebuild_report
+
+    try:
+        df = rebuild_report(run_dir)
+    except DataError as exc:
+        _fail(str(exc))
+    console.print(f"{len(df)} results → {run_dir / 'report.md'} and {run_dir / 'report.html'}")
 
 
 @app.command("build-memory")

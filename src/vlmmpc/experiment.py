@@ -61,6 +61,13 @@ class SimSection(_Model):
     stop_on_collision: bool = False
 
 
+class ExecutorSection(_Model):
+    """How scenes are spread over workers: ``serial`` or ``process`` (one process per worker)."""
+
+    kind: Literal["serial", "process"] = "serial"
+    workers: int = Field(2, ge=1)
+
+
 class ControllerSpec(_Model):
     """One controller to run. ``name``: a registered controller; ``label``: column name in the
     tables (default: the name)."""
@@ -90,6 +97,7 @@ class RunConfig(_Model):
     memory: Path = DEFAULT_MEMORY
     mpc: MPCSection = MPCSection()
     sim: SimSection = SimSection()
+    executor: ExecutorSection = ExecutorSection()
     out_dir: Path | None = None
     seed: int = 0
 
@@ -102,7 +110,7 @@ class RunConfig(_Model):
                          **self.sim.model_dump())
 
     def config_hash(self) -> str:
-        blob = self.model_dump_json(exclude={"out_dir"})
+        blob = self.model_dump_json(exclude={"out_dir", "executor"})
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -209,45 +217,140 @@ def versions() -> dict[str, str]:
     return out
 
 
+def _scene_task(args: tuple[Scene, RunConfig, list[str]]) -> list[tuple[str, SimResult]]:
+    """The given controllers on one scene (runs in a worker with the process executor)."""
+    scene, cfg, keys = args
+    ctls = build_controllers(cfg)
+    return [(key, ctls[key].run(scene)) for key in keys]
+
+
+class RunStoreError(ValueError):
+    """An output directory that holds results of another config."""
+
+
+def _read_result(row_path: Path, traj_path: Path, config_hash: str) -> dict | None:
+    """A finished result of this config, or None (absent, partial, or another config)."""
+    if not (row_path.is_file() and traj_path.is_file()):
+        return None
+    try:
+        row = json.loads(row_path.read_text())
+    except (json.JSONDecodeError, OSError):
+        return None
+    return row if row.get("config_hash") == config_hash else None
+
+
+def _write_manifest(out: Path, manifest: dict) -> None:
+    _atomic_write_bytes(out / "manifest.json",
+                        lambda p: p.write_text(json.dumps(manifest, indent=1, default=_json_default)))
+
+
 def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, str], None] | None = None,
-                   scenes: list[Scene] | None = None) -> pd.DataFrame:
-    """Run every configured controller on every scene; write all outputs under ``out``."""
+                   scenes: list[Scene] | None = None, force: bool = False) -> pd.DataFrame:
+    """Run every configured controller on every scene; write all outputs under ``out``.
+
+    Resumable: each scene × controller result (``results/*.json`` + ``trajectories/*.parquet``)
+    is written atomically as it finishes, and a re-run of the same config skips what is done
+    (``force`` redoes everything). A directory holding results of another config is refused.
+    """
+    from vlmmpc.executors import TaskError, run_tasks
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    h = cfg.config_hash()
+    old = out / "manifest.json"
+    if old.is_file() and not force:
+        try:
+            prev = json.loads(old.read_text()).get("config_hash")
+        except json.JSONDecodeError:
+            prev = None
+        if prev is not None and prev != h:
+            raise RunStoreError(f"{out} holds results of another config (hash {prev}, this one is {h}); "
+                                f"use another --out, or --force to replace them")
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
     if not scenes:
         raise DataError("no scenes to run: check scenes.names and the dataset (`vlmmpc scenes`)")
-    controllers = build_controllers(cfg)
-    rows = []
+    controllers = build_controllers(cfg)  # validates the memory and controllers up front
+    manifest = {"name": cfg.name, "config_hash": h, "status": "running", "config": json.loads(cfg.model_dump_json()),
+                "versions": versions(), "git_sha": git_sha(), "seed": cfg.seed, "started": started,
+                "n_scenes": len(scenes), "controllers": list(controllers), "memory": str(cfg.memory),
+                "scenes": [{"name": s.name, "token": s.token, "source": s.source} for s in scenes]}
+    _write_manifest(out, manifest)
+    results: dict[tuple[int, str], dict] = {}
+    todo: list[tuple[int, list[str]]] = []
+    for k, scene in enumerate(scenes):
+        missing = []
+        for key in controllers:
+            traj_path, row_path = result_paths(out, scene, key)
+            row = None if force else _read_result(row_path, traj_path, h)
+            if row is None:
+                missing.append(key)
+            else:
+                results[(k, key)] = row
+        if missing:
+            todo.append((k, missing))
     total = len(scenes) * len(controllers)
-    i = 0
-    for scene in scenes:
-        for key, ctl in controllers.items():
-            res = ctl.run(scene)
+    done = len(results)
+    if progress is not None:
+        progress(done, total, f"{done} already done" if done else "")
+    errors = []
+    tasks = [(scenes[k], cfg, keys) for k, keys in todo]
+    for j, res_list in run_tasks(_scene_task, tasks, kind=cfg.executor.kind, workers=cfg.executor.workers):
+        k = todo[j][0]
+        scene = scenes[k]
+        if isinstance(res_list, TaskError):
+            errors.append(f"{scene.name}: {res_list.message}")
+            continue
+        for key, res in res_list:
             traj_path, row_path = result_paths(out, scene, key)
             tr = res.trajectory.copy()
             tr.insert(0, "controller", key)
             tr.insert(0, "scene_name", scene.name)
             _atomic_write_bytes(traj_path, lambda p: tr.to_parquet(p, index=False))
             row = metrics_row(scene, key, res)
+            row["config_hash"] = h
             _atomic_write_bytes(row_path, lambda p: p.write_text(json.dumps(row, default=_json_default)))
-            rows.append(row)
-            i += 1
+            results[(k, key)] = row
+            done += 1
             if progress is not None:
-                progress(i, total, f"{scene.name} · {key}")
-    df = pd.DataFrame(rows)
+                progress(done, total, f"{scene.name} · {key}")
+    if errors:
+        raise RuntimeError("runs failed for: " + "; ".join(errors))
+    rows = [results[(k, key)] for k in range(len(scenes)) for key in controllers]
+    df = pd.DataFrame(rows).drop(columns=["config_hash"], errors="ignore")
     df.to_csv(out / "metrics.csv", index=False)
+    manifest.update(status="complete", wall_s=round(time.perf_counter() - t0, 3),
+                    finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    _write_manifest(out, manifest)
     from vlmmpc.report import write_report
 
-    manifest = {"name": cfg.name, "config_hash": cfg.config_hash(), "config": json.loads(cfg.model_dump_json()),
-                "versions": versions(), "git_sha": git_sha(), "seed": cfg.seed, "started": started,
-                "wall_s": round(time.perf_counter() - t0, 3), "n_scenes": len(scenes),
-                "controllers": list(controllers), "memory": str(cfg.memory),
-                "scenes": [{"name": s.name, "token": s.token, "source": s.source} for s in scenes]}
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1, default=_json_default))
     write_report(out, df, list(controllers), scenes)
+    return df
+
+
+def rebuild_report(out: Path) -> pd.DataFrame:
+    """``vlmmpc report``: metrics.csv, tables, figures and report.md/.html from stored results,
+    without re-simulating."""
+    from vlmmpc.report import write_report
+
+    out = Path(out)
+    man_path = out / "manifest.json"
+    if not man_path.is_file():
+        raise DataError(f"{out} is not a run directory (no manifest.json) — pass the --out of a `vlmmpc run`")
+    man = json.loads(man_path.read_text())
+    rows = []
+    for sc in man["scenes"]:
+        for key in man["controllers"]:
+            p = out / "results" / f"{_safe(sc['name'])}__{_safe(key)}.json"
+            if p.is_file():
+                rows.append(json.loads(p.read_text()))
+    if not rows:
+        raise DataError(f"{out}/results holds no finished result yet")
+    missing = len(man["scenes"]) * len(man["controllers"]) - len(rows)
+    df = pd.DataFrame(rows).drop(columns=["config_hash"], errors="ignore")
+    df.to_csv(out / "metrics.csv", index=False)
+    write_report(out, df, man["controllers"], None, incomplete=missing)
     return df
 
 

@@ -112,8 +112,10 @@ def load_trajectories(out: Path, controllers: list[str]) -> dict[str, "pd.DataFr
     return {c: pd.concat(v, ignore_index=True) for c, v in trajs.items() if v}
 
 
-def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | None = None) -> Path:
-    """TABLE 4 (min PET) and TABLE 5 (RMS^a) as CSV + Markdown, Fig. 7, and ``report.md``."""
+def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | None = None,
+                 *, incomplete: int = 0) -> Path:
+    """TABLE 4 (min PET), TABLE 5 (RMS^a) and the minimum headway as CSV + Markdown, Fig. 7,
+    ``report.md`` and ``report.html`` (figures inline). ``incomplete``: results still missing."""
     import json
 
     from vlmmpc import tables as T
@@ -147,6 +149,9 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
                   f"- {manifest.get('n_scenes')} scenes × {len(order)} controllers; memory "
                   f"`{manifest.get('memory')}`; MPC backend `{manifest['config']['mpc']['backend']}`", ""]
     n_coll = int(df["collision"].sum())
+    if incomplete:
+        lines += [f"> **Incomplete run**: {incomplete} scene × controller results are missing; "
+                  f"re-run the same `vlmmpc run` command to finish it.", ""]
     lines += ["## Summary", "",
               f"- collisions: **{n_coll}**" + (" — " + ", ".join(
                   f"{r.scene_name} ({r.controller}, t={r.collision_time:.1f} s)"
@@ -168,11 +173,68 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     if fig7 is not None:
         lines += ["## Fig. 7", "", f"![v–a distributions]({fig7.relative_to(out)})", ""]
     lines += ["## Files", "", "- `metrics.csv` — one row per scene × controller",
+              "- `results/*.json` — each scene × controller result, written atomically as it finished",
               "- `trajectories/*.parquet` — control-rate trajectories (t, s, v, a, u, θ, gap, "
               "obstacle, solver status, solve time)",
               "- `tables/` — TABLE 4, TABLE 5 and the minimum headway as CSV and Markdown",
               "- `figures/` — Fig. 7",
-              "- `manifest.json` — config, versions, git SHA, seed", ""]
+              "- `manifest.json` — config, versions, git SHA, seed; `report.html` — this page with figures inline", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
+    (out / "report.html").write_text(markdown_to_html("\n".join(lines), out,
+                                                      title=f"Run report: {manifest.get('name', out.name)}"))
     return path
+
+
+def markdown_to_html(text: str, base: Path, *, title: str) -> str:
+    """The small Markdown subset the reports use (headings, lists, pipe tables, images, quotes,
+    `code`, **bold**) as one self-contained HTML page; images are embedded as base64."""
+    import base64
+    import html
+    import re
+
+    def inline(t: str) -> str:
+        t = html.escape(t)
+        t = re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
+        return re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", t)
+
+    out, i, lines = [], 0, text.split("\n")
+    while i < len(lines):
+        ln = lines[i]
+        if ln.startswith("|"):
+            rows = []
+            while i < len(lines) and lines[i].startswith("|"):
+                cells = [c.strip() for c in lines[i].strip().strip("|").split("|")]
+                if not all(set(c) <= set("-: ") for c in cells):
+                    rows.append(cells)
+                i += 1
+            body = "".join("<tr>" + "".join(f"<{'th' if r == 0 else 'td'}>{inline(c)}</{'th' if r == 0 else 'td'}>"
+                                             for c in row) + "</tr>" for r, row in enumerate(rows))
+            out.append(f"<table>{body}</table>")
+            continue
+        m = re.match(r"!\[([^\]]*)\]\(([^)]+)\)", ln)
+        if m:
+            img = Path(base) / m.group(2)
+            if img.is_file():
+                data = base64.b64encode(img.read_bytes()).decode()
+                out.append(f'<p><img alt="{html.escape(m.group(1))}" src="data:image/png;base64,{data}"></p>')
+        elif ln.startswith("#"):
+            level = len(ln) - len(ln.lstrip("#"))
+            out.append(f"<h{level}>{inline(ln[level:].strip())}</h{level}>")
+        elif ln.startswith("- "):
+            items = []
+            while i < len(lines) and lines[i].startswith("- "):
+                items.append(f"<li>{inline(lines[i][2:])}</li>")
+                i += 1
+            out.append("<ul>" + "".join(items) + "</ul>")
+            continue
+        elif ln.startswith("> "):
+            out.append(f"<blockquote>{inline(ln[2:])}</blockquote>")
+        elif ln.strip():
+            out.append(f"<p>{inline(ln)}</p>")
+        i += 1
+    style = ("body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;"
+             "text-align:right}th{background:#f3f3f3}img{max-width:100%}code{background:#f3f3f3}")
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{style}</style></head><body>" + "\n".join(out) + "</body></html>")

@@ -1,0 +1,214 @@
+"""OpenAI-compatible chat completions over plain ``urllib`` (SPEC §4).
+
+One client covers GPT-4o/4o-mini, vLLM, SGLang, the llama.cpp server and Ollama's ``/v1``:
+``POST {base_url}/chat/completions`` with the system and user messages, the image as a base64
+data URL in the user content array, ``temperature``, ``seed``, ``max_tokens`` and — when
+``structured`` asks for it — ``response_format`` (``json_schema`` with ``strict: false``, so
+servers that cannot enforce every keyword still accept it, or ``json_object``). The answer is
+validated by :mod:`vlmmpc.vlm.base` whatever the server promised.
+
+Errors: connection refused/reset, DNS failure, HTTP 502/503/504 → :class:`VLMUnavailable`;
+no answer within the timeout → :class:`VLMTimeout`; any other non-200 status, a body that is
+not JSON or lacks ``choices`` → :class:`VLMProtocolError` with the status and a snippet.
+Requests to a loopback host bypass any ``http_proxy`` variable.
+"""
+
+from __future__ import annotations
+
+import http.client
+import ipaddress
+import json
+import os
+import socket
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from typing import Literal
+
+from vlmmpc.vlm.base import (VLMConfigError, VLMProtocolError, VLMRequest, VLMResponse, VLMTimeout,
+                             VLMUnavailable, image_b64, image_mime)
+
+Structured = Literal["json_schema", "json_object", "none"]
+MAX_RESPONSE_BYTES = 16 * 1024 * 1024
+_SNIPPET = 300
+
+
+def _is_loopback(url: str) -> bool:
+    host = urllib.parse.urlsplit(url).hostname or ""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _snippet(raw: bytes | str) -> str:
+    s = raw.decode("utf-8", "replace") if isinstance(raw, bytes) else raw
+    s = " ".join(s.split())
+    return s[:_SNIPPET] + ("…" if len(s) > _SNIPPET else "")
+
+
+def _timeout_error(url: str, timeout: float, t0: float) -> VLMTimeout:
+    err = VLMTimeout(f"no answer from {url} within {timeout:g} s")
+    err.latency_s = time.perf_counter() - t0
+    return err
+
+
+def post_json(url: str, body: dict, *, timeout_s: float, headers: dict[str, str] | None = None,
+              use_env_proxy: bool = True) -> tuple[dict, float]:
+    """POST ``body`` as JSON; return ``(decoded JSON answer, wall seconds)``. ``timeout_s``
+    bounds connecting and each read, and the whole body read is checked against a deadline
+    of ``timeout_s`` (so a server that trickles bytes cannot hold the call much longer)."""
+    data = json.dumps(body).encode("utf-8")
+    hdrs = {"Content-Type": "application/json", "Accept": "application/json", **(headers or {})}
+    req = urllib.request.Request(url, data=data, headers=hdrs, method="POST")
+    handlers = [] if (use_env_proxy and not _is_loopback(url)) else [urllib.request.ProxyHandler({})]
+    opener = urllib.request.build_opener(*handlers)
+    t0 = time.perf_counter()
+    deadline = t0 + timeout_s
+
+    def fail(exc_type, msg, status=None):
+        err = exc_type(msg, status) if exc_type is VLMProtocolError else exc_type(msg)
+        err.latency_s = time.perf_counter() - t0
+        return err
+
+    try:
+        resp = opener.open(req, timeout=timeout_s)
+    except urllib.error.HTTPError as exc:  # before URLError: it is a subclass
+        try:
+            raw = exc.read(4096)
+        except Exception:  # noqa: BLE001 - the body is only for the message
+            raw = b""
+        finally:
+            exc.close()
+        msg = f"HTTP {exc.code} from {url}: {_snippet(raw) or exc.reason}"
+        if exc.code in (502, 503, 504):
+            raise fail(VLMUnavailable, msg) from exc
+        if exc.code in (401, 403):
+            msg += " (check the API key)"
+        raise fail(VLMProtocolError, msg, exc.code) from exc
+    except urllib.error.URLError as exc:
+        reason = exc.reason
+        if isinstance(reason, (socket.timeout, TimeoutError)):
+            raise _timeout_error(url, timeout_s, t0) from exc
+        raise fail(VLMUnavailable, f"cannot reach {url}: {reason}") from exc
+    except (socket.timeout, TimeoutError) as exc:
+        raise _timeout_error(url, timeout_s, t0) from exc
+    except (ConnectionError, http.client.RemoteDisconnected) as exc:
+        raise fail(VLMUnavailable, f"connection to {url} failed: {exc!r}") from exc
+    except http.client.HTTPException as exc:
+        raise fail(VLMProtocolError, f"bad HTTP answer from {url}: {exc!r}") from exc
+    except OSError as exc:
+        raise fail(VLMUnavailable, f"cannot reach {url}: {exc}") from exc
+    try:
+        with resp:
+            status = resp.status
+            chunks, size = [], 0
+            while True:
+                if time.perf_counter() > deadline:
+                    raise _timeout_error(url, timeout_s, t0)
+                chunk = resp.read(65536)
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                size += len(chunk)
+                if size > MAX_RESPONSE_BYTES:
+                    raise fail(VLMProtocolError, f"answer from {url} exceeds {MAX_RESPONSE_BYTES} bytes", status)
+    except (socket.timeout, TimeoutError) as exc:
+        raise _timeout_error(url, timeout_s, t0) from exc
+    except (ConnectionError, http.client.IncompleteRead) as exc:
+        raise fail(VLMUnavailable, f"connection to {url} broke while reading: {exc!r}") from exc
+    latency = time.perf_counter() - t0
+    raw = b"".join(chunks)
+    if status != 200:
+        raise fail(VLMProtocolError, f"HTTP {status} from {url}: {_snippet(raw)}", status)
+    try:
+        return json.loads(raw.decode("utf-8")), latency
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise fail(VLMProtocolError, f"answer from {url} is not JSON: {_snippet(raw)}", status) from exc
+
+
+def api_key_from_env(var: str | None) -> str | None:
+    """The API key in environment variable ``var`` (None: no key). A named but unset or
+    empty variable is a :class:`VLMConfigError` naming it."""
+    if var is None:
+        return None
+    key = os.environ.get(var, "")
+    if not key:
+        raise VLMConfigError(f"the API key variable {var} is not set (the VLM config names "
+                             f"api_key_env: {var}); export it or remove api_key_env")
+    return key
+
+
+class OpenAICompatClient:
+    """``POST {base_url}/chat/completions``. ``base_url`` includes the version path, e.g.
+    ``http://127.0.0.1:8080/v1`` (llama.cpp server, vLLM, SGLang), ``http://localhost:11434/v1``
+    (Ollama) or ``https://api.openai.com/v1``. ``api_key_env``: the environment variable holding
+    the key (read once, at construction). ``timeout_s``: default per request.
+    ``supports_images``: False for a text-only model (the image is then not sent)."""
+
+    def __init__(self, base_url: str, model: str, api_key_env: str | None = None, timeout_s: float = 60.0,
+                 structured: Structured = "json_schema", *, supports_images: bool = True,
+                 name: str = "openai_compat", use_env_proxy: bool = True, extra_body: dict | None = None):
+        if structured not in ("json_schema", "json_object", "none"):
+            raise VLMConfigError(f"structured must be json_schema, json_object or none, got {structured!r}")
+        if timeout_s <= 0:
+            raise VLMConfigError(f"timeout_s must be > 0, got {timeout_s}")
+        self.base_url = base_url.rstrip("/")
+        self.model, self.name = model, name
+        self.timeout_s, self.structured = float(timeout_s), structured
+        self.supports_images = supports_images
+        self.use_env_proxy = use_env_proxy
+        self.extra_body = dict(extra_body or {})
+        self._key = api_key_from_env(api_key_env)
+
+    @property
+    def url(self) -> str:
+        return f"{self.base_url}/chat/completions"
+
+    def body(self, request: VLMRequest) -> dict:
+        """The JSON body sent for ``request`` (exposed for tests and debugging)."""
+        send_image = bool(self.supports_images and request.image)
+        if send_image:
+            url = f"data:{image_mime(request.image)};base64,{image_b64(request.image)}"
+            content: str | list = [{"type": "text", "text": request.user},
+                                   {"type": "image_url", "image_url": {"url": url}}]
+        else:
+            content = request.user
+        body = {"model": self.model,
+                "messages": [{"role": "system", "content": request.system},
+                             {"role": "user", "content": content}],
+                "temperature": float(request.temperature), "seed": int(request.seed),
+                "max_tokens": int(request.max_tokens), "stream": False}
+        if self.structured == "json_schema" and request.json_schema is not None:
+            body["response_format"] = {"type": "json_schema",
+                                       "json_schema": {"name": "answer", "schema": request.json_schema,
+                                                       "strict": False}}
+        elif self.structured == "json_object" or (self.structured == "json_schema" and request.json_schema is None):
+            body["response_format"] = {"type": "json_object"}
+        body.update(self.extra_body)
+        return body
+
+    def complete(self, request: VLMRequest) -> VLMResponse:
+        body = self.body(request)
+        headers = {"Authorization": f"Bearer {self._key}"} if self._key else {}
+        timeout = float(request.timeout_s or self.timeout_s)
+        data, latency = post_json(self.url, body, timeout_s=timeout, headers=headers,
+                                  use_env_proxy=self.use_env_proxy)
+        try:
+            choice = data["choices"][0]
+            msg = choice.get("message") or {}
+            text = msg.get("content")
+        except (KeyError, IndexError, TypeError, AttributeError) as exc:
+            raise VLMProtocolError(f"answer from {self.url} has no choices[0].message: "
+                                   f"{_snippet(json.dumps(data))}", 200) from exc
+        if isinstance(text, list):  # content parts
+            text = "".join(p.get("text", "") for p in text if isinstance(p, dict))
+        usage = data.get("usage") or {}
+        return VLMResponse(text=text or "", latency_s=latency, prompt_tokens=usage.get("prompt_tokens"),
+                           completion_tokens=usage.get("completion_tokens"),
+                           model=str(data.get("model") or self.model),
+                           image_sent=bool(self.supports_images and request.image),
+                           finish_reason=choice.get("finish_reason"))

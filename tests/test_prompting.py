@@ -1,0 +1,165 @@
+"""Prompt generator (eq. 7/8, the five CoT steps, ablations, editable templates) and S_t."""
+
+from __future__ import annotations
+
+import shutil
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from vlmmpc.perception.scene_encoder import SceneState, encode_scene
+from vlmmpc.prompting import DEFAULT_TEMPLATE_DIR, PromptGenerator, PromptTemplateError
+from vlmmpc.sim import ObstacleView
+from vlmmpc.types import DrivingParams, SceneTags
+
+MEM = DrivingParams(N=11, Q=1.0, R=3.21, Q_h=0.77, v_d=7.89, h_d=2.34)
+PREV = DrivingParams(N=13, Q=1.0, R=4.56, Q_h=1.23, v_d=5.67, h_d=3.45)
+COT = ["Understand the environment", "Evaluate the horizon N", "Q fixed at 1",
+       "Define the desired speed", "Determine the desired headway"]
+
+
+class Env:
+    """Stand-in for perception.environment.EnvironmentDescription."""
+
+    rain, night = True, True
+
+    def text(self) -> str:
+        return ("Weather: rainy; Lighting: night; Road type: urban road; Road condition: wet and slippery; "
+                "Obstacles: parked vehicles")
+
+
+class State:
+    t = 5.0
+
+    def text(self) -> str:
+        return "Ego vehicle now: speed 4.20 m/s"
+
+
+def test_initial_prompt_has_memory_image_environment_state_cot_and_format():
+    p = PromptGenerator().initial(MEM, Env(), State(), image="frame.jpg", memory_note="rain: yes")
+    u = p.user
+    for x in ("3.21", "0.77", "7.89", "2.34", "N = 11"):
+        assert x in u
+    assert "image from the front camera is attached" in u
+    assert Env().text() in u and "speed 4.20 m/s" in u
+    steps = [u.index(s) for s in COT]
+    assert steps == sorted(steps)  # the five steps, in order
+    for key in ('"N"', '"Q"', '"R"', '"Q_h"', '"v_d"', '"h_d"', '"reasoning"'):
+        assert key in u
+    assert "5-30" in u and "[0.5, 5]" in u and "(0, 10]" in u and "[0, 20]" in u
+    assert p.image == "frame.jpg" and p.kind == "initial" and len(p.sha256) == 64
+    assert "θ = [N, Q, R, Q_h, v_d, h_d]" in p.system
+
+
+def test_ablations_drop_memory_or_environment():
+    no_mem = PromptGenerator(include_memory=False).initial(MEM, Env(), State())
+    assert not any(x in no_mem.user for x in ("3.21", "0.77", "7.89", "2.34", "Reference memory"))
+    assert Env().text() in no_mem.user
+    no_env = PromptGenerator(include_environment=False).initial(MEM, Env(), State())
+    assert "Weather" not in no_env.user and "Environment description" not in no_env.user
+    assert "3.21" in no_env.user
+    # no image → no claim that one is attached; a different prompt has a different hash
+    assert "attached" not in no_env.user
+    assert no_mem.sha256 != no_env.sha256
+
+
+def test_update_prompt_has_previous_theta_and_no_memory():
+    p = PromptGenerator().update(Env(), State(), PREV, image="f.jpg")
+    for x in ("4.56", "1.23", "5.67", "3.45", "N = 13"):
+        assert x in p.user
+    assert "3.21" not in p.user and "Reference memory" not in p.user
+    assert Env().text() in p.user and "attached" in p.user and p.kind == "update"
+    assert all(s in p.user for s in COT)
+
+
+def test_prompt_hash_is_deterministic():
+    g = PromptGenerator()
+    assert g.initial(MEM, Env(), State()).sha256 == g.initial(MEM, Env(), State()).sha256
+    assert g.initial(MEM, Env(), State()).sha256 != g.initial(PREV, Env(), State()).sha256
+
+
+def test_edited_template_dir_is_used(tmp_path):
+    d = tmp_path / "prompts"
+    shutil.copytree(DEFAULT_TEMPLATE_DIR, d)
+    (d / "cot.j2").write_text("MY EDITED STEPS. Reply {\"N\": ...} with v_max={{ v_max | num }}")
+    p = PromptGenerator(d, v_max=15.0).initial(MEM, Env(), State())
+    assert "MY EDITED STEPS" in p.user and "v_max=15" in p.user
+    assert "Evaluate the horizon N" not in p.user
+
+
+def test_missing_template_dir_or_file_is_a_clear_error(tmp_path):
+    with pytest.raises(PromptTemplateError, match="nowhere"):
+        PromptGenerator(tmp_path / "nowhere")
+    d = tmp_path / "prompts"
+    shutil.copytree(DEFAULT_TEMPLATE_DIR, d)
+    (d / "update.j2").unlink()
+    with pytest.raises(PromptTemplateError, match="update.j2"):
+        PromptGenerator(d)
+    (d / "update.j2").write_text("{{ not_a_variable }}")
+    with pytest.raises(PromptTemplateError, match="not_a_variable"):
+        PromptGenerator(d).update(Env(), State(), PREV)
+    (d / "action.j2").unlink()
+    with pytest.raises(PromptTemplateError, match="action.j2"):
+        PromptGenerator(d).action(MEM, None, State())
+
+
+def test_action_prompt_asks_for_six_positions():
+    p = PromptGenerator().action(MEM, None, State())
+    assert '"s"' in p.user and "+0.5" in p.user and "+3 s" in p.user and p.image is None
+    assert "7.89" in p.user  # memory v_d as a reference
+
+
+# ---------------------------------------------------------------------------------------------
+# scene encoder
+# ---------------------------------------------------------------------------------------------
+
+
+def _ctx(t_now: float, lead=None, stop=np.nan):
+    t = np.arange(0.0, t_now + 1e-9, 0.1)
+    s = 2.0 * t + 0.5 * 0.3 * t**2
+    v = 2.0 + 0.3 * t
+    a = np.full_like(t, 0.3)
+    track = SimpleNamespace(instance_token="car1", t=np.array([0.0, 10.0]), v=np.array([5.0, 3.0]))
+    scene = SimpleNamespace(obstacles=(track,), tags=SceneTags())
+    return SimpleNamespace(t=float(t[-1]), history={"t": t, "s": s, "v": v, "a": a}, lead=lead,
+                           stop_line_gap=stop, scene=scene)
+
+
+def test_scene_encoder_takes_the_last_samples_and_renders_units():
+    lead = ObstacleView("car1", "vehicle", rear=50.0, v=4.0, gap=12.345)
+    st = encode_scene(_ctx(6.0, lead, stop=23.456))
+    assert isinstance(st, SceneState)
+    assert [round(e.t, 6) for e in st.ego] == [4.0, 4.5, 5.0, 5.5, 6.0]  # the last 2 s, not the first
+    assert st.ego[-1].v == pytest.approx(2.0 + 0.3 * 6.0)
+    assert st.ego[2].s == pytest.approx(2.0 * 5 + 0.15 * 25)
+    assert st.leader.gap == pytest.approx(12.345) and st.leader.a == pytest.approx(-0.2)
+    assert st.leader.a_estimated and st.stop_line_gap == pytest.approx(23.456)
+    txt = st.text()
+    assert "12.35 m" in txt and "4.00 m/s" in txt and "-0.20 m/s²" in txt and "23.46 m" in txt
+    assert "t-2.0 s" in txt and "now" in txt and "+0.30 m/s²" in txt
+    d = st.as_dict()
+    assert len(d["ego"]) == 5 and d["leader"]["v"] == 4.0 and d["stop_line_gap"] == pytest.approx(23.456)
+
+
+def test_scene_encoder_young_run_no_leader_no_stop_line():
+    st = encode_scene(_ctx(1.0))
+    assert [round(e.t, 6) for e in st.ego] == [0.0, 0.5, 1.0]
+    assert st.leader is None and st.stop_line_gap is None and st.notes
+    txt = st.text()
+    assert "Preceding vehicle: none" in txt and "Stop line: none" in txt
+
+
+def test_scene_encoder_unknown_leader_acceleration_is_zero_with_a_note():
+    st = encode_scene(_ctx(3.0, ObstacleView("ped9", "crossing", rear=10.0, v=0.0, gap=5.0)))
+    assert st.leader.a == 0.0 and not st.leader.a_estimated
+    assert any("assumed 0" in n for n in st.notes) and "assumed 0" in st.text()
+
+
+def test_generator_pickles_for_process_workers(tmp_path):
+    import pickle
+
+    g = PromptGenerator(include_memory=False, v_max=15.0)
+    g2 = pickle.loads(pickle.dumps(g))
+    assert g2.initial(MEM, Env(), State()).sha256 == g.initial(MEM, Env(), State()).sha256
+    assert not g2.include_memory and g2.v_max == 15.0
