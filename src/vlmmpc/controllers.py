@@ -52,4 +52,25 @@ class MemoryMPC:
         return simulate(scene, theta, FixedParamsPolicy(), mpc=self.mpc, cfg=self.sim, bank=self._bank)
 
 
-CONTROLLERS = {"real_world": RealWorld, "mpc": MemoryMPC}
+@dataclass
+class UpperLayerMPC:
+    """An MPC driven by an upper-layer policy (``vlm_mpc``, ``llm_mpc`` and the ablations):
+    the memory θ̄ of the scene's cell is in force until the policy's first answer arrives."""
+
+    memory: ReferenceMemory
+    policy: object
+    mpc: MPCConfig
+    sim: SimConfig
+    name: str = "vlm_mpc"
+
+    def __post_init__(self) -> None:
+        self._bank = MPCBank(self.mpc)
+
+    def run(self, scene: Scene) -> SimResult:
+        theta = self.memory.lookup(scene.tags)
+        return simulate(scene, theta, self.policy, mpc=self.mpc, cfg=self.sim, bank=self._bank)
+
+
+CONTROLLERS = {"real_world": RealWorld, "mpc": MemoryMPC, "vlm_mpc": UpperLayerMPC,
+               "llm_mpc": UpperLayerMPC, "vlm_mpc_no_memory": UpperLayerMPC,
+               "vlm_mpc_no_env": UpperLayerMPC}

@@ -25,7 +25,7 @@ from pydantic import Field, field_validator
 from vlmmpc import metrics as M
 from vlmmpc.config import ConfigError, ScenesConfig, _Model
 from vlmmpc.control.mpc import MPCConfig
-from vlmmpc.controllers import CONTROLLERS, MemoryMPC, RealWorld
+from vlmmpc.controllers import CONTROLLERS, MemoryMPC, RealWorld, UpperLayerMPC
 from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
@@ -68,6 +68,43 @@ class ExecutorSection(_Model):
     workers: int = Field(2, ge=1)
 
 
+class VLMSection(_Model):
+    """The upper layer's model. ``backend``: llamacpp (embedded, offline; ``model_path`` a GGUF,
+    default the packaged SmolLM2), openai (any OpenAI-compatible server: ``base_url``, ``model``,
+    API key from the env var ``api_key_env``), ollama (native API). Sampling: temperature 0 and a
+    seed by default. ``cache``: SQLite response cache (``default`` = under $VLMMPC_CACHE or
+    ~/.cache/vlmmpc; ``none`` to disable)."""
+
+    backend: Literal["llamacpp", "openai", "ollama"] = "llamacpp"
+    model: str = ""
+    model_path: Path | None = None
+    base_url: str = "http://127.0.0.1:8080/v1"
+    api_key_env: str | None = None
+    structured: Literal["json_schema", "json_object", "none"] = "json_schema"
+    temperature: float = Field(0.0, ge=0)
+    seed: int = 0
+    max_tokens: int = Field(256, ge=16)
+    timeout_s: float = Field(60.0, gt=0)
+    retries: int = Field(2, ge=0)
+    clamp: bool = False
+    send_image: bool = True
+    cache: str = "default"
+    n_ctx: int = Field(4096, ge=512)
+
+
+class EnvironmentSection(_Model):
+    """E_t: ``kind`` clip (open_clip ViT-B-32; ``pretrained`` tag or ``checkpoint`` file) or
+    scene_tags; ``fallback: scene_tags`` renders the ground-truth tags when CLIP weights are
+    unavailable (the manifest and report then say "E_t from scene tags")."""
+
+    kind: Literal["clip", "scene_tags"] = "clip"
+    model: str = "ViT-B-32"
+    pretrained: str = "openai"
+    checkpoint: Path | None = None
+    cache_dir: Path | None = None
+    fallback: Literal["none", "scene_tags"] = "none"
+
+
 class ControllerSpec(_Model):
     """One controller to run. ``name``: a registered controller; ``label``: column name in the
     tables (default: the name)."""
@@ -95,8 +132,12 @@ class RunConfig(_Model):
     controllers: list[ControllerSpec] = Field(
         default_factory=lambda: [ControllerSpec(name="real_world"), ControllerSpec(name="mpc")])
     memory: Path = DEFAULT_MEMORY
+    memory_key: Literal["ground_truth", "perceived"] = "ground_truth"
     mpc: MPCSection = MPCSection()
     sim: SimSection = SimSection()
+    vlm: VLMSection = VLMSection()
+    environment: EnvironmentSection = EnvironmentSection()
+    prompts: Path | None = None
     executor: ExecutorSection = ExecutorSection()
     out_dir: Path | None = None
     seed: int = 0
@@ -126,12 +167,74 @@ def build_controllers(cfg: RunConfig) -> dict[str, object]:
     if not any(s.name == "real_world" for s in specs):
         specs.insert(0, ControllerSpec(name="real_world"))
     out = {}
+    upper = None
     for spec in specs:
         if spec.name == "real_world":
             out[spec.key] = RealWorld(sim=sim, name=spec.key)
         elif spec.name == "mpc":
             out[spec.key] = MemoryMPC(memory=memory, mpc=mpc, sim=sim, name=spec.key)
+        else:
+            if upper is None:
+                upper = UpperLayerFactory(cfg)
+            out[spec.key] = UpperLayerMPC(memory=memory, policy=upper.policy(spec.name, spec.key, memory),
+                                          mpc=mpc, sim=sim, name=spec.key)
     return out
+
+
+class UpperLayerFactory:
+    """Builds the VLM client (with its response cache), the E_t encoder and the prompt
+    generators once per process, and a policy per controller."""
+
+    def __init__(self, cfg: RunConfig):
+        from vlmmpc.perception.environment import make_environment_encoder
+
+        self.cfg = cfg
+        self.client = make_client(cfg.vlm)
+        env = cfg.environment
+        kwargs = {"model_name": env.model, "pretrained": env.pretrained, "checkpoint": env.checkpoint,
+                  "cache_dir": env.cache_dir}
+        self.env_encoder = make_environment_encoder(env.kind, fallback=env.fallback, **(kwargs if env.kind == "clip" else {}))
+
+    def policy(self, kind: str, label: str, memory: ReferenceMemory):
+        from vlmmpc.policies import LLMMPCPolicy, VLMMPCPolicy
+        from vlmmpc.prompting.generator import PromptGenerator
+
+        v, sim = self.cfg.vlm, self.cfg.sim
+        common = dict(retries=v.retries, v_max=self.cfg.mpc.v_max, clamp=v.clamp,
+                      structured=v.structured != "none", temperature=v.temperature, seed=v.seed,
+                      max_tokens=v.max_tokens, timeout_s=v.timeout_s, name=label)
+        no_mem, no_env = kind == "vlm_mpc_no_memory", kind == "vlm_mpc_no_env"
+        gen = PromptGenerator(self.cfg.prompts, include_memory=not no_mem, include_environment=not no_env,
+                              v_max=self.cfg.mpc.v_max, upper_dt=sim.upper_dt)
+        if kind == "llm_mpc":
+            return LLMMPCPolicy(self.client, gen, memory, **common)
+        return VLMMPCPolicy(self.client, gen, None if no_env else self.env_encoder,
+                            None if no_mem else memory, memory_key=self.cfg.memory_key,
+                            update_interval=sim.upper_dt, send_image=v.send_image, **common)
+
+
+def make_client(v: VLMSection):
+    """The configured backend, wrapped in the SQLite response cache unless ``cache: none``."""
+    if v.backend == "llamacpp":
+        from vlmmpc.vlm.llamacpp import LlamaCppClient
+
+        client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed)
+    elif v.backend == "openai":
+        from vlmmpc.vlm.openai_compat import OpenAICompatClient
+
+        client = OpenAICompatClient(v.base_url, v.model, api_key_env=v.api_key_env, timeout_s=v.timeout_s,
+                                    structured=v.structured)
+    else:
+        from vlmmpc.vlm.ollama import OllamaClient
+
+        client = OllamaClient(v.base_url, v.model, timeout_s=v.timeout_s)
+    if v.cache == "none":
+        return client
+    from vlmmpc.data.cache import default_cache_dir
+    from vlmmpc.vlm.cache import CachedClient, ResponseCache
+
+    path = default_cache_dir().parent / "vlm_responses.sqlite" if v.cache == "default" else Path(v.cache)
+    return CachedClient(client, ResponseCache(path))
 
 
 def pet_paper_of_run(scene: Scene, traj: pd.DataFrame) -> float:
@@ -169,6 +272,14 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
         row["collision_time"] = res.collisions[0]["t"]
         row["collision_speed"] = res.collisions[0]["speed"]
         row["collision_object"] = res.collisions[0]["object"]
+    made = [c for c in res.calls if not c.get("skipped")]
+    row["n_calls"] = len(made)
+    row["calls_skipped_busy"] = len(res.calls) - len(made)
+    if made:
+        row["calls_valid_first"] = int(sum(bool(c.get("valid_first")) for c in made))
+        row["calls_valid"] = int(sum(bool(c.get("valid")) for c in made))
+        row["calls_fallback"] = int(sum(bool(c.get("fallback")) for c in made))
+        row["latency_mean_s"] = float(np.mean([c["latency"] for c in made]))
     row["solver_failures"] = int(res.solver_failures)
     row["n_steps"] = int(len(tr))
     st = tr["solve_time_ms"] if "solve_time_ms" in tr else pd.Series(dtype=float)
@@ -272,7 +383,9 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     if not scenes:
         raise DataError("no scenes to run: check scenes.names and the dataset (`vlmmpc scenes`)")
     controllers = build_controllers(cfg)  # validates the memory and controllers up front
-    manifest = {"name": cfg.name, "config_hash": h, "status": "running", "config": json.loads(cfg.model_dump_json()),
+    env_notes = sorted({str(getattr(getattr(c.policy, "env_encoder", None), "manifest_note", "") or "")
+                        for c in controllers.values() if isinstance(c, UpperLayerMPC)} - {""})
+    manifest = {"environment_note": "; ".join(env_notes), "name": cfg.name, "config_hash": h, "status": "running", "config": json.loads(cfg.model_dump_json()),
                 "versions": versions(), "git_sha": git_sha(), "seed": cfg.seed, "started": started,
                 "n_scenes": len(scenes), "controllers": list(controllers), "memory": str(cfg.memory),
                 "scenes": [{"name": s.name, "token": s.token, "source": s.source} for s in scenes]}
@@ -310,6 +423,7 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
             _atomic_write_bytes(traj_path, lambda p: tr.to_parquet(p, index=False))
             row = metrics_row(scene, key, res)
             row["config_hash"] = h
+            row["calls"] = res.calls
             _atomic_write_bytes(row_path, lambda p: p.write_text(json.dumps(row, default=_json_default)))
             results[(k, key)] = row
             done += 1
@@ -318,14 +432,28 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     if errors:
         raise RuntimeError("runs failed for: " + "; ".join(errors))
     rows = [results[(k, key)] for k in range(len(scenes)) for key in controllers]
-    df = pd.DataFrame(rows).drop(columns=["config_hash"], errors="ignore")
-    df.to_csv(out / "metrics.csv", index=False)
+    df = _write_tables_of_rows(out, rows)
     manifest.update(status="complete", wall_s=round(time.perf_counter() - t0, 3),
                     finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
     _write_manifest(out, manifest)
     from vlmmpc.report import write_report
 
     write_report(out, df, list(controllers), scenes)
+    return df
+
+
+def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
+    """metrics.csv and calls.csv (one row per upper-layer call) from stored result rows."""
+    calls = [{"scene_name": r["scene_name"], "controller": r["controller"], **c}
+             for r in rows for c in r.get("calls", [])]
+    df = pd.DataFrame([{k: v for k, v in r.items() if k != "calls"} for r in rows])
+    df = df.drop(columns=["config_hash"], errors="ignore")
+    df.to_csv(out / "metrics.csv", index=False)
+    calls_path = out / "calls.csv"
+    if calls:
+        pd.DataFrame(calls).to_csv(calls_path, index=False)
+    elif calls_path.exists():
+        calls_path.unlink()
     return df
 
 
@@ -348,8 +476,7 @@ def rebuild_report(out: Path) -> pd.DataFrame:
     if not rows:
         raise DataError(f"{out}/results holds no finished result yet")
     missing = len(man["scenes"]) * len(man["controllers"]) - len(rows)
-    df = pd.DataFrame(rows).drop(columns=["config_hash"], errors="ignore")
-    df.to_csv(out / "metrics.csv", index=False)
+    df = _write_tables_of_rows(out, rows)
     write_report(out, df, man["controllers"], None, incomplete=missing)
     return df
 

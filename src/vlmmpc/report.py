@@ -172,6 +172,7 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
             lines += [T.to_markdown(paper[stem], title=f"### {published[stem]}", row_label=label), ""]
     if fig7 is not None:
         lines += ["## Fig. 7", "", f"![v–a distributions]({fig7.relative_to(out)})", ""]
+    lines += upper_layer_section(out, order)
     lines += ["## Files", "", "- `metrics.csv` — one row per scene × controller",
               "- `results/*.json` — each scene × controller result, written atomically as it finished",
               "- `trajectories/*.parquet` — control-rate trajectories (t, s, v, a, u, θ, gap, "
@@ -238,3 +239,95 @@ def markdown_to_html(text: str, base: Path, *, title: str) -> str:
              "text-align:right}th{background:#f3f3f3}img{max-width:100%}code{background:#f3f3f3}")
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{style}</style></head><body>" + "\n".join(out) + "</body></html>")
+
+
+def completion_table(calls, controllers: list[str]):
+    """TABLE 6/7: per controller and model, the share of calls valid on the first attempt, the
+    share of scenes whose every call was valid (after retries), fallbacks and latency."""
+    import pandas as pd
+
+    from vlmmpc import metrics as M
+
+    rows = []
+    made = calls[calls.get("skipped").isna()] if "skipped" in calls else calls
+    for (ctl, model), g in made.groupby(["controller", "model"], sort=False):
+        per_scene = {s: list(gs["valid"].astype(bool)) for s, gs in g.groupby("scene_name")}
+        comp = M.completion_summary(list(g["valid_first"].astype(bool)), per_scene)
+        lat = M.latency_summary(g["latency"].astype(float))
+        rows.append({"controller": ctl, "model": f"{g['backend'].iloc[0]}:{model}", "calls": len(g),
+                     "valid first attempt (%)": 100 * comp["call_completion"],
+                     "scenes all valid (%)": 100 * comp["scene_completion"],
+                     "fallbacks": comp["fallbacks"], "cached": int(g["cached"].astype(bool).sum()),
+                     "latency mean (s)": lat["mean"], "median (s)": lat["median"], "p95 (s)": lat["p95"]})
+    df = pd.DataFrame(rows)
+    if len(df):
+        df["_o"] = df["controller"].map({c: i for i, c in enumerate(controllers)})
+        df = df.sort_values("_o").drop(columns="_o").set_index("controller")
+    return df
+
+
+def plot_latency(calls, path: Path, *, title: str) -> Path:
+    """Figs. 8–9: response-time histograms per controller/model."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = calls[calls.get("skipped").isna()] if "skipped" in calls else calls
+    groups = list(made.groupby(["controller", "model"], sort=False))
+    fig, axes = plt.subplots(1, max(len(groups), 1), figsize=(4.2 * max(len(groups), 1), 3.3), squeeze=False,
+                             sharey=True, layout="constrained")
+    for ax, ((ctl, model), g) in zip(axes[0], groups):
+        lat = g["latency"].astype(float).to_numpy()
+        ax.hist(lat, bins=min(30, max(5, len(lat) // 2)), color="tab:blue", alpha=0.8)
+        ax.axvline(np.mean(lat), color="k", ls="--", lw=1, label=f"mean {np.mean(lat):.2f} s")
+        ax.set_title(f"{ctl}\n{model}", fontsize=9)
+        ax.set_xlabel("response time (s)")
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("calls")
+    fig.suptitle(title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def upper_layer_section(out: Path, controllers: list[str]) -> list[str]:
+    """Report lines for the upper layer: TABLE 6/7 completion and Figs. 8/9 (if any calls)."""
+    import json
+
+    import pandas as pd
+
+    from vlmmpc import tables as T
+
+    p = Path(out) / "calls.csv"
+    if not p.is_file():
+        return []
+    calls = pd.read_csv(p)
+    if not len(calls):
+        return []
+    comp = completion_table(calls, controllers)
+    comp.to_csv(Path(out) / "tables" / "table6_completion.csv")
+    md = T.to_markdown(comp, title="### TABLE 6/7 — completion rate and response time per controller and model",
+                       floatfmt=".2f")
+    (Path(out) / "tables" / "table6_completion.md").write_text(md + "\n")
+    lines = ["## Upper layer", ""]
+    man = {}
+    if (Path(out) / "manifest.json").is_file():
+        man = json.loads((Path(out) / "manifest.json").read_text())
+    note = man.get("environment_note")
+    if note:
+        lines += [f"- **{note}**"]
+    lines += ["- every call's rendered prompt, image hash, raw answer, parsed θ, validity, attempts, "
+              "tokens and per-turn latency are in `calls.csv`", "", md, ""]
+    vlm = calls[~calls["controller"].astype(str).str.startswith("llm")]
+    llm = calls[calls["controller"].astype(str).str.startswith("llm")]
+    for sub, stem, title in ((vlm, "fig8_response_time_vlm", "Fig. 8 — response times, image-input controllers"),
+                             (llm, "fig9_response_time_llm", "Fig. 9 — response times, text-only controllers")):
+        if len(sub):
+            f = plot_latency(sub, Path(out) / "figures" / f"{stem}.png", title=title)
+            lines += [f"![{title}]({f.relative_to(out)})", ""]
+    paper = T.paper_numbers()
+    if "table6_completion" in paper:
+        lines += [T.to_markdown(paper["table6_completion"], title="### TABLE 6 as published (paper)"), ""]
+    return lines
