@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import warnings
 
 import pandas as pd
 import pytest
@@ -11,7 +10,7 @@ from typer.testing import CliRunner
 
 from conftest import AUTHORS_DIR
 from vlmmpc.cli import app
-from vlmmpc.config import load_config, ConfigError
+from vlmmpc.config import load_config
 from vlmmpc.experiment import RunConfig
 
 runner = CliRunner()
@@ -90,10 +89,15 @@ def test_bad_run_configs_give_one_clear_message(tmp_path):
 def test_shipped_run_configs_validate():
     from pathlib import Path
 
+    from vlmmpc.calibrate import BuildMemoryConfig
+
+    seen = 0
     for p in sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml")):
         if p.name.startswith("scenes"):
             continue
-        load_config(p, RunConfig)
+        load_config(p, BuildMemoryConfig if p.name.startswith("build_memory") else RunConfig)
+        seen += 1
+    assert seen >= 7
 
 
 def test_process_executor_gives_identical_metrics(synth_root, tmp_path):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import filecmp
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from PIL import Image
 
 from vlmmpc.data.nuscenes import load_scenes
 from vlmmpc.data.scenarios import CELL_SCENARIOS, CELLS, cell_law, make_scenario, simulate_ego
-from vlmmpc.data.synthetic import (GROUND_TRUTH_FILE, MAP_TOKENS, SynthError, _CAN_BLACKLIST,
+from vlmmpc.data.synthetic import (MAP_TOKENS, SynthError, _CAN_BLACKLIST,
                                    generate)
 
 REQUIRED_MAP_KEYS = {"version", "canvas_edge", "node", "polygon", "line", "drivable_area",

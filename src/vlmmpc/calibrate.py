@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from pathlib import Path
 from typing import Callable, Literal
@@ -30,6 +29,7 @@ from pydantic import Field, model_validator
 from vlmmpc.config import ScenesConfig, _Model
 from vlmmpc.control.mpc import MPCBank, MPCConfig
 from vlmmpc.executors import TaskError, run_tasks
+from vlmmpc.fileio import atomic_write_text
 from vlmmpc.experiment import MPCSection, SimSection, _json_default, git_sha, versions
 from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
 from vlmmpc.types import DrivingParams, Scene
@@ -235,10 +235,7 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
             errors.append(f"{sc.name}: {result.message}")
         else:
             result["config_hash"] = h
-            p = cdir / f"{sc.name}.json"
-            tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(result, default=_json_default))
-            os.replace(tmp, p)
+            atomic_write_text(cdir / f"{sc.name}.json", json.dumps(result, default=_json_default))
             rows[sc.token] = result
         done += 1
         if progress is not None:

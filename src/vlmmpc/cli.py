@@ -35,6 +35,22 @@ def _progress() -> Progress:
                     transient=False)
 
 
+def _load_scenes(prog: Progress, scenes_cfg):
+    """The configured scenes, with a progress bar (generation of the synthetic set included)."""
+    from vlmmpc.data.sources import load_configured_scenes
+
+    task = prog.add_task("loading scenes", total=None, item="")
+    out = load_configured_scenes(scenes_cfg, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
+    prog.update(task, total=max(len(out), 1), completed=max(len(out), 1), item="")
+    return out
+
+
+def _print_warnings(caught, *, skip: str = "") -> None:
+    for w in caught:
+        if not skip or skip not in str(w.message):
+            console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
+
+
 @app.callback()
 def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log more.")) -> None:
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
@@ -130,7 +146,6 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         force: bool = typer.Option(False, "--force", help="Redo finished results (default: resume).")) -> None:
     """Run the configured controllers over the configured scenes and write metrics, tables,
     figures, trajectories, manifest.json and report.md. Re-running resumes."""
-    from vlmmpc.data.sources import load_configured_scenes
     from vlmmpc.experiment import RunConfig, RunStoreError, run_experiment
 
     try:
@@ -139,16 +154,11 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             with _progress() as prog:
-                task = prog.add_task("loading scenes", total=None, item="")
-                scenes_ = load_configured_scenes(
-                    cfg.scenes, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
-                prog.update(task, total=max(len(scenes_), 1), completed=max(len(scenes_), 1), item="")
+                scenes_ = _load_scenes(prog, cfg.scenes)
                 task2 = prog.add_task("scene × controller", total=len(scenes_) * len(cfg.controllers), item="")
                 df = run_experiment(cfg, out_dir, scenes=scenes_, force=force,
                                     progress=lambda i, n, nm: prog.update(task2, completed=i, item=nm))
-        for w in caught:
-            if "CAM_FRONT files are missing" not in str(w.message):
-                console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
+        _print_warnings(caught, skip="CAM_FRONT files are missing")
     except (ConfigError, DataError, KeyError, InvalidParamsError, RuntimeError, RunStoreError) as exc:
         _fail(str(exc).strip('"'))
     summary = df.groupby("controller", sort=False).agg(
@@ -187,7 +197,6 @@ def build_memory_cmd(
         set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value.")) -> None:
     """Calibrate the reference memory: fit θ per scene, test factors, merge cells, write memory YAML."""
     from vlmmpc.calibrate import BuildMemoryConfig, build_memory
-    from vlmmpc.data.sources import load_configured_scenes
 
     overrides = list(set_)
     if dataroot is not None:
@@ -200,16 +209,11 @@ def build_memory_cmd(
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             with _progress() as prog:
-                task = prog.add_task("loading scenes", total=None, item="")
-                scenes_ = load_configured_scenes(
-                    cfg.scenes, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
-                prog.update(task, total=max(len(scenes_), 1), completed=max(len(scenes_), 1), item="")
+                scenes_ = _load_scenes(prog, cfg.scenes)
                 task2 = prog.add_task(f"fitting θ ({cfg.calibration.budget} evals/scene)", total=len(scenes_), item="")
                 res = build_memory(cfg, folder, memory_path=out, force=force, scenes=scenes_,
                                    progress=lambda i, n, nm: prog.update(task2, completed=i, item=nm))
-        for w in caught:
-            if "CAM_FRONT files are missing" not in str(w.message):
-                console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
+        _print_warnings(caught, skip="CAM_FRONT files are missing")
     except (ConfigError, DataError, InvalidParamsError, RuntimeError) as exc:
         _fail(str(exc))
     mem = res["memory"]
@@ -224,7 +228,7 @@ def build_memory_cmd(
     for d in res["dropped"]:
         console.print(f"[yellow]dropped[/] {d}", highlight=False, soft_wrap=True)
     for e in mem.meta.get("empty_cells", []):
-        console.print(f"[yellow]empty cell[/] {e} (no usable scene; not in the memory)", highlight=False)
+        console.print(f"[yellow]empty cell[/] {e} (no usable scene; not in the memory)", highlight=False, soft_wrap=True)
     if res["authors"] is not None:
         Console(width=None if sys.stdout.isatty() else 150).print(res["authors"].to_string(index=False))
     console.print(f"calibration: {folder / 'calibration.csv'}; figures: {folder / 'figures'}")

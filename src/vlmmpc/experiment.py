@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import platform
 import subprocess
 import sys
@@ -28,6 +27,7 @@ from vlmmpc.control.mpc import MPCConfig
 from vlmmpc.controllers import CONTROLLERS, MemoryMPC, RealWorld, UpperLayerMPC
 from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
+from vlmmpc.fileio import atomic_write
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
 from vlmmpc.sim import SimConfig, SimResult
 from vlmmpc.types import Scene
@@ -288,17 +288,6 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     return row
 
 
-def _atomic_write_bytes(path: Path, write: Callable[[Path], None]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
@@ -351,7 +340,7 @@ def _read_result(row_path: Path, traj_path: Path, config_hash: str) -> dict | No
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
-    _atomic_write_bytes(out / "manifest.json",
+    atomic_write(out / "manifest.json",
                         lambda p: p.write_text(json.dumps(manifest, indent=1, default=_json_default)))
 
 
@@ -420,11 +409,11 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
             tr = res.trajectory.copy()
             tr.insert(0, "controller", key)
             tr.insert(0, "scene_name", scene.name)
-            _atomic_write_bytes(traj_path, lambda p: tr.to_parquet(p, index=False))
+            atomic_write(traj_path, lambda p: tr.to_parquet(p, index=False))
             row = metrics_row(scene, key, res)
             row["config_hash"] = h
             row["calls"] = res.calls
-            _atomic_write_bytes(row_path, lambda p: p.write_text(json.dumps(row, default=_json_default)))
+            atomic_write(row_path, lambda p: p.write_text(json.dumps(row, default=_json_default)))
             results[(k, key)] = row
             done += 1
             if progress is not None:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vlmmpc.fileio import atomic_write
 from vlmmpc.types import EgoGeometry, FrenetPath, ObstacleTrack, Scene, SceneTags, StopLine
 
 CACHE_FORMAT = 1
@@ -52,17 +53,6 @@ def dataset_key(dataroot: Path, version: str, settings: dict) -> str:
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def save_scene(scene: Scene, path: Path) -> None:
     """Write one scene as ``.npz`` (no pickles: arrays plus a JSON metadata string)."""
     arrays = {k: np.asarray(getattr(scene, k)) for k in _SCENE_ARRAYS}
@@ -88,7 +78,7 @@ def save_scene(scene: Scene, path: Path) -> None:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
 
-    _atomic_write(path, write)
+    atomic_write(path, write)
 
 
 def load_scene(path: Path) -> Scene:
@@ -126,7 +116,7 @@ class SceneCache:
             return None
 
     def write_index(self, index: dict) -> None:
-        _atomic_write(self.index_path, lambda tmp: tmp.write_text(json.dumps(index, indent=1)))
+        atomic_write(self.index_path, lambda tmp: tmp.write_text(json.dumps(index, indent=1)))
 
     def scene_path(self, token: str) -> Path:
         return self.dir / f"{token}.npz"

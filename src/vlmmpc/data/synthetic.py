@@ -28,6 +28,7 @@ import numpy as np
 
 from vlmmpc.data.scenarios import (CELL_SCENARIOS, CELLS, ObjectScript, Scenario,
                                    cell_law, make_scenario, simulate_ego)
+from vlmmpc.fileio import atomic_write_text
 from vlmmpc.types import EgoGeometry
 
 LOCATIONS = ["singapore-onenorth", "boston-seaport", "singapore-queenstown",
@@ -274,7 +275,6 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
     numbers = _scene_numbers(n_scenes)
     truth_scenes = []
     n_images = 0
-    cam_dir = root / "samples" / "CAM_FRONT"
     (root / "can_bus").mkdir(parents=True, exist_ok=True)
     if images:
         from vlmmpc.data.render import render_cam_front, save_jpeg
@@ -456,11 +456,7 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
 
 
 def _write_json(path: Path, obj, indent: int | None = None) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(obj, indent=indent, separators=(",", ":") if indent is None else None)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(obj, indent=indent, separators=(",", ":") if indent is None else None))
 
 
 def _write_map_png(path: Path) -> None:
