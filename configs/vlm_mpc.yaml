@@ -13,6 +13,7 @@ scenes:
 controllers:
   - {name: real_world}
   - {name: mpc}
+  - {name: llm_to_action}        # the LLM plans s at +0.5…+3 s every upper_dt, followed without MPC
   - {name: llm_mpc}              # text only, memory, one call at t = 0
   - {name: vlm_mpc}              # image + E_t + memory, every sim.upper_dt
   - {name: vlm_mpc_no_memory}    # ablation: without M

@@ -25,12 +25,21 @@ def test_vlm_controllers_end_to_end_with_a_scripted_model(synth_root, tmp_path, 
                               "--set", "environment.kind=scene_tags"])
     assert res.exit_code == 0, res.output
     df = pd.read_csv(tmp_path / "metrics.csv")
-    assert set(df.controller) == {"real_world", "mpc", "llm_mpc", "vlm_mpc", "vlm_mpc_no_memory", "vlm_mpc_no_env"}
+    assert set(df.controller) == {"real_world", "mpc", "llm_to_action", "llm_mpc", "vlm_mpc",
+                                  "vlm_mpc_no_memory", "vlm_mpc_no_env"}
     calls = pd.read_csv(tmp_path / "calls.csv")
     vlm = calls[calls.controller == "vlm_mpc"]
     assert list(vlm.t_call) == [0.0, 5.0, 10.0, 15.0]
     assert (calls[calls.controller == "llm_mpc"].shape[0]) == 1  # set once at t = 0
     assert vlm.prompt_sha256.notna().all() and vlm.image_sha256.notna().all()
+    # the exact rendered prompt of every call is stored, and it hashes to the recorded hash
+    import hashlib
+
+    first = vlm.iloc[0]
+    assert "chain" in first.prompt_user.lower() or "step" in first.prompt_user.lower()
+    assert len(first.prompt_user) > 200 and isinstance(first.prompt_system, str)
+    text = first.prompt_system + "\x00" + first.prompt_user
+    assert hashlib.sha256(text.encode("utf-8")).hexdigest() == first.prompt_sha256
     tr = pd.read_parquet(next((tmp_path / "trajectories").glob("*__vlm_mpc.parquet")))
     # the first answer takes effect after its latency; the memory θ̄ is in force before it
     assert (tr.loc[tr.t < 1.2 - 1e-9, "v_d"] == 6.44).all() and (tr.loc[tr.t >= 1.3, "v_d"] == 5.0).any()
@@ -55,3 +64,20 @@ def test_embedded_llamacpp_backend_answers_json():
     assert r1.text == r2.text  # temperature 0 and a seed: deterministic
     assert r1.latency_s > 0 and r1.completion_tokens and not r1.image_sent
     assert r1.text.lstrip().startswith("{")  # the JSON-schema grammar constrains the output
+
+
+def test_llm_to_action_follows_its_plan_without_the_mpc(synth_root, tmp_path, monkeypatch):
+    # the plan: 2 m per 0.5 s ahead of the ego, i.e. 4 m/s, re-planned every 5 s
+    plan = json.dumps({"s": [2.0, 4.0, 6.0, 8.0, 10.0, 12.0]})
+    monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([plan], latency_s=0.5, cycle=True))
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+                              "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0796]",
+                              "--set", "controllers=[{name: llm_to_action}]", "--set", "environment.kind=scene_tags"])
+    assert res.exit_code == 0, res.output
+    tr = pd.read_parquet(next((tmp_path / "trajectories").glob("*__llm_to_action.parquet")))
+    assert (tr.loc[tr.t < 0.5 - 1e-9, "solver_status"] != "plan").all()  # MPC with θ̄ until it arrives
+    assert (tr.loc[tr.t >= 0.5, "solver_status"] == "plan").all()
+    late = tr[tr.t > 8.0]
+    assert abs(late.v.mean() - 4.0) < 0.3  # tracks the planned 4 m/s
+    calls = pd.read_csv(tmp_path / "calls.csv")
+    assert len(calls[calls.controller == "llm_to_action"]) == 4 and calls.plan.notna().all()

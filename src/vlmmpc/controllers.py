@@ -73,4 +73,4 @@ class UpperLayerMPC:
 
 CONTROLLERS = {"real_world": RealWorld, "mpc": MemoryMPC, "vlm_mpc": UpperLayerMPC,
                "llm_mpc": UpperLayerMPC, "vlm_mpc_no_memory": UpperLayerMPC,
-               "vlm_mpc_no_env": UpperLayerMPC}
+               "vlm_mpc_no_env": UpperLayerMPC, "llm_to_action": UpperLayerMPC}

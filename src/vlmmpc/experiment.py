@@ -208,6 +208,11 @@ class UpperLayerFactory:
                               v_max=self.cfg.mpc.v_max, upper_dt=sim.upper_dt)
         if kind == "llm_mpc":
             return LLMMPCPolicy(self.client, gen, memory, **common)
+        if kind == "llm_to_action":
+            from vlmmpc.policies import LLMToActionPolicy
+
+            common.pop("clamp")
+            return LLMToActionPolicy(self.client, gen, memory, update_interval=sim.upper_dt, **common)
         return VLMMPCPolicy(self.client, gen, None if no_env else self.env_encoder,
                             None if no_mem else memory, memory_key=self.cfg.memory_key,
                             update_interval=sim.upper_dt, send_image=v.send_image, **common)

@@ -6,10 +6,8 @@
   ``include_environment=False`` (``no_env``).
 - :class:`LLMMPCPolicy` — ``llm_mpc``: text only, memory yes, one call at t = 0.
 - :class:`LLMToActionPolicy` — ``llm_to_action``: the LLM plans ego positions at +0.5…+3.0 s.
-  Only the prompt/parse half exists: the plan is returned in ``log["plan"]`` with
-  ``theta=None``. **Still to be wired in ``sim.py``**: a kinematic follower that tracks the
-  planned s(t) (instead of the MPC) between calls — until then this policy, run in
-  :func:`~vlmmpc.sim.simulate`, leaves the memory θ̄ in force.
+  The plan goes back as ``UpperLayerAnswer.plan`` (and into ``log["plan"]``); the simulator
+  follows it kinematically, without the MPC, once it takes effect.
 
 Every call returns an :class:`~vlmmpc.sim.UpperLayerAnswer` whose ``latency`` is the total
 latency of all its turns (measured, or recorded for cached answers) and whose ``log`` is one
@@ -31,6 +29,8 @@ import math
 import re
 from pathlib import Path
 from typing import Any, Literal, Protocol, Sequence
+
+import numpy as np
 
 from vlmmpc.memory import ReferenceMemory
 from vlmmpc.perception.scene_encoder import SceneState, encode_scene
@@ -129,7 +129,8 @@ class _PolicyBase:
         return {
             "policy": self.name, "backend": self.client.name, "model": self.client.model,
             "call_index": int(ctx.call_index), "t": float(ctx.t), "prompt_kind": prompt.kind,
-            "prompt_sha256": prompt.sha256, "image_sha256": img_hash,
+            "prompt_sha256": prompt.sha256, "prompt_system": prompt.system, "prompt_user": prompt.user,
+            "image_sha256": img_hash,
             "image_sent": bool(ans.image_sent and prompt.image is not None),
             "image_note": note, "env_text": env.text() if env is not None else "", "memory_cell": cell,
             "raw_text": ans.raw_text, "valid_first": bool(ans.valid_first), "valid": bool(ans.valid),
@@ -279,8 +280,9 @@ class LLMToActionPolicy(_PolicyBase):
     the plan in ``log["plan"]`` (JSON list, m relative to the ego position at the call),
     ``log["plan_t"]`` (absolute scene times) and ``log["plan_s"]`` (absolute along-path s).
 
-    The kinematic follower that would drive the ego along the plan is **not yet wired in
-    ``sim.py``**: in today's :func:`~vlmmpc.sim.simulate` the MPC keeps the memory θ̄."""
+    The plan also goes back as ``UpperLayerAnswer.plan``; once it takes effect the simulator
+    follows it kinematically without the MPC (``sim._follow_plan``); until the first valid plan
+    the MPC with the memory θ̄ drives."""
 
     def __init__(self, client: VLMClient, generator: PromptGenerator, memory: ReferenceMemory | None = None, *,
                  env_encoder: EnvironmentEncoderLike | None = None, update_interval: float | None = 5.0,
@@ -306,4 +308,7 @@ class LLMToActionPolicy(_PolicyBase):
         row["plan_t"] = json.dumps([round(ctx.t + h, 4) for h in ACTION_HORIZONS]) if plan is not None else ""
         row["plan_s"] = json.dumps([round(s_now + x, 4) for x in plan]) if plan is not None else ""
         row["fallback"] = self._fallback(plan is not None)
-        return UpperLayerAnswer(theta=None, latency=ans.total_latency_s, log=row)
+        waypoints = None
+        if plan is not None:
+            waypoints = (np.array([ctx.t + h for h in ACTION_HORIZONS]), np.array([s_now + x for x in plan]))
+        return UpperLayerAnswer(theta=None, latency=ans.total_latency_s, log=row, plan=waypoints)

@@ -67,6 +67,7 @@ class UpperLayerAnswer:
     theta: DrivingParams | None
     latency: float = 0.0
     log: dict = field(default_factory=dict)
+    plan: tuple[np.ndarray, np.ndarray] | None = None  # LLM-to-Action: (scene times s, path s m)
 
 
 class UpperLayerPolicy(Protocol):
@@ -242,7 +243,8 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         call_times = []
     else:
         call_times = list(np.arange(0.0, grid[-1] + 1e-9, policy.update_interval))
-    pending: tuple[float, DrivingParams | None] | None = None
+    pending: tuple[float, DrivingParams | None, object] | None = None
+    plan = None  # (t, s) waypoints in force (LLM-to-Action): followed without the MPC
     calls: list[dict] = []
     n = len(grid)
     cols = {k: np.full(n, np.nan) for k in ("s", "v", "a", "u", "gap", "obstacle_v", "solve_time_ms")}
@@ -267,6 +269,8 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         if pending is not None and t + 1e-9 >= pending[0]:
             if pending[1] is not None:
                 theta = pending[1]
+            if pending[2] is not None:
+                plan = pending[2]
             pending = None
         if next_call < len(call_times) and t + 1e-9 >= call_times[next_call]:
             if pending is None:
@@ -284,16 +288,21 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
                 effective = float(t) + max(lat, 0.0)
                 row = {"t_call": float(t), "latency": float(ans.latency), "t_effective": effective, **ans.log}
                 new = ans.theta.validated(mpc.v_max) if ans.theta is not None else None
+                new_plan = _plan_from(ans.plan, float(t), s_ego)
                 if lat <= 0:
                     theta = new or theta
+                    plan = new_plan or plan
                 else:
-                    pending = (effective, new)
+                    pending = (effective, new, new_plan)
                 calls.append(row)
             else:
                 calls.append({"t_call": float(t), "skipped": "upper layer busy"})
             next_call += 1
-        limit = prediction_limit(obstacles, theta.N, cfg.dt)
-        out = bank.control(x, theta, limit, gap0=near.gap if near is not None else np.nan)
+        if plan is not None:
+            out = _follow_plan(plan, float(t), x, mpc)
+        else:
+            limit = prediction_limit(obstacles, theta.N, cfg.dt)
+            out = bank.control(x, theta, limit, gap0=near.gap if near is not None else np.nan)
         cols["s"][k], cols["v"][k], cols["a"][k] = x
         cols["u"][k] = out.u
         cols["solve_time_ms"][k] = out.solve_time * 1e3
@@ -329,6 +338,34 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     segs = _leader_segments(grid[:m], ob_id[:m], ob_kind[:m], rears[:m])
     return SimResult(trajectory=traj, collisions=collisions, solver_failures=bank.failures, calls=calls,
                      leader_segments=segs, wall_time=time.perf_counter() - wall0)
+
+
+def _plan_from(plan, t_call: float, s_call: float):
+    """Waypoints (t, s) of an answer, starting at the ego's state at the call."""
+    if plan is None:
+        return None
+    pt, ps = (np.asarray(a, dtype=float) for a in plan)
+    if len(pt) == 0 or not (np.all(np.isfinite(pt)) and np.all(np.isfinite(ps))):
+        return None
+    return np.r_[t_call, pt], np.r_[s_call, ps]
+
+
+def _follow_plan(plan, t: float, x: np.ndarray, mpc: MPCConfig, k_s: float = 1.0, k_v: float = 1.8):
+    """Kinematic tracking of the planned s(t) (LLM-to-Action, no MPC, no obstacle awareness):
+    u = k_s (s_ref − s) + k_v (v_ref − v), clipped to the input bounds; beyond the last waypoint
+    the last planned speed is held."""
+    from vlmmpc.control.mpc import ControlOutput
+
+    pt, ps = plan
+    if t <= pt[-1]:
+        s_ref = float(np.interp(t, pt, ps))
+        k = int(np.clip(np.searchsorted(pt, t, side="right") - 1, 0, len(pt) - 2))
+    else:
+        k = len(pt) - 2
+        s_ref = float(ps[-1] + (ps[-1] - ps[-2]) / max(pt[-1] - pt[-2], 1e-6) * (t - pt[-1]))
+    v_ref = max(float((ps[k + 1] - ps[k]) / max(pt[k + 1] - pt[k], 1e-6)), 0.0)
+    u = float(np.clip(k_s * (s_ref - x[0]) + k_v * (v_ref - x[1]), mpc.u_min, mpc.u_max))
+    return ControlOutput(u=u, status="plan", success=True, fallback="", solve_time=0.0)
 
 
 def _image_at(scene: Scene, t: float) -> str | None:
