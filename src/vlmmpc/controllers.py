@@ -1,13 +1,13 @@
 """Controllers (SPEC §5): each one runs a scene and returns a :class:`~vlmmpc.sim.SimResult`.
 
-``real_world`` replays the log (metrics only); ``mpc`` drives the MPC with the memory θ̄ of
-the scene's cell, fixed for the whole scene. The VLM/LLM controllers plug their upper-layer
-policy into the same simulator.
+``real_world`` replays the log (metrics only); every other controller is an
+:class:`UpperLayerMPC`: ``mpc`` drives the MPC with the memory θ̄ of the scene's cell, fixed for
+the whole scene; the VLM/LLM controllers plug their upper-layer policy into the same simulator.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 from vlmmpc.control.mpc import MPCBank, MPCConfig
@@ -36,32 +36,17 @@ class RealWorld:
 
 
 @dataclass
-class MemoryMPC:
-    """The MPC baseline: θ̄ = M(cell of the scene's ground-truth tags), never updated."""
-
-    memory: ReferenceMemory
-    mpc: MPCConfig
-    sim: SimConfig
-    name: str = "mpc"
-
-    def __post_init__(self) -> None:
-        self._bank = MPCBank(self.mpc)
-
-    def run(self, scene: Scene) -> SimResult:
-        theta = self.memory.lookup(scene.tags)
-        return simulate(scene, theta, FixedParamsPolicy(), mpc=self.mpc, cfg=self.sim, bank=self._bank)
-
-
-@dataclass
 class UpperLayerMPC:
-    """An MPC driven by an upper-layer policy (``vlm_mpc``, ``llm_mpc`` and the ablations):
-    the memory θ̄ of the scene's cell is in force until the policy's first answer arrives."""
+    """An MPC whose θ comes from an upper-layer policy: the memory θ̄ of the scene's cell is in
+    force until the policy's first answer arrives. With the default :class:`FixedParamsPolicy`
+    (never called) this is the ``mpc`` baseline; ``vlm_mpc``, ``llm_mpc``, ``llm_to_action``
+    and the ablations plug their policy in."""
 
     memory: ReferenceMemory
-    policy: object
     mpc: MPCConfig
     sim: SimConfig
-    name: str = "vlm_mpc"
+    policy: object = field(default_factory=FixedParamsPolicy)
+    name: str = "mpc"
 
     def __post_init__(self) -> None:
         self._bank = MPCBank(self.mpc)
@@ -71,6 +56,6 @@ class UpperLayerMPC:
         return simulate(scene, theta, self.policy, mpc=self.mpc, cfg=self.sim, bank=self._bank)
 
 
-CONTROLLERS = {"real_world": RealWorld, "mpc": MemoryMPC, "vlm_mpc": UpperLayerMPC,
+CONTROLLERS = {"real_world": RealWorld, "mpc": UpperLayerMPC, "vlm_mpc": UpperLayerMPC,
                "llm_mpc": UpperLayerMPC, "vlm_mpc_no_memory": UpperLayerMPC,
                "vlm_mpc_no_env": UpperLayerMPC, "llm_to_action": UpperLayerMPC}

@@ -24,7 +24,7 @@ from pydantic import Field, field_validator
 from vlmmpc import metrics as M
 from vlmmpc.config import ConfigError, ScenesConfig, _Model
 from vlmmpc.control.mpc import MPCConfig
-from vlmmpc.controllers import CONTROLLERS, MemoryMPC, RealWorld, UpperLayerMPC
+from vlmmpc.controllers import CONTROLLERS, RealWorld, UpperLayerMPC
 from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
 from vlmmpc.fileio import atomic_write
@@ -172,7 +172,7 @@ def build_controllers(cfg: RunConfig) -> dict[str, object]:
         if spec.name == "real_world":
             out[spec.key] = RealWorld(sim=sim, name=spec.key)
         elif spec.name == "mpc":
-            out[spec.key] = MemoryMPC(memory=memory, mpc=mpc, sim=sim, name=spec.key)
+            out[spec.key] = UpperLayerMPC(memory=memory, mpc=mpc, sim=sim, name=spec.key)
         else:
             if upper is None:
                 upper = UpperLayerFactory(cfg)
