@@ -1,15 +1,16 @@
-"""Tables and figures. So far: the scene summary table and the per-scene figure."""
+"""Scene table and figure, and the run report: paper tables, figures, report.md and report.html."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vlmmpc.types import Scene
 
-if False:  # pragma: no cover - typing only
-    import pandas as pd  # noqa: F401
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def scene_summary(scene: Scene) -> dict:
