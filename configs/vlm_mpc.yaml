@@ -4,7 +4,10 @@
 # sees no image, and its numbers are poor — it exercises the real pipeline, it is not a good
 # driver). E_t: CLIP ViT-B-32 if its weights are available, otherwise — explicitly — the scene's
 # ground-truth tags rendered in the E_t format (the report then says "E_t from scene tags").
-# For GPT-4o or a local LLaVA, see configs/vlm_mpc_gpt4o.yaml and configs/vlm_mpc_llava_ollama.yaml.
+# For GPT-4o or a local LLaVA, see configs/vlm_mpc_gpt4o.yaml, configs/vlm_mpc_llava_ollama.yaml and
+# configs/vlm_mpc_llava_hf.yaml; for a larger model set clamp: false, retries: 2, reasoning: true.
+# One controller alone: configs/llm_mpc.yaml, llm_to_action.yaml, vlm_mpc_no_memory.yaml,
+# vlm_mpc_no_env.yaml (each `base: vlm_mpc.yaml` with its own controllers).
 name: vlm_mpc
 scenes:
   source: synthetic
@@ -25,10 +28,11 @@ vlm:
   model_path: null               # a GGUF file; null = the packaged SmolLM2-135M-Instruct
   temperature: 0.0
   seed: 0
-  max_tokens: 256
+  max_tokens: 128                # the six numbers take ~50 tokens
   timeout_s: 60
-  retries: 2                     # re-asks with the validation error fed back
-  clamp: false                   # true: clamp out-of-range values instead of re-asking
+  retries: 1                     # re-asks with the validation error fed back
+  clamp: true                    # out-of-range values move to the nearest bound (logged in calls.csv)
+  reasoning: false               # no "reasoning" string: a 135M model fills it up to max_tokens
   cache: default                 # SQLite response cache; a re-run replays answers and latencies
 environment:
   kind: clip

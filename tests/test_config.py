@@ -41,3 +41,40 @@ def test_shipped_configs_validate():
     root = Path(__file__).resolve().parents[1] / "configs"
     for p in sorted(root.glob("scenes*.yaml")):
         load_config(p, ScenesFileConfig)
+
+
+def test_base_chain_merges_mappings_and_replaces_lists(tmp_path):
+    from vlmmpc.experiment import RunConfig
+
+    (tmp_path / "a.yaml").write_text("name: a\nvlm: {backend: openai, model: m1, retries: 3}\n"
+                                     "controllers: [{name: real_world}, {name: mpc}, {name: llm_mpc}]\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\nname: b\nvlm: {model: m2}\ncontrollers: [{name: llm_mpc}]\n")
+    cfg = load_config(tmp_path / "b.yaml", RunConfig, ["vlm.retries=0"])
+    assert cfg.name == "b" and cfg.vlm.backend == "openai" and cfg.vlm.model == "m2" and cfg.vlm.retries == 0
+    assert [c.name for c in cfg.controllers] == ["llm_mpc"]  # lists are replaced, not appended
+
+
+def test_base_errors_name_the_file(tmp_path):
+    from vlmmpc.experiment import RunConfig
+
+    (tmp_path / "x.yaml").write_text("base: missing.yaml\n")
+    with pytest.raises(ConfigError, match=r"x\.yaml: base missing\.yaml does not exist"):
+        load_config(tmp_path / "x.yaml", RunConfig)
+    (tmp_path / "c1.yaml").write_text("base: c2.yaml\n")
+    (tmp_path / "c2.yaml").write_text("base: c1.yaml\n")
+    with pytest.raises(ConfigError, match="cycle"):
+        load_config(tmp_path / "c1.yaml", RunConfig)
+    (tmp_path / "y.yaml").write_text("base: [a, b]\n")
+    with pytest.raises(ConfigError, match="base must be a file name"):
+        load_config(tmp_path / "y.yaml", RunConfig)
+
+
+def test_sibling_configs_inherit_the_embedded_default():
+    from vlmmpc.experiment import RunConfig
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    main = load_config(root / "vlm_mpc.yaml", RunConfig)
+    for name in ("llm_mpc", "llm_to_action", "vlm_mpc_no_memory", "vlm_mpc_no_env"):
+        cfg = load_config(root / f"{name}.yaml", RunConfig)
+        assert cfg.name == name and name in [c.name for c in cfg.controllers]
+        assert cfg.vlm == main.vlm and cfg.environment == main.environment and cfg.sim == main.sim

@@ -163,3 +163,25 @@ def test_generator_pickles_for_process_workers(tmp_path):
     g2 = pickle.loads(pickle.dumps(g))
     assert g2.initial(MEM, Env(), State()).sha256 == g.initial(MEM, Env(), State()).sha256
     assert not g2.include_memory and g2.v_max == 15.0
+
+
+def test_reasoning_switch_drops_the_field_from_format_and_schemas():
+    import json
+
+    from vlmmpc.policies import plan_schema
+    from vlmmpc.vlm.base import parse_theta, theta_schema
+
+    with_r = PromptGenerator().initial(MEM, Env(), State())
+    without = PromptGenerator(reasoning=False).initial(MEM, Env(), State())
+    assert '"reasoning"' in with_r.user and '"reasoning"' not in without.user
+    fmt = without.user.strip().splitlines()[-1]
+    assert fmt.startswith('{"N": <integer 5-30>') and fmt.endswith("}")
+    act = PromptGenerator(reasoning=False).action(MEM, Env(), State()).user.strip().splitlines()[-1]
+    assert act.startswith('{"s": [') and '"reasoning"' not in act
+    assert "reasoning" in theta_schema()["properties"] and "reasoning" not in theta_schema(reasoning=False)["properties"]
+    assert "reasoning" not in plan_schema(reasoning=False)["properties"]
+    assert list(theta_schema(reasoning=False)["properties"]) == ["N", "Q", "R", "Q_h", "v_d", "h_d"]
+    # the answer the format describes parses
+    assert parse_theta(json.dumps(MEM.as_dict())) == MEM
+    import pickle
+    assert pickle.loads(pickle.dumps(PromptGenerator(reasoning=False))).reasoning is False

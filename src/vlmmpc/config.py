@@ -151,9 +151,39 @@ def read_yaml(path: Path) -> dict:
     return data
 
 
+def deep_merge(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``: mappings merge key by key, anything else (lists included)
+    is replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_config_yaml(path: Path, _seen: tuple[Path, ...] = ()) -> dict:
+    """A config file with its ``base:`` chain resolved: ``base: vlm_mpc.yaml`` (relative to
+    the file) is read first and this file's keys are merged over it (mappings key by key,
+    lists such as ``controllers`` replaced)."""
+    path = Path(path)
+    data = read_yaml(path)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"config file {path}: base must be a file name, got {base!r}")
+    bpath = (path.parent / base).resolve()
+    if bpath in _seen or bpath == path.resolve():
+        raise ConfigError(f"config file {path}: base {base} makes a cycle "
+                          f"({' -> '.join(str(p) for p in (*_seen, path.resolve(), bpath))})")
+    if not bpath.is_file():
+        raise ConfigError(f"config file {path}: base {base} does not exist (looked for {bpath})")
+    return deep_merge(read_config_yaml(bpath, (*_seen, path.resolve())), data)
+
+
 def load_config(path: Path | None, model: type[BaseModel], overrides: list[str] | None = None):
-    """Read, override and validate a config; raises :class:`ConfigError` with key paths."""
-    data = read_yaml(path) if path is not None else {}
+    """Read (with its ``base:`` chain), override and validate a config; raises
+    :class:`ConfigError` with key paths."""
+    data = read_config_yaml(path) if path is not None else {}
     data = apply_overrides(data, list(overrides or []))
     try:
         return model.model_validate(data)

@@ -88,11 +88,13 @@ class PromptGenerator:
     """Renders the prompts from ``template_dir`` (default ``configs/prompts``).
 
     ``v_max``, ``upper_dt``, ``d0``, ``u_min``, ``u_max`` are stated to the model (they should
-    match the MPC and simulator configuration)."""
+    match the MPC and simulator configuration). ``reasoning``: the answer format (and the JSON
+    schema the policies send with it) starts with a short ``"reasoning"`` string; switch it off
+    for small models, which otherwise ramble in it up to ``max_tokens``."""
 
     def __init__(self, template_dir: str | Path | None = None, *, include_memory: bool = True,
                  include_environment: bool = True, v_max: float = 20.0, upper_dt: float = 5.0,
-                 d0: float = 2.0, u_min: float = -3.5, u_max: float = 3.0):
+                 d0: float = 2.0, u_min: float = -3.5, u_max: float = 3.0, reasoning: bool = True):
         self.template_dir = Path(template_dir) if template_dir is not None else DEFAULT_TEMPLATE_DIR
         if not self.template_dir.is_dir():
             raise PromptTemplateError(f"prompt template directory {self.template_dir} does not exist "
@@ -103,13 +105,14 @@ class PromptGenerator:
                                       f"{', '.join(missing)} (copy them from {DEFAULT_TEMPLATE_DIR})")
         self.include_memory, self.include_environment = include_memory, include_environment
         self.v_max, self.upper_dt, self.d0, self.u_min, self.u_max = v_max, upper_dt, d0, u_min, u_max
+        self.reasoning = reasoning
         self.env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(self.template_dir)),
                                       undefined=jinja2.StrictUndefined, keep_trailing_newline=False,
                                       trim_blocks=True, lstrip_blocks=True, autoescape=False)
         self.env.filters["num"] = num
         self._args = {"template_dir": self.template_dir, "include_memory": include_memory,
                       "include_environment": include_environment, "v_max": v_max, "upper_dt": upper_dt,
-                      "d0": d0, "u_min": u_min, "u_max": u_max}
+                      "d0": d0, "u_min": u_min, "u_max": u_max, "reasoning": reasoning}
 
     def __getstate__(self):  # picklable for process workers (the Jinja environment is rebuilt)
         return dict(self._args)
@@ -127,7 +130,8 @@ class PromptGenerator:
                 "image_attached": image is not None, "v_max": self.v_max, "upper_dt": self.upper_dt,
                 "d0": self.d0, "u_min": self.u_min, "u_max": self.u_max,
                 "b": {"N_min": 5, "N_max": 30, "R_max": 10, "Q_h_max": 10, "h_d_min": 0.5, "h_d_max": 5},
-                "memory": None, "memory_note": None, "theta_prev": None, "horizons": list(ACTION_HORIZONS)}
+                "memory": None, "memory_note": None, "theta_prev": None, "horizons": list(ACTION_HORIZONS),
+                "reasoning": self.reasoning}
 
     def _render(self, name: str, ctx: dict) -> str:
         try:

@@ -162,14 +162,16 @@ def file_sha256(path: str | Path | None) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
-def theta_schema(v_max: float = 20.0) -> dict:
-    """JSON schema of the answer with the SPEC §4 bounds. ``reasoning`` comes first so that a
-    grammar-constrained backend (which emits properties in schema order) reasons before it
-    commits to numbers; it is optional."""
+def theta_schema(v_max: float = 20.0, *, reasoning: bool = True) -> dict:
+    """JSON schema of the answer with the SPEC §4 bounds. ``reasoning`` (optional in the answer)
+    comes first so that a grammar-constrained backend (which emits properties in schema order)
+    reasons before it commits to numbers; ``reasoning=False`` leaves it out of the schema (small
+    models fill it up to ``max_tokens``)."""
+    props: dict = {"reasoning": {"type": "string"}} if reasoning else {}
     return {
         "type": "object",
         "properties": {
-            "reasoning": {"type": "string"},
+            **props,
             "N": {"type": "integer", "minimum": 5, "maximum": 30},
             "Q": {"type": "number", "exclusiveMinimum": 0},
             "R": {"type": "number", "exclusiveMinimum": 0, "maximum": 10},
