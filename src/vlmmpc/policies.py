@@ -82,6 +82,11 @@ class _PolicyBase:
         self.gamma, self.name = gamma, name
         self._had_valid = False
 
+    @property
+    def _reasoning(self) -> bool:
+        """Whether the answer format (rendered by the generator) and the schema carry ``reasoning``."""
+        return bool(getattr(self.generator, "reasoning", True))
+
     # --- inputs -------------------------------------------------------------------------------
 
     def _environment(self, ctx: UpperLayerContext) -> EnvironmentLike | None:
@@ -189,7 +194,7 @@ class VLMMPCPolicy(_PolicyBase):
         if ctx.call_index == 0:
             self._had_valid = False
         prompt, env, cell, note = self.prompt(ctx)
-        ans = ask_theta(self.client, self._request(prompt, theta_schema(self.v_max)), retries=self.retries,
+        ans = ask_theta(self.client, self._request(prompt, theta_schema(self.v_max, reasoning=self._reasoning)), retries=self.retries,
                         v_max=self.v_max, clamp=self.clamp)
         row = self._row(ctx, prompt, ans, env, cell, note)
         row["theta"] = json.dumps([_jnum(x) for x in ans.theta.as_list()]) if ans.theta is not None else ""
@@ -214,10 +219,12 @@ class LLMMPCPolicy(VLMMPCPolicy):
 # ---------------------------------------------------------------------------------------------
 
 
-def plan_schema(n: int = len(ACTION_HORIZONS), v_max: float = 20.0) -> dict:
-    """JSON schema of a waypoint plan: ``{"reasoning"?: str, "s": [n numbers ≥ 0]}``."""
+def plan_schema(n: int = len(ACTION_HORIZONS), v_max: float = 20.0, *, reasoning: bool = True) -> dict:
+    """JSON schema of a waypoint plan: ``{"reasoning"?: str, "s": [n numbers ≥ 0]}`` (without
+    ``reasoning`` when ``reasoning=False``)."""
+    props: dict = {"reasoning": {"type": "string"}} if reasoning else {}
     return {"type": "object",
-            "properties": {"reasoning": {"type": "string"},
+            "properties": {**props,
                            "s": {"type": "array", "items": {"type": "number", "minimum": 0,
                                                             "maximum": float(v_max) * 3.0 + 1.0},
                                  "minItems": n, "maxItems": n}},
@@ -298,7 +305,7 @@ class LLMToActionPolicy(_PolicyBase):
         env = self._environment(ctx)
         mem, cell, mnote = self._memory(ctx, env)
         prompt = self.generator.action(mem, env, state, memory_note=mnote)
-        ans = ask(self.client, self._request(prompt, plan_schema(v_max=self.v_max)),
+        ans = ask(self.client, self._request(prompt, plan_schema(v_max=self.v_max, reasoning=self._reasoning)),
                   lambda text: (parse_plan(text, v_max=self.v_max), []), retries=self.retries)
         row = self._row(ctx, prompt, ans, env, cell, "")
         row["theta"] = ""
