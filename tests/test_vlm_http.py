@@ -1,93 +1,24 @@
 """HTTP backends against a real local server (stdlib http.server on 127.0.0.1, OS-chosen port).
 
-The server implements ``/v1/chat/completions`` (OpenAI format) and ``/api/chat`` (Ollama);
-``server.mode`` switches it between a good answer, a slow one, HTTP 500/503, invalid JSON and
-an Ollama error body. Every wait is bounded.
+The server (tests/_http_fake.py) implements ``/v1/chat/completions`` (OpenAI format) and
+``/api/chat`` (Ollama); ``server.httpd.mode`` switches it between a good answer, a slow one, HTTP
+500/503, invalid JSON and an Ollama error body. Every wait is bounded.
 """
 
 from __future__ import annotations
 
 import base64
-import json
 import socket
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
+from _http_fake import GOOD, FakeServer
 
 from vlmmpc.vlm import (THETA_SCHEMA, OllamaClient, OpenAICompatClient, VLMConfigError, VLMProtocolError,
                         VLMRequest, VLMTimeout, VLMUnavailable, ask_theta)
 
-GOOD = '{"N": 12, "Q": 1, "R": 2.5, "Q_h": 1.5, "v_d": 8.0, "h_d": 2.0}'
 IMG = b"\xff\xd8\xff\xe0 not really a jpeg \x00\x01\x02"
-
-
-class _Handler(BaseHTTPRequestHandler):
-    def log_message(self, *args):  # keep pytest output clean
-        pass
-
-    def _send(self, code: int, body: bytes, ctype="application/json"):
-        self.send_response(code)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
-        self.end_headers()
-        self.wfile.write(body)
-
-    def do_POST(self):  # noqa: N802 - http.server API
-        srv = self.server
-        n = int(self.headers.get("Content-Length", 0))
-        body = json.loads(self.rfile.read(n))
-        srv.requests.append({"path": self.path, "body": body, "headers": dict(self.headers)})
-        mode = srv.mode
-        if mode == "sleep":
-            srv.release.wait(srv.sleep_s)  # bounded; released at teardown
-        if mode == "500":
-            return self._send(500, b'{"error": "internal kaboom"}')
-        if mode == "503":
-            return self._send(503, b'{"error": "Loading model"}')
-        if mode == "badjson":
-            return self._send(200, b"<html>not json</html>", "text/html")
-        if self.path == "/v1/chat/completions":
-            out = {"id": "x", "model": body["model"] + "-served",
-                   "choices": [{"index": 0, "finish_reason": "stop",
-                                "message": {"role": "assistant", "content": srv.answer}}],
-                   "usage": {"prompt_tokens": 321, "completion_tokens": 45, "total_tokens": 366}}
-            if mode == "nochoices":
-                out = {"object": "error"}
-            return self._send(200, json.dumps(out).encode())
-        if self.path == "/api/chat":
-            if mode == "ollama_error":
-                return self._send(200, b'{"error": "model \\"llava\\" not found, try pulling it first"}')
-            out = {"model": body["model"], "message": {"role": "assistant", "content": srv.answer},
-                   "done": True, "done_reason": "stop", "prompt_eval_count": 77, "eval_count": 11}
-            return self._send(200, json.dumps(out).encode())
-        return self._send(404, b'{"error": "no such path"}')
-
-
-class _Server:
-    def __init__(self):
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
-        self.httpd.daemon_threads = True
-        self.httpd.block_on_close = False
-        self.httpd.requests, self.httpd.mode, self.httpd.answer = [], "ok", GOOD
-        self.httpd.release, self.httpd.sleep_s = threading.Event(), 5.0
-        self.port = self.httpd.server_address[1]
-        self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-        self.thread.start()
-        self.alive = True
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def stop(self):
-        if self.alive:
-            self.httpd.release.set()
-            self.httpd.shutdown()
-            self.httpd.server_close()
-            self.thread.join(timeout=5)
-            self.alive = False
+_Server = FakeServer
 
 
 @pytest.fixture()
@@ -152,6 +83,32 @@ def test_openai_text_only_and_json_object_modes(server, image):
     OpenAICompatClient(server.url + "/v1", "m", structured="none").complete(_req())
     assert "response_format" not in server.httpd.requests[-1]["body"]
     assert "Authorization" not in server.httpd.requests[-1]["headers"]
+
+
+def test_json_schema_refused_like_llama_cpp_python_is_resent_as_json_object(server):
+    """llama-cpp-python's server knows only ``text``/``json_object`` (+ ``schema``): HTTP 500 on
+    ``json_schema``. The client resends once in that form and keeps it; other errors are not
+    retried, and OpenAI/vLLM keep getting ``json_schema``."""
+    server.httpd.mode = "reject_json_schema"
+    c = OpenAICompatClient(server.url + "/v1", "m", timeout_s=5)
+    r = c.complete(_req())
+    assert r.text == GOOD and 0 < r.latency_s < 5 and c.schema_format == "json_object_schema"
+    rfs = [q["body"]["response_format"] for q in server.httpd.requests]
+    assert rfs[0]["type"] == "json_schema" and rfs[1] == {"type": "json_object", "schema": THETA_SCHEMA}
+    c.complete(_req())  # learnt: one request
+    assert len(server.httpd.requests) == 3 and server.httpd.requests[2]["body"]["response_format"] == rfs[1]
+    # a server that accepts json_schema never sees the other form
+    server.httpd.mode = "ok"
+    c2 = OpenAICompatClient(server.url + "/v1", "m", timeout_s=5)
+    c2.complete(_req())
+    assert server.httpd.requests[-1]["body"]["response_format"]["type"] == "json_schema"
+    assert c2.schema_format == "json_schema"
+    # an unrelated HTTP 500 is not resent
+    server.httpd.mode = "500"
+    n = len(server.httpd.requests)
+    with pytest.raises(VLMProtocolError, match="kaboom"):
+        OpenAICompatClient(server.url + "/v1", "m", timeout_s=5).complete(_req())
+    assert len(server.httpd.requests) == n + 1
 
 
 def test_missing_api_key_variable_is_named(monkeypatch):

@@ -7,6 +7,12 @@ data URL in the user content array, ``temperature``, ``seed``, ``max_tokens`` an
 servers that cannot enforce every keyword still accept it, or ``json_object``). The answer is
 validated by :mod:`vlmmpc.vlm.base` whatever the server promised.
 
+llama-cpp-python's server (``python -m llama_cpp.server``) rejects ``type: json_schema`` (it
+knows only ``text`` and ``json_object``, with the schema under ``response_format.schema``):
+when a server answers a ``json_schema`` request with an error that names ``json_schema``, the
+client resends it once as ``{"type": "json_object", "schema": ...}`` within the same timeout
+and, if that is accepted, keeps using that form (``schema_format``).
+
 Errors: connection refused/reset, DNS failure, HTTP 502/503/504 → :class:`VLMUnavailable`;
 no answer within the timeout → :class:`VLMTimeout`; any other non-200 status, a body that is
 not JSON or lacks ``choices`` → :class:`VLMProtocolError` with the status and a snippet.
@@ -26,7 +32,7 @@ import urllib.parse
 import urllib.request
 from typing import Literal
 
-from vlmmpc.vlm.base import (VLMConfigError, VLMProtocolError, VLMRequest, VLMResponse, VLMTimeout,
+from vlmmpc.vlm.base import (VLMConfigError, VLMError, VLMProtocolError, VLMRequest, VLMResponse, VLMTimeout,
                              VLMUnavailable, image_b64, image_mime)
 
 Structured = Literal["json_schema", "json_object", "none"]
@@ -163,13 +169,19 @@ class OpenAICompatClient:
         self.use_env_proxy = use_env_proxy
         self.extra_body = dict(extra_body or {})
         self._key = api_key_from_env(api_key_env)
+        #: how a request's JSON schema is sent: ``json_schema`` (OpenAI, vLLM, llama.cpp's
+        #: llama-server) or ``json_object_schema`` (llama-cpp-python's server), learnt on the
+        #: first rejection (see the module docstring)
+        self.schema_format: Literal["json_schema", "json_object_schema"] = "json_schema"
 
     @property
     def url(self) -> str:
         return f"{self.base_url}/chat/completions"
 
-    def body(self, request: VLMRequest) -> dict:
-        """The JSON body sent for ``request`` (exposed for tests and debugging)."""
+    def body(self, request: VLMRequest, schema_format: str | None = None) -> dict:
+        """The JSON body sent for ``request`` (exposed for tests and debugging).
+        ``schema_format``: overrides :attr:`schema_format`."""
+        schema_format = schema_format or self.schema_format
         send_image = bool(self.supports_images and request.image)
         if send_image:
             url = f"data:{image_mime(request.image)};base64,{image_b64(request.image)}"
@@ -183,20 +195,49 @@ class OpenAICompatClient:
                 "temperature": float(request.temperature), "seed": int(request.seed),
                 "max_tokens": int(request.max_tokens), "stream": False}
         if self.structured == "json_schema" and request.json_schema is not None:
-            body["response_format"] = {"type": "json_schema",
-                                       "json_schema": {"name": "answer", "schema": request.json_schema,
-                                                       "strict": False}}
+            if schema_format == "json_object_schema":
+                body["response_format"] = {"type": "json_object", "schema": request.json_schema}
+            else:
+                body["response_format"] = {"type": "json_schema",
+                                           "json_schema": {"name": "answer", "schema": request.json_schema,
+                                                           "strict": False}}
         elif self.structured == "json_object" or (self.structured == "json_schema" and request.json_schema is None):
             body["response_format"] = {"type": "json_object"}
         body.update(self.extra_body)
         return body
 
+    def _rejects_json_schema(self, request: VLMRequest, exc: VLMProtocolError) -> bool:
+        """The server refused ``response_format.type = json_schema`` (llama-cpp-python: HTTP
+        500 with a validation error naming it; others: 400/422)."""
+        return (self.structured == "json_schema" and request.json_schema is not None
+                and self.schema_format == "json_schema" and exc.status in (400, 422, 500)
+                and "json_schema" in str(exc).split(" from ", 1)[-1])
+
     def complete(self, request: VLMRequest) -> VLMResponse:
         body = self.body(request)
         headers = {"Authorization": f"Bearer {self._key}"} if self._key else {}
         timeout = float(request.timeout_s or self.timeout_s)
-        data, latency = post_json(self.url, body, timeout_s=timeout, headers=headers,
-                                  use_env_proxy=self.use_env_proxy)
+        t0 = time.perf_counter()
+        try:
+            data, latency = post_json(self.url, body, timeout_s=timeout, headers=headers,
+                                      use_env_proxy=self.use_env_proxy)
+        except VLMProtocolError as exc:
+            if not self._rejects_json_schema(request, exc):
+                raise
+            # resend as json_object + schema within what is left of the same timeout
+            left = timeout - (time.perf_counter() - t0)
+            if left <= 0:
+                raise _timeout_error(self.url, timeout, t0) from exc
+            try:
+                data, _ = post_json(self.url, self.body(request, "json_object_schema"), timeout_s=left,
+                                    headers=headers, use_env_proxy=self.use_env_proxy)
+            except VLMTimeout as exc2:
+                raise _timeout_error(self.url, timeout, t0) from exc2
+            except VLMError as exc2:
+                exc2.latency_s = time.perf_counter() - t0
+                raise
+            latency = time.perf_counter() - t0
+            self.schema_format = "json_object_schema"
         try:
             choice = data["choices"][0]
             msg = choice.get("message") or {}
