@@ -35,6 +35,21 @@ def _progress() -> Progress:
                     transient=False)
 
 
+def _bar_updater(prog: Progress, task):
+    """A ``progress(done, total, item)`` callback: the first call (the results a resumed run
+    already has) restarts the bar there, so the ETA is timed on the work done in this run only."""
+    first = [True]
+
+    def update(done: int, total: int, item: str) -> None:
+        if first[0]:
+            first[0] = False
+            prog.reset(task, total=total, completed=done, item=item)
+        else:
+            prog.update(task, total=total, completed=done, item=item)
+
+    return update
+
+
 def _load_scenes(prog: Progress, scenes_cfg):
     """The configured scenes, with a progress bar (generation of the synthetic set included)."""
     from vlmmpc.data.sources import load_configured_scenes
@@ -157,7 +172,7 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
                 scenes_ = _load_scenes(prog, cfg.scenes)
                 task2 = prog.add_task("scene × controller", total=len(scenes_) * len(cfg.controllers), item="")
                 df = run_experiment(cfg, out_dir, scenes=scenes_, force=force,
-                                    progress=lambda i, n, nm: prog.update(task2, completed=i, item=nm))
+                                    progress=_bar_updater(prog, task2))
         _print_warnings(caught, skip="CAM_FRONT files are missing")
     except (ConfigError, DataError, KeyError, InvalidParamsError, RuntimeError, RunStoreError) as exc:
         _fail(str(exc).strip('"'))

@@ -12,14 +12,17 @@ import json
 import platform
 import subprocess
 import sys
+import threading
 import time
+import uuid
+from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from vlmmpc import metrics as M
 from vlmmpc.config import ConfigError, ScenesConfig, _Model
@@ -62,10 +65,27 @@ class SimSection(_Model):
 
 
 class ExecutorSection(_Model):
-    """How scenes are spread over workers: ``serial`` or ``process`` (one process per worker)."""
+    """How scenes are spread over workers. ``kind``: ``serial`` (this process), ``process``
+    (``workers`` worker processes) or ``ray`` (Ray tasks: a local Ray with ``workers`` CPUs,
+    or the cluster at ``address``). ``address`` (Ray only): ``auto`` (the cluster this machine
+    belongs to), ``host:6379`` or ``ray://host:10001``; every node needs vlmmpc installed and
+    the data and configs at the same paths. ``concurrency``: scenes per worker whose
+    upper-layer calls may be in flight at once when ``vlm.backend`` is a server (openai,
+    ollama), so the server is kept busy; the embedded llamacpp/hf backends always run one scene
+    per worker. Where the scenes run does not change any result (``config_hash`` leaves this
+    section out)."""
 
-    kind: Literal["serial", "process"] = "serial"
+    kind: Literal["serial", "process", "ray"] = "serial"
     workers: int = Field(2, ge=1)
+    address: str | None = None
+    concurrency: int = Field(4, ge=1)
+
+    @model_validator(mode="after")
+    def _address_is_for_ray(self) -> "ExecutorSection":
+        if self.address is not None and self.kind != "ray":
+            raise ValueError(f"executor.address is set ({self.address!r}) but executor.kind is {self.kind!r}: "
+                             f"`address` joins a Ray cluster and applies to kind: ray only")
+        return self
 
 
 class VLMSection(_Model):
@@ -155,19 +175,24 @@ class RunConfig(_Model):
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
-def build_controllers(cfg: RunConfig) -> dict[str, object]:
-    """The configured controllers by label; ``real_world`` is always present (first) so every
-    table has the logged trajectory to compare with."""
+def _load_memory(cfg: RunConfig) -> ReferenceMemory:
     try:
-        memory = ReferenceMemory.load(cfg.memory)
+        return ReferenceMemory.load(cfg.memory)
     except ConfigError as exc:
         raise ConfigError(f"memory: {exc}") from None
+
+
+def build_controllers(cfg: RunConfig, *, memory: ReferenceMemory | None = None,
+                      upper: "UpperLayerFactory | None" = None) -> dict[str, object]:
+    """The configured controllers by label; ``real_world`` is always present (first) so every
+    table has the logged trajectory to compare with. ``memory`` and ``upper`` (the VLM client and
+    E_t encoder): reuse ones already built (loaded from the config when None)."""
+    memory = memory if memory is not None else _load_memory(cfg)
     mpc, sim = cfg.mpc_config(), cfg.sim_config()
     specs = list(cfg.controllers)
     if not any(s.name == "real_world" for s in specs):
         specs.insert(0, ControllerSpec(name="real_world"))
     out = {}
-    upper = None
     for spec in specs:
         if spec.name == "real_world":
             out[spec.key] = RealWorld(sim=sim, name=spec.key)
@@ -181,19 +206,38 @@ def build_controllers(cfg: RunConfig) -> dict[str, object]:
     return out
 
 
+def make_environment_encoder_of(env: "EnvironmentSection"):
+    """The configured E_t encoder (CLIP, or the scene tags)."""
+    from vlmmpc.perception.environment import make_environment_encoder
+
+    kwargs = {"model_name": env.model, "pretrained": env.pretrained, "checkpoint": env.checkpoint,
+              "cache_dir": env.cache_dir}
+    return make_environment_encoder(env.kind, fallback=env.fallback, **(kwargs if env.kind == "clip" else {}))
+
+
 class UpperLayerFactory:
-    """Builds the VLM client (with its response cache), the E_t encoder and the prompt
-    generators once per process, and a policy per controller."""
+    """Builds the VLM client (with its response cache), the E_t encoder (unless one is given)
+    and the prompt generators once per process, and a policy per controller."""
 
-    def __init__(self, cfg: RunConfig):
-        from vlmmpc.perception.environment import make_environment_encoder
-
+    def __init__(self, cfg: RunConfig, *, env_encoder=None):
         self.cfg = cfg
         self.client = make_client(cfg.vlm)
-        env = cfg.environment
-        kwargs = {"model_name": env.model, "pretrained": env.pretrained, "checkpoint": env.checkpoint,
-                  "cache_dir": env.cache_dir}
-        self.env_encoder = make_environment_encoder(env.kind, fallback=env.fallback, **(kwargs if env.kind == "clip" else {}))
+        self.env_encoder = env_encoder if env_encoder is not None else make_environment_encoder_of(cfg.environment)
+
+    def new_scene(self) -> None:
+        """Forget what the client carries from one scene to the next, so a scene's answers do not
+        depend on which scenes this worker ran before: a ``reset_state()`` of the client or of a
+        wrapped one, else llama.cpp's reuse of the previous prompt's evaluated prefix."""
+        obj, depth = self.client, 0
+        while obj is not None and depth < 4:
+            reset = getattr(obj, "reset_state", None)
+            if callable(reset):
+                reset()
+            else:
+                llm = getattr(obj, "_llm", None)  # LlamaCppClient: the loaded llama_cpp.Llama
+                if llm is not None and callable(getattr(llm, "reset", None)):
+                    llm.reset()
+            obj, depth = getattr(obj, "client", None), depth + 1
 
     def policy(self, kind: str, label: str, memory: ReferenceMemory):
         from vlmmpc.policies import LLMMPCPolicy, VLMMPCPolicy
@@ -322,10 +366,118 @@ def versions() -> dict[str, str]:
     return out
 
 
-def _scene_task(args: tuple[Scene, RunConfig, list[str]]) -> list[tuple[str, SimResult]]:
-    """The given controllers on one scene (runs in a worker with the process executor)."""
-    scene, cfg, keys = args
-    ctls = build_controllers(cfg)
+#: upper-layer backends reached over the network: several scenes per worker may wait on them
+SERVER_BACKENDS = ("openai", "ollama")
+#: controllers without an upper layer
+BASELINES = ("real_world", "mpc")
+
+
+def has_upper_layer(cfg: RunConfig) -> bool:
+    return any(s.name not in BASELINES for s in cfg.controllers)
+
+
+@dataclass(frozen=True)
+class ExecutorPlan:
+    """What ``cfg.executor`` becomes for :func:`~vlmmpc.executors.run_tasks`: ``kind`` (serial,
+    thread, process or ray), ``workers`` (threads, processes or the CPUs of a local Ray),
+    ``tasks_per_worker`` (Ray: tasks sharing a CPU) and ``slots`` (scenes in flight at once;
+    None on a Ray cluster, whose size decides)."""
+
+    configured: str
+    kind: str
+    workers: int
+    tasks_per_worker: int
+    slots: int | None
+    address: str | None = None
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def executor_plan(cfg: RunConfig) -> ExecutorPlan:
+    """``executor.concurrency`` scenes per worker when an upper-layer controller talks to a
+    server backend (openai, ollama), one otherwise (the embedded backend: one model per worker).
+    serial → that many threads; process → workers × concurrency processes; ray → tasks of
+    1/concurrency CPU on a Ray of ``workers`` CPUs (or the cluster at ``address``)."""
+    ex = cfg.executor
+    per = ex.concurrency if has_upper_layer(cfg) and cfg.vlm.backend in SERVER_BACKENDS else 1
+    if ex.kind == "serial":
+        return ExecutorPlan("serial", "thread" if per > 1 else "serial", per, 1, per)
+    if ex.kind == "process":
+        return ExecutorPlan("process", "process", ex.workers * per, 1, ex.workers * per)
+    return ExecutorPlan("ray", "ray", ex.workers, per, None if ex.address else ex.workers * per, ex.address)
+
+
+def executor_slots(cfg: RunConfig) -> int | None:
+    """Scenes in flight at once under ``cfg`` (None: a Ray cluster's size decides)."""
+    return executor_plan(cfg).slots
+
+
+class _SharedEncoder:
+    """One E_t encoder for all the threads of a process (CLIP is loaded once); calls are
+    serialised, since the encoder keeps an unsynchronised frame cache."""
+
+    def __init__(self, inner):
+        self._inner, self._lock = inner, threading.Lock()
+
+    def describe(self, *args, **kwargs):
+        with self._lock:
+            return self._inner.describe(*args, **kwargs)
+
+    def describe_many(self, *args, **kwargs):
+        with self._lock:
+            return self._inner.describe_many(*args, **kwargs)
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self._inner, name)
+
+
+# Per-worker reuse of what is slow to build (the memory, the VLM client — an embedded model
+# loads once —, the E_t encoder — CLIP loads once per process), keyed by (config hash, run
+# token): a new run_experiment call builds afresh, and a process keeps one run's objects. The
+# controllers themselves (their MPC solvers, whose qpOASES/OSQP hot starts carry over between
+# solves, and the policies) are built anew for every scene, so a result does not depend on
+# which scenes a worker ran before it.
+_SHARED_LOCK = threading.Lock()
+_SHARED: dict[tuple[str, str], dict] = {}
+_LOCAL = threading.local()
+
+
+def _worker_parts(cfg: RunConfig, token: str) -> tuple[ReferenceMemory, UpperLayerFactory | None]:
+    key = (cfg.config_hash(), token)
+    mine = getattr(_LOCAL, "parts", None)
+    if mine is not None and mine[0] == key:
+        return mine[1], mine[2]
+    with _SHARED_LOCK:
+        shared = _SHARED.get(key)
+        if shared is None:
+            _SHARED.clear()
+            shared = _SHARED[key] = {"memory": _load_memory(cfg), "env": None}
+        if has_upper_layer(cfg) and shared["env"] is None:
+            shared["env"] = _SharedEncoder(make_environment_encoder_of(cfg.environment))
+    upper = UpperLayerFactory(cfg, env_encoder=shared["env"]) if has_upper_layer(cfg) else None
+    _LOCAL.parts = (key, shared["memory"], upper)  # the client: one per thread
+    return shared["memory"], upper
+
+
+def _release_worker_parts(token: str) -> None:
+    with _SHARED_LOCK:
+        for key in [k for k in _SHARED if k[1] == token]:
+            del _SHARED[key]
+    mine = getattr(_LOCAL, "parts", None)
+    if mine is not None and mine[0][1] == token:
+        del _LOCAL.parts
+
+
+def _scene_task(args: tuple[Scene, RunConfig, list[str], str]) -> list[tuple[str, SimResult]]:
+    """The given controllers on one scene (in a worker thread, process or Ray task)."""
+    scene, cfg, keys, token = args
+    memory, upper = _worker_parts(cfg, token)
+    if upper is not None:
+        upper.new_scene()
+    ctls = build_controllers(cfg, memory=memory, upper=upper)
     return [(key, ctls[key].run(scene)) for key in keys]
 
 
@@ -356,9 +508,8 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     Resumable: each scene × controller result (``results/*.json`` + ``trajectories/*.parquet``)
     is written atomically as it finishes, and a re-run of the same config skips what is done
     (``force`` redoes everything). A directory holding results of another config is refused.
+    Scenes are spread as :func:`executor_plan` says (recorded as ``executor`` in the manifest).
     """
-    from vlmmpc.executors import TaskError, run_tasks
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     h = cfg.config_hash()
@@ -376,12 +527,26 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
     if not scenes:
         raise DataError("no scenes to run: check scenes.names and the dataset (`vlmmpc scenes`)")
-    controllers = build_controllers(cfg)  # validates the memory and controllers up front
+    plan = executor_plan(cfg)
+    token = uuid.uuid4().hex
+    try:
+        return _run(cfg, out, h, plan, token, scenes, started, t0, progress, force)
+    finally:
+        _release_worker_parts(token)
+
+
+def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scenes: list[Scene], started: str,
+         t0: float, progress, force: bool) -> pd.DataFrame:
+    from vlmmpc.executors import TaskError, run_tasks
+
+    memory, upper = _worker_parts(cfg, token)  # a serial run reuses them
+    controllers = build_controllers(cfg, memory=memory, upper=upper)  # validates the memory and controllers up front
     env_notes = sorted({str(getattr(getattr(c.policy, "env_encoder", None), "manifest_note", "") or "")
                         for c in controllers.values() if isinstance(c, UpperLayerMPC)} - {""})
     manifest = {"environment_note": "; ".join(env_notes), "name": cfg.name, "config_hash": h, "status": "running", "config": json.loads(cfg.model_dump_json()),
                 "versions": versions(), "git_sha": git_sha(), "seed": cfg.seed, "started": started,
                 "n_scenes": len(scenes), "controllers": list(controllers), "memory": str(cfg.memory),
+                "executor": plan.as_dict(),
                 "scenes": [{"name": s.name, "token": s.token, "source": s.source} for s in scenes]}
     _write_manifest(out, manifest)
     results: dict[tuple[int, str], dict] = {}
@@ -402,8 +567,9 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     if progress is not None:
         progress(done, total, f"{done} already done" if done else "")
     errors = []
-    tasks = [(scenes[k], cfg, keys) for k, keys in todo]
-    for j, res_list in run_tasks(_scene_task, tasks, kind=cfg.executor.kind, workers=cfg.executor.workers):
+    tasks = [(scenes[k], cfg, keys, token) for k, keys in todo]
+    for j, res_list in run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
+                                 tasks_per_worker=plan.tasks_per_worker, address=plan.address):
         k = todo[j][0]
         scene = scenes[k]
         if isinstance(res_list, TaskError):

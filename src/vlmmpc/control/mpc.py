@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -79,9 +80,17 @@ class MPCResult:
     slack: float = 0.0
 
 
+#: serialises what is not thread-safe (``vlmmpc run`` runs scenes in threads for a server
+#: upper layer): building a CasADi solver (concurrent builds abort with a double free) and
+#: the process-wide stdout redirection of :func:`_quiet_stdout`. Solves of distinct solver
+#: objects run concurrently and give the same numbers as serial ones.
+_CASADI_LOCK = threading.RLock()
+
+
 @contextlib.contextmanager
 def _quiet_stdout():
-    """qpOASES prints a banner from C++ on first use; keep it off the user's terminal."""
+    """qpOASES prints a banner from C++ on first use; keep it off the user's terminal. Hold
+    ``_CASADI_LOCK`` around it: it redirects the process's file descriptor 1."""
     try:
         fd = os.dup(1)
     except OSError:  # no real stdout (e.g. captured): nothing to silence
@@ -104,6 +113,10 @@ class LongitudinalMPC:
     """The parametric problem for one horizon ``N``; call :meth:`solve` every control step."""
 
     def __init__(self, N: int, cfg: MPCConfig):
+        with _CASADI_LOCK:  # building CasADi solvers from several threads at once crashes
+            self._build(N, cfg)
+
+    def _build(self, N: int, cfg: MPCConfig) -> None:
         self.N, self.cfg = int(N), cfg
         a_d, b_d = discretize(cfg.tau, cfg.dt)
         n = self.N
@@ -192,7 +205,7 @@ class LongitudinalMPC:
             if self.cfg.backend == "ipopt" and self._lam_g_prev is not None:
                 args["lam_g0"] = self._lam_g_prev
         if not self._warmed:
-            with _quiet_stdout():
+            with _CASADI_LOCK, _quiet_stdout():
                 sol = self._solver(**args)
             self._warmed = True
         else:
