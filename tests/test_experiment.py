@@ -92,12 +92,13 @@ def test_shipped_run_configs_validate():
     from vlmmpc.calibrate import BuildMemoryConfig
 
     seen = 0
-    for p in sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml")):
+    root = Path(__file__).resolve().parents[1] / "configs"
+    for p in sorted([*root.glob("*.yaml"), *(root / "paper").glob("*.yaml")]):
         if p.name.startswith("scenes"):
             continue
         load_config(p, BuildMemoryConfig if p.name.startswith("build_memory") else RunConfig)
         seen += 1
-    assert seen >= 7
+    assert seen >= 14
 
 
 def test_process_executor_gives_identical_metrics(synth_root, tmp_path):

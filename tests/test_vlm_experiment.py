@@ -45,8 +45,36 @@ def test_vlm_controllers_end_to_end_with_a_scripted_model(synth_root, tmp_path, 
     assert (tr.loc[tr.t < 1.2 - 1e-9, "v_d"] == 6.44).all() and (tr.loc[tr.t >= 1.3, "v_d"] == 5.0).any()
     assert (tmp_path / "tables" / "table6_completion.csv").is_file()
     assert (tmp_path / "figures" / "fig8_response_time_vlm.png").is_file()
-    assert "TABLE 6/7" in (tmp_path / "report.md").read_text()
+    report = (tmp_path / "report.md").read_text()
+    assert "TABLE 6 — completion" in report and "TABLE 7 — ablations" in report
+    assert "TABLE 8 — ablations, minimum PET" in report and "TABLE 8 (PET) as published" in report
+    t4 = pd.read_csv(tmp_path / "tables" / "table4_min_pet.csv", index_col=0)
+    t8 = pd.read_csv(tmp_path / "tables" / "table8_rms_acc.csv", index_col=0)
+    assert "vlm_mpc_no_env" not in t4.index and "vlm_mpc" in t4.index  # TABLE 4: no ablations
+    assert list(t8.index)[-3:] == ["vlm_mpc", "vlm_mpc_no_memory", "vlm_mpc_no_env"]
+    assert not {"mpc", "llm_mpc"} & set(t8.index)
+    t7 = pd.read_csv(tmp_path / "tables" / "table7_completion.csv", index_col=0)
+    assert list(t7.index) == ["vlm_mpc", "vlm_mpc_no_memory", "vlm_mpc_no_env"]
     assert not df.collision.any()
+
+
+def test_a_red_light_overrun_is_counted_and_reported(synth_root, tmp_path, monkeypatch):
+    # a 0.5 s horizon, no headway weight and the top speed: the MPC cannot stop at the red light
+    reckless = json.dumps({"N": 5, "Q": 1, "R": 10, "Q_h": 0, "v_d": 20, "h_d": 0.5})
+    monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([reckless], latency_s=0.1, cycle=True))
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+                              "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0553]",
+                              "--set", "environment.kind=scene_tags",
+                              "--set", "controllers=[{name: real_world}, {name: mpc}, {name: vlm_mpc}]"])
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(tmp_path / "metrics.csv").set_index("controller")
+    for ctl in df.index:
+        tr = pd.read_parquet(tmp_path / "trajectories" / f"scene-0553__{ctl}.parquet")
+        ran = bool(((tr.obstacle_kind == "stop_line") & (tr.gap < 0)).any())
+        assert bool(df.loc[ctl, "stop_line_overrun"]) == ran
+    assert not df.loc["real_world", "stop_line_overrun"] and not df.loc["mpc", "stop_line_overrun"]
+    assert df.loc["vlm_mpc", "stop_line_overrun"]
+    assert "red lights) overrun: **1** — scene-0553 (vlm_mpc)" in (tmp_path / "report.md").read_text()
 
 
 def test_embedded_llamacpp_backend_answers_json():

@@ -91,11 +91,15 @@ class ExecutorSection(_Model):
 class VLMSection(_Model):
     """The upper layer's model. ``backend``: llamacpp (embedded, offline; ``model_path`` a GGUF,
     default the packaged SmolLM2), openai (any OpenAI-compatible server: ``base_url``, ``model``,
-    API key from the env var ``api_key_env``), ollama (native API). Sampling: temperature 0 and a
-    seed by default. ``cache``: SQLite response cache (``default`` = under $VLMMPC_CACHE or
+    API key from the env var ``api_key_env``), ollama (native API), hf (a local transformers
+    LLaVA-NeXT-class model: ``model`` a hub id or ``model_path`` a directory; ``device``,
+    ``dtype``; ``n_ctx`` is llamacpp-only). Sampling: temperature 0 and a
+    seed by default. ``clamp``: move out-of-range values to the nearest bound instead of
+    re-asking. ``reasoning``: ask for a short ``"reasoning"`` string before the numbers (off for
+    small models, which ramble in it to ``max_tokens``). ``cache``: SQLite response cache (``default`` = under $VLMMPC_CACHE or
     ~/.cache/vlmmpc; ``none`` to disable)."""
 
-    backend: Literal["llamacpp", "openai", "ollama"] = "llamacpp"
+    backend: Literal["llamacpp", "openai", "ollama", "hf"] = "llamacpp"
     model: str = ""
     model_path: Path | None = None
     base_url: str = "http://127.0.0.1:8080/v1"
@@ -107,9 +111,12 @@ class VLMSection(_Model):
     timeout_s: float = Field(60.0, gt=0)
     retries: int = Field(2, ge=0)
     clamp: bool = False
+    reasoning: bool = True
     send_image: bool = True
     cache: str = "default"
     n_ctx: int = Field(4096, ge=512)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
 
 
 class EnvironmentSection(_Model):
@@ -249,7 +256,7 @@ class UpperLayerFactory:
                       max_tokens=v.max_tokens, timeout_s=v.timeout_s, name=label)
         no_mem, no_env = kind == "vlm_mpc_no_memory", kind == "vlm_mpc_no_env"
         gen = PromptGenerator(self.cfg.prompts, include_memory=not no_mem, include_environment=not no_env,
-                              v_max=self.cfg.mpc.v_max, upper_dt=sim.upper_dt)
+                              v_max=self.cfg.mpc.v_max, upper_dt=sim.upper_dt, reasoning=v.reasoning)
         if kind == "llm_mpc":
             return LLMMPCPolicy(self.client, gen, memory, **common)
         if kind == "llm_to_action":
@@ -273,6 +280,10 @@ def make_client(v: VLMSection):
 
         client = OpenAICompatClient(v.base_url, v.model, api_key_env=v.api_key_env, timeout_s=v.timeout_s,
                                     structured=v.structured)
+    elif v.backend == "hf":
+        from vlmmpc.vlm.hf import HFVisionClient
+
+        client = HFVisionClient(v.model_path or v.model, device=v.device, dtype=v.dtype, timeout_s=v.timeout_s)
     else:
         from vlmmpc.vlm.ollama import OllamaClient
 
@@ -317,6 +328,8 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
         row["rms_acc"] = M.rms_acc_logged(scene.t, scene.ego_v)
     row["pet_paper"] = pet_paper_of_run(scene, tr)
     row["collision"] = bool(res.collisions)
+    # a binding stop line (the logged driver stopped there: a red light) crossed by the front bumper
+    row["stop_line_overrun"] = bool(((tr["obstacle_kind"] == "stop_line") & (tr["gap"] < 0)).any())
     if res.collisions:
         row["collision_time"] = res.collisions[0]["t"]
         row["collision_speed"] = res.collisions[0]["speed"]

@@ -122,16 +122,27 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     from vlmmpc import tables as T
 
     out = Path(out)
+    manifest = {}
+    if (out / "manifest.json").is_file():
+        manifest = json.loads((out / "manifest.json").read_text())
     order = [c for c in controllers if c in set(df["controller"])]
-    specs = [  # (stem, metric, aggregation, title, row label)
-        ("table4_min_pet", "min_pet", "min", "TABLE 4 — minimum PET (s)", "Minimum PET (s)"),
-        ("table5_rms_acc", "rms_acc", "mean", "TABLE 5 — smoothness RMS^a (m/s²)", "Mean RMS^a (m/s²)"),
-        ("min_headway", "min_headway", "min", "Minimum bumper time headway (s) — also defined "
+    main, ablation = split_ablations(order, controller_kinds(manifest))
+    specs = [  # (stem, metric, aggregation, controllers, title, row label)
+        ("table4_min_pet", "min_pet", "min", main, "TABLE 4 — minimum PET (s)", "Minimum PET (s)"),
+        ("table5_rms_acc", "rms_acc", "mean", main, "TABLE 5 — smoothness RMS^a (m/s²)", "Mean RMS^a (m/s²)"),
+        ("min_headway", "min_headway", "min", order, "Minimum bumper time headway (s) — also defined "
          "behind stopped vehicles and stop lines, where PET is not", "Minimum headway (s)"),
     ]
+    if ablation:
+        specs += [("table8_min_pet", "min_pet", "min", ablation, "TABLE 8 — ablations, minimum PET (s)",
+                   "Minimum PET (s)"),
+                  ("table8_rms_acc", "rms_acc", "mean", ablation, "TABLE 8 — ablations, smoothness RMS^a (m/s²)",
+                   "Mean RMS^a (m/s²)")]
     tabs = {}
-    for stem, metric, agg, title, label in specs:
-        tabs[stem] = (T.cell_table(df, metric, agg, controllers=order), title, label)
+    for stem, metric, agg, ctls, title, label in specs:
+        if not ctls:
+            continue
+        tabs[stem] = (T.cell_table(df, metric, agg, controllers=ctls), title, label)
         T.write_table(tabs[stem][0], out / "tables", stem, title, row_label=label)
     counts = T.cell_counts(df, controllers=order[:1])
     fig7 = None
@@ -139,9 +150,6 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     if trajs:
         fig7 = T.plot_va_distribution(trajs, out / "figures" / "fig7_va.png",
                                       title="Fig. 7 — speed and acceleration distributions")
-    manifest = {}
-    if (out / "manifest.json").is_file():
-        manifest = json.loads((out / "manifest.json").read_text())
     paper = T.paper_numbers()
     lines = [f"# Run report: {manifest.get('name', out.name)}", ""]
     if manifest:
@@ -158,6 +166,7 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
                   f"{r.scene_name} ({r.controller}, t={r.collision_time:.1f} s)"
                   for r in df[df.collision].itertuples()) if n_coll else ""),
               f"- MPC solver failures (fallbacks used): {int(df['solver_failures'].sum())}",
+              _overrun_line(df),
               "- PET here is the car-following post-encroachment time (SPEC §7); `pet_paper` in "
               "metrics.csv is the authors' centre time-headway, kept for comparison only.",
               "- RMS^a of simulated runs is over the 10 Hz control samples; of the real-world "
@@ -166,26 +175,39 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
                   f"S{k + 1}={int(v)}" for k, v in enumerate(counts.iloc[0].to_numpy())), ""]
     published = {"table4_min_pet": "TABLE 4 as published (paper; their PET was a centre "
                                    "time-headway, not comparable with ours)",
-                 "table5_rms_acc": "TABLE 5 as published (paper; their RMS was half the true value)"}
+                 "table5_rms_acc": "TABLE 5 as published (paper; their RMS was half the true value)",
+                 "table8_min_pet": "TABLE 8 (PET) as published (paper; their PET was a centre time-headway)",
+                 "table8_rms_acc": "TABLE 8 (RMS^a) as published (paper; their RMS was half the true value)"}
     for stem, (tab, title, label) in tabs.items():
         lines += [T.to_markdown(tab, title=f"### {title} — this run", row_label=label), ""]
         if stem in published:
             lines += [T.to_markdown(paper[stem], title=f"### {published[stem]}", row_label=label), ""]
     if fig7 is not None:
         lines += ["## Fig. 7", "", f"![v–a distributions]({fig7.relative_to(out)})", ""]
-    lines += upper_layer_section(out, order)
+    lines += upper_layer_section(out, order, ablation=ablation)
     lines += ["## Files", "", "- `metrics.csv` — one row per scene × controller",
               "- `results/*.json` — each scene × controller result, written atomically as it finished",
               "- `trajectories/*.parquet` — control-rate trajectories (t, s, v, a, u, θ, gap, "
               "obstacle, solver status, solve time)",
-              "- `tables/` — TABLE 4, TABLE 5 and the minimum headway as CSV and Markdown",
-              "- `figures/` — Fig. 7",
+              "- `tables/` — TABLES 4, 5 (and 6–8 with an upper layer) and the minimum headway as CSV and Markdown",
+              "- `figures/` — Fig. 7 (and Figs. 8–9 with an upper layer)",
               "- `manifest.json` — config, versions, git SHA, seed; `report.html` — this page with figures inline", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     (out / "report.html").write_text(markdown_to_html("\n".join(lines), out,
                                                       title=f"Run report: {manifest.get('name', out.name)}"))
     return path
+
+
+def _overrun_line(df) -> str:
+    """Summary line: binding stop lines (red lights) crossed, per run."""
+    if "stop_line_overrun" not in df:
+        return "- binding stop lines overrun: not recorded (results written before this metric existed)"
+    hit = df[df["stop_line_overrun"].fillna(False).astype(bool)]
+    text = f"- binding stop lines (red lights) overrun: **{len(hit)}**"
+    if len(hit):
+        text += " — " + ", ".join(f"{r.scene_name} ({r.controller})" for r in hit.itertuples())
+    return text
 
 
 def markdown_to_html(text: str, base: Path, *, title: str) -> str:
@@ -293,8 +315,34 @@ def plot_latency(calls, path: Path, *, title: str) -> Path:
     return path
 
 
-def upper_layer_section(out: Path, controllers: list[str]) -> list[str]:
-    """Report lines for the upper layer: TABLE 6/7 completion and Figs. 8/9 (if any calls)."""
+#: Controller kinds that are ablations of ``vlm_mpc`` (TABLES 7–8 rather than 4–6).
+ABLATIONS = ("vlm_mpc_no_memory", "vlm_mpc_no_env")
+
+
+def controller_kinds(manifest: dict) -> dict[str, str]:
+    """Label → controller kind (``name``) from a run manifest's config (labels default to the
+    name)."""
+    out = {}
+    for spec in (manifest.get("config") or {}).get("controllers") or []:
+        out[spec.get("label") or spec["name"]] = spec["name"]
+    return out
+
+
+def split_ablations(order: list[str], kinds: dict[str, str]) -> tuple[list[str], list[str]]:
+    """(controllers of TABLES 4–6, controllers of TABLES 7–8). The ablation group is empty
+    when the run has no ablation; otherwise it is the ablations plus every ``vlm_mpc``, the
+    paper's TABLE 8 rows."""
+    kind = {c: kinds.get(c, c) for c in order}
+    main = [c for c in order if kind[c] not in ABLATIONS]
+    if not any(kind[c] in ABLATIONS for c in order):
+        return main, []
+    return main, [c for c in order if kind[c] in ABLATIONS or kind[c] == "vlm_mpc"]
+
+
+def upper_layer_section(out: Path, controllers: list[str], *, ablation: list[str] | None = None) -> list[str]:
+    """Report lines for the upper layer: TABLE 6 (completion and response time per controller
+    and model), TABLE 7 (the same for the ablations and ``vlm_mpc``, when ``ablation``), the
+    published TABLES 6–7 beside them, and Figs. 8/9 (if any calls)."""
     import json
 
     import pandas as pd
@@ -307,20 +355,38 @@ def upper_layer_section(out: Path, controllers: list[str]) -> list[str]:
     calls = pd.read_csv(p)
     if not len(calls):
         return []
-    comp = completion_table(calls, controllers)
-    comp.to_csv(Path(out) / "tables" / "table6_completion.csv")
-    md = T.to_markdown(comp, title="### TABLE 6/7 — completion rate and response time per controller and model",
-                       floatfmt=".2f")
-    (Path(out) / "tables" / "table6_completion.md").write_text(md + "\n")
-    lines = ["## Upper layer", ""]
+    paper = T.paper_numbers()
     man = {}
     if (Path(out) / "manifest.json").is_file():
         man = json.loads((Path(out) / "manifest.json").read_text())
+    main, split = split_ablations(list(controllers), controller_kinds(man))
+    ablation = list(split if ablation is None else ablation)
+    lines = ["## Upper layer", ""]
     note = man.get("environment_note")
     if note:
         lines += [f"- **{note}**"]
-    lines += ["- every call's rendered prompt, image hash, raw answer, parsed θ, validity, attempts, "
-              "tokens and per-turn latency are in `calls.csv`", "", md, ""]
+    lines += ["- completion: *valid first attempt* is the paper's completion rate (a call whose first "
+              "answer parses and is inside the SPEC §4 bounds); *scenes all valid* counts scenes where "
+              "every call ended valid after re-asks; a fallback keeps the θ in force",
+              "- every call's rendered prompt, image hash, raw answer, parsed θ, validity, attempts, "
+              "tokens and per-turn latency are in `calls.csv`", ""]
+    for stem, ctls, title, pub in (
+            ("table6_completion", main, "TABLE 6 — completion rate and response time per controller and model",
+             "table6_completion"),
+            ("table7_completion", ablation, "TABLE 7 — ablations: completion rate and response time",
+             "table7_completion")):
+        sub = calls[calls["controller"].isin(ctls)]
+        if not ctls or not len(sub):
+            continue
+        comp = completion_table(sub, ctls)
+        comp.to_csv(Path(out) / "tables" / f"{stem}.csv")
+        md = T.to_markdown(comp, title=f"### {title} — this run", floatfmt=".2f")
+        (Path(out) / "tables" / f"{stem}.md").write_text(md + "\n")
+        lines += [md, ""]
+        if pub in paper:
+            pt = paper[pub]
+            pt = pt.set_index("controller") if "controller" in pt.columns else pt
+            lines += [T.to_markdown(pt, title=f"### TABLE {pub[5]} as published (paper)"), ""]
     vlm = calls[~calls["controller"].astype(str).str.startswith("llm")]
     llm = calls[calls["controller"].astype(str).str.startswith("llm")]
     for sub, stem, title in ((vlm, "fig8_response_time_vlm", "Fig. 8 — response times, image-input controllers"),
@@ -328,7 +394,4 @@ def upper_layer_section(out: Path, controllers: list[str]) -> list[str]:
         if len(sub):
             f = plot_latency(sub, Path(out) / "figures" / f"{stem}.png", title=title)
             lines += [f"![{title}]({f.relative_to(out)})", ""]
-    paper = T.paper_numbers()
-    if "table6_completion" in paper:
-        lines += [T.to_markdown(paper["table6_completion"], title="### TABLE 6 as published (paper)"), ""]
     return lines

@@ -649,7 +649,9 @@ class SceneTagsEncoder:
     @property
     def manifest_note(self) -> str:
         if self.fell_back:
-            return f"E_t from scene tags (CLIP unavailable: {self.fallback_reason})"
+            # the first sentence says why; the how-to-fix text is in the run's log
+            reason = (self.fallback_reason or "").split(". Provide")[0].strip().rstrip(".")
+            return f"E_t from scene tags (CLIP unavailable: {reason})"
         return "E_t from scene tags"
 
     @staticmethod

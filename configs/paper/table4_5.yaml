@@ -1,0 +1,11 @@
+# The paper's TABLE 4 (minimum PET) and TABLE 5 (smoothness RMS^a) and Fig. 7: real world, MPC,
+# LLM-to-Action, LLM-MPC and VLM-MPC over the 8 scenario cells.
+#   vlmmpc run --config configs/paper/table4_5.yaml
+base: ../vlm_mpc.yaml
+name: paper_table4_5
+controllers:
+  - {name: real_world}
+  - {name: mpc}
+  - {name: llm_to_action}
+  - {name: llm_mpc}
+  - {name: vlm_mpc}
