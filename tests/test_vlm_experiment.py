@@ -109,3 +109,53 @@ def test_llm_to_action_follows_its_plan_without_the_mpc(synth_root, tmp_path, mo
     assert abs(late.v.mean() - 4.0) < 0.3  # tracks the planned 4 m/s
     calls = pd.read_csv(tmp_path / "calls.csv")
     assert len(calls[calls.controller == "llm_to_action"]) == 4 and calls.plan.notna().all()
+
+
+def test_a_controller_per_model_gives_table6_one_row_per_model(synth_root, tmp_path, monkeypatch):
+    slow = json.dumps({"N": 12, "Q": 1, "R": 2.0, "Q_h": 1.0, "v_d": 4.0, "h_d": 3.0})
+
+    def fake(v):
+        c = ScriptedClient([GOOD if v.model != "big" else slow], latency_s=0.3 if v.model != "big" else 2.0,
+                           cycle=True)
+        c.model = v.model or "default"
+        return c
+
+    monkeypatch.setattr(E, "make_client", fake)
+    ctls = ("[{name: real_world}, {name: vlm_mpc}, "
+            "{name: vlm_mpc, label: vlm_mpc_big, vlm: {backend: openai, model: big, timeout_s: 30}}]")
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+                              "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
+                              "--set", "environment.kind=scene_tags", "--set", f"controllers={ctls}"])
+    assert res.exit_code == 0, res.output
+    t6 = pd.read_csv(tmp_path / "tables" / "table6_completion.csv")
+    assert list(t6.controller) == ["vlm_mpc", "vlm_mpc_big"]
+    assert list(t6.model) == ["scripted:default", "scripted:big"]
+    assert t6["latency mean (s)"].round(3).tolist() == [0.3, 2.0]
+    tr = pd.read_parquet(tmp_path / "trajectories" / "scene-0061__vlm_mpc_big.parquet")
+    assert (tr.v_d == 4.0).any() and not (tr.v_d == 5.0).any()  # its own model's answers
+
+
+@pytest.mark.parametrize("ctls, match", [
+    ("[{name: vlm_mpc, vlm: {backend: nope}}]", r"controllers\[0\]\.vlm\.backend"),
+    ("[{name: vlm_mpc, vlm: {retries: -1}}]", r"controllers\[0\]\.vlm\.retries"),
+    ("[{name: mpc, vlm: {model: x}}]", "has no upper layer"),
+    ("[{name: vlm_mpc}, {name: vlm_mpc}]", "more than once"),
+])
+def test_bad_controller_overrides_name_the_controller(ctls, match):
+    from vlmmpc.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match=match):
+        load_config(None, E.RunConfig, [f"controllers={ctls}"])
+
+
+def test_server_concurrency_only_when_every_upper_layer_backend_is_a_server():
+    from vlmmpc.config import load_config
+
+    server = "{backend: openai, model: m}"
+    only_servers = load_config(None, E.RunConfig, [
+        f"controllers=[{{name: vlm_mpc, vlm: {server}}}, {{name: llm_mpc, vlm: {server}}}]",
+        "executor.concurrency=3"])
+    assert E.executor_plan(only_servers).slots == 3
+    mixed = load_config(None, E.RunConfig, [
+        f"controllers=[{{name: vlm_mpc, vlm: {server}}}, {{name: llm_mpc}}]", "executor.concurrency=3"])
+    assert E.executor_plan(mixed).slots == 1  # the embedded llamacpp of llm_mpc: one scene per worker

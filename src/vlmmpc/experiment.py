@@ -18,11 +18,11 @@ import uuid
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Any, Callable, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from vlmmpc import metrics as M
 from vlmmpc.config import ConfigError, ScenesConfig, _Model
@@ -134,10 +134,13 @@ class EnvironmentSection(_Model):
 
 class ControllerSpec(_Model):
     """One controller to run. ``name``: a registered controller; ``label``: column name in the
-    tables (default: the name)."""
+    tables (default: the name); ``vlm``: keys of the ``vlm`` section that differ for this
+    controller (merged over it), e.g. another model for TABLE 6 —
+    ``{name: vlm_mpc, label: vlm_mpc_gpt4o, vlm: {backend: openai, model: gpt-4o}}``."""
 
     name: str
     label: str | None = None
+    vlm: dict[str, Any] | None = None
 
     @field_validator("name")
     @classmethod
@@ -168,6 +171,35 @@ class RunConfig(_Model):
     executor: ExecutorSection = ExecutorSection()
     out_dir: Path | None = None
     seed: int = 0
+
+    @model_validator(mode="after")
+    def _controller_overrides(self) -> "RunConfig":
+        labels = [c.key for c in self.controllers]
+        dup = sorted({k for k in labels if labels.count(k) > 1})
+        if dup:
+            raise ValueError(f"controllers: the label(s) {', '.join(dup)} appear more than once; give each "
+                             f"controller a distinct `label:`")
+        for i, spec in enumerate(self.controllers):
+            if spec.vlm is None:
+                continue
+            if spec.name in BASELINES:
+                raise ValueError(f"controllers[{i}] ({spec.key}): `vlm:` is set, but {spec.name} has no upper layer")
+            try:
+                self.vlm_for(spec)
+            except ValidationError as exc:
+                errs = "; ".join(f"controllers[{i}].vlm.{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
+                                 for e in exc.errors())
+                raise ValueError(errs) from None
+        return self
+
+    def vlm_for(self, spec: "ControllerSpec") -> VLMSection:
+        """The ``vlm`` section a controller uses: the run's, with the controller's ``vlm:`` keys
+        merged over it."""
+        if not spec.vlm:
+            return self.vlm
+        from vlmmpc.config import deep_merge
+
+        return VLMSection.model_validate(deep_merge(self.vlm.model_dump(), spec.vlm))
 
     def mpc_config(self) -> MPCConfig:
         return MPCConfig(dt=self.sim.dt, front_offset=self.scenes.ego.rear_axle_to_front,
@@ -208,8 +240,8 @@ def build_controllers(cfg: RunConfig, *, memory: ReferenceMemory | None = None,
         else:
             if upper is None:
                 upper = UpperLayerFactory(cfg)
-            out[spec.key] = UpperLayerMPC(memory=memory, policy=upper.policy(spec.name, spec.key, memory),
-                                          mpc=mpc, sim=sim, name=spec.key)
+            policy = upper.policy(spec.name, spec.key, memory, cfg.vlm_for(spec))
+            out[spec.key] = UpperLayerMPC(memory=memory, policy=policy, mpc=mpc, sim=sim, name=spec.key)
     return out
 
 
@@ -228,29 +260,48 @@ class UpperLayerFactory:
 
     def __init__(self, cfg: RunConfig, *, env_encoder=None):
         self.cfg = cfg
-        self.client = make_client(cfg.vlm)
+        self._clients: dict[str, object] = {}  # one per distinct vlm section (per-controller models)
         self.env_encoder = env_encoder if env_encoder is not None else make_environment_encoder_of(cfg.environment)
 
+    def client_for(self, v: VLMSection):
+        """The client of a ``vlm`` section, built on first use and then shared."""
+        key = v.model_dump_json()
+        if key not in self._clients:
+            self._clients[key] = make_client(v)
+        return self._clients[key]
+
+    @property
+    def client(self):
+        """The client of the run's ``vlm`` section."""
+        return self.client_for(self.cfg.vlm)
+
+    @client.setter
+    def client(self, value) -> None:
+        self._clients[self.cfg.vlm.model_dump_json()] = value
+
     def new_scene(self) -> None:
-        """Forget what the client carries from one scene to the next, so a scene's answers do not
+        """Forget what the clients carry from one scene to the next, so a scene's answers do not
         depend on which scenes this worker ran before: a ``reset_state()`` of the client or of a
         wrapped one, else llama.cpp's reuse of the previous prompt's evaluated prefix."""
-        obj, depth = self.client, 0
-        while obj is not None and depth < 4:
-            reset = getattr(obj, "reset_state", None)
-            if callable(reset):
-                reset()
-            else:
-                llm = getattr(obj, "_llm", None)  # LlamaCppClient: the loaded llama_cpp.Llama
-                if llm is not None and callable(getattr(llm, "reset", None)):
-                    llm.reset()
-            obj, depth = getattr(obj, "client", None), depth + 1
+        for client in self._clients.values():
+            obj, depth = client, 0
+            while obj is not None and depth < 4:
+                reset = getattr(obj, "reset_state", None)
+                if callable(reset):
+                    reset()
+                else:
+                    llm = getattr(obj, "_llm", None)  # LlamaCppClient: the loaded llama_cpp.Llama
+                    if llm is not None and callable(getattr(llm, "reset", None)):
+                        llm.reset()
+                obj, depth = getattr(obj, "client", None), depth + 1
 
-    def policy(self, kind: str, label: str, memory: ReferenceMemory):
+    def policy(self, kind: str, label: str, memory: ReferenceMemory, vlm: VLMSection | None = None):
+        """The policy of one controller; ``vlm``: its own section (default the run's)."""
         from vlmmpc.policies import LLMMPCPolicy, VLMMPCPolicy
         from vlmmpc.prompting.generator import PromptGenerator
 
-        v, sim = self.cfg.vlm, self.cfg.sim
+        v, sim = (vlm or self.cfg.vlm), self.cfg.sim
+        client = self.client_for(v)
         common = dict(retries=v.retries, v_max=self.cfg.mpc.v_max, clamp=v.clamp,
                       structured=v.structured != "none", temperature=v.temperature, seed=v.seed,
                       max_tokens=v.max_tokens, timeout_s=v.timeout_s, name=label)
@@ -258,13 +309,13 @@ class UpperLayerFactory:
         gen = PromptGenerator(self.cfg.prompts, include_memory=not no_mem, include_environment=not no_env,
                               v_max=self.cfg.mpc.v_max, upper_dt=sim.upper_dt, reasoning=v.reasoning)
         if kind == "llm_mpc":
-            return LLMMPCPolicy(self.client, gen, memory, **common)
+            return LLMMPCPolicy(client, gen, memory, **common)
         if kind == "llm_to_action":
             from vlmmpc.policies import LLMToActionPolicy
 
             common.pop("clamp")
-            return LLMToActionPolicy(self.client, gen, memory, update_interval=sim.upper_dt, **common)
-        return VLMMPCPolicy(self.client, gen, None if no_env else self.env_encoder,
+            return LLMToActionPolicy(client, gen, memory, update_interval=sim.upper_dt, **common)
+        return VLMMPCPolicy(client, gen, None if no_env else self.env_encoder,
                             None if no_mem else memory, memory_key=self.cfg.memory_key,
                             update_interval=sim.upper_dt, send_image=v.send_image, **common)
 
@@ -389,6 +440,11 @@ def has_upper_layer(cfg: RunConfig) -> bool:
     return any(s.name not in BASELINES for s in cfg.controllers)
 
 
+def upper_layer_backends(cfg: RunConfig) -> set[str]:
+    """The VLM backends the upper-layer controllers use (per-controller ``vlm:`` included)."""
+    return {cfg.vlm_for(s).backend for s in cfg.controllers if s.name not in BASELINES}
+
+
 @dataclass(frozen=True)
 class ExecutorPlan:
     """What ``cfg.executor`` becomes for :func:`~vlmmpc.executors.run_tasks`: ``kind`` (serial,
@@ -413,7 +469,8 @@ def executor_plan(cfg: RunConfig) -> ExecutorPlan:
     serial → that many threads; process → workers × concurrency processes; ray → tasks of
     1/concurrency CPU on a Ray of ``workers`` CPUs (or the cluster at ``address``)."""
     ex = cfg.executor
-    per = ex.concurrency if has_upper_layer(cfg) and cfg.vlm.backend in SERVER_BACKENDS else 1
+    backends = upper_layer_backends(cfg)
+    per = ex.concurrency if backends and backends <= set(SERVER_BACKENDS) else 1
     if ex.kind == "serial":
         return ExecutorPlan("serial", "thread" if per > 1 else "serial", per, 1, per)
     if ex.kind == "process":
