@@ -45,4 +45,5 @@ sim:
   upper_dt: 5.0
   latency: measured              # the measured (or cached, recorded) latency of each answer
 executor:
-  kind: serial
+  kind: process                  # one embedded model per worker (one llama.cpp thread each)
+  workers: 2

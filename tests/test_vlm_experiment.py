@@ -159,3 +159,18 @@ def test_server_concurrency_only_when_every_upper_layer_backend_is_a_server():
     mixed = load_config(None, E.RunConfig, [
         f"controllers=[{{name: vlm_mpc, vlm: {server}}}, {{name: llm_mpc}}]", "executor.concurrency=3"])
     assert E.executor_plan(mixed).slots == 1  # the embedded llamacpp of llm_mpc: one scene per worker
+
+
+def test_workers_take_the_scene_tags_directly_once_clip_fell_back():
+    from types import SimpleNamespace
+
+    from vlmmpc.config import load_config
+    from vlmmpc.perception.environment import SceneTagsEncoder
+
+    cfg = load_config(None, E.RunConfig, ["environment.fallback=scene_tags"])
+    fell = SceneTagsEncoder()
+    fell.fell_back = True
+    w = E._worker_config(cfg, SimpleNamespace(env_encoder=E._SharedEncoder(fell)))
+    assert w.environment.kind == "scene_tags" and cfg.environment.kind == "clip"
+    assert E._worker_config(cfg, SimpleNamespace(env_encoder=E._SharedEncoder(SceneTagsEncoder()))) is cfg
+    assert E._worker_config(cfg, None) is cfg

@@ -605,6 +605,17 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
         _release_worker_parts(token)
 
 
+def _worker_config(cfg: RunConfig, upper: "UpperLayerFactory | None") -> RunConfig:
+    """The config the workers build from: when this process found CLIP unavailable and fell back
+    to the scene tags (``fallback: scene_tags``), the workers take the scene tags directly instead
+    of each importing torch and probing for the weights again — the same E_t, seconds less per
+    worker. Results keep the run's config hash."""
+    enc = getattr(getattr(upper, "env_encoder", None), "_inner", getattr(upper, "env_encoder", None))
+    if cfg.environment.kind == "clip" and getattr(enc, "fell_back", False):
+        return cfg.model_copy(update={"environment": cfg.environment.model_copy(update={"kind": "scene_tags"})})
+    return cfg
+
+
 def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scenes: list[Scene], started: str,
          t0: float, progress, force: bool) -> pd.DataFrame:
     from vlmmpc.executors import TaskError, run_tasks
@@ -637,7 +648,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     if progress is not None:
         progress(done, total, f"{done} already done" if done else "")
     errors = []
-    tasks = [(scenes[k], cfg, keys, token) for k, keys in todo]
+    tasks = [(scenes[k], _worker_config(cfg, upper), keys, token) for k, keys in todo]
     for j, res_list in run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
                                  tasks_per_worker=plan.tasks_per_worker, address=plan.address):
         k = todo[j][0]
