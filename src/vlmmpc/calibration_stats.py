@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from vlmmpc.fileio import save_figure
 from vlmmpc.memory import ReferenceMemory, _cell_name
 from vlmmpc.types import DrivingParams
 
@@ -417,9 +418,7 @@ def plot_pvalue_heatmap(tests: pd.DataFrame, path: str | Path, *, alpha: float =
                  f"* p < {alpha:g}   ** p < {alpha / 5:g}   *** p < {alpha / 50:g}   "
                  f"n/a: fewer than 2 usable scenes on a side", fontsize=11)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    save_figure(fig, path, dpi=130)
     return path
 
 
@@ -517,7 +516,5 @@ def plot_cell_histograms(df: pd.DataFrame, path: str | Path, merged: dict | None
     fig.suptitle("Fitted MPC parameters per scene, by scenario cell (usable scenes only)",
                  fontsize=12)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
     return path

@@ -24,3 +24,17 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write(path, lambda p: p.write_text(text))
+
+
+def save_figure(fig, path: str | Path, *, dpi: int = 120) -> Path:
+    """Write a Matplotlib figure atomically (the format from ``path``'s suffix, default PNG)
+    and close it; returns ``path``."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    try:
+        atomic_write(path, lambda p: fig.savefig(p, dpi=dpi, format=fmt))
+    finally:
+        plt.close(fig)
+    return path

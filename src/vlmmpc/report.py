@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vlmmpc.fileio import save_figure
 from vlmmpc.types import Scene
 
 if TYPE_CHECKING:
@@ -92,8 +93,7 @@ def plot_scene(scene: Scene, path: str | Path, *, corridor_half_width: float = 1
     else:
         axi.text(0.5, 0.5, "no CAM_FRONT image", ha="center", va="center")
     axi.axis("off")
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
     return path
 
 
@@ -309,9 +309,7 @@ def plot_latency(calls, path: Path, *, title: str) -> Path:
         ax.legend(fontsize=8)
     axes[0][0].set_ylabel("calls")
     fig.suptitle(title)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
     return path
 
 

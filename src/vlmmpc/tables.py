@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from vlmmpc.fileio import save_figure
+
 __all__ = [
     "CELLS", "CELL_COLUMNS", "PAPER_CONTROLLERS", "cell_counts", "cell_number", "cell_table",
     "paper_numbers", "plot_va_distribution", "to_markdown", "write_table",
@@ -399,7 +401,5 @@ def plot_va_distribution(trajectories: Mapping[str, pd.DataFrame], path: str | P
     fig.suptitle(title or "Distribution of speed and acceleration (nuPlan comfort bounds dashed)",
                  fontsize=12)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    save_figure(fig, path, dpi=130)
     return path
