@@ -27,5 +27,5 @@ statistics:
   alpha: 0.05
   test: welch                  # welch | mannwhitney | either | both: which p decides a merge
 executor:
-  kind: process                # serial | process
+  kind: process                # serial | process | ray (a local Ray, or address: to join a cluster)
   workers: 2

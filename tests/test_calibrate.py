@@ -156,3 +156,18 @@ def test_an_uncovered_cell_is_reported_not_zero_filled(noise_free, tmp_path):
     assert not mem.cells and len(mem.meta["empty_cells"]) == 8
     with pytest.raises(KeyError, match="has no cell"):
         mem.lookup((False, False, False))
+
+
+def test_ray_executor_fits_the_same_as_serial(noise_free, tmp_path):
+    pytest.importorskip("ray")
+    root, scenes, truth = noise_free
+    pick = [s for s in scenes if truth[s.token]["scenario"] in ("free_road", "leader_brake_accel")][:2]
+    fits = {}
+    for kind in ("serial", "ray"):
+        cfg = BuildMemoryConfig(calibration={"popsize": 4, "maxiter": 2}, executor={"kind": kind, "workers": 2})
+        res = build_memory(cfg, tmp_path / kind, scenes=pick)
+        fits[kind] = pd.read_csv(tmp_path / kind / "calibration.csv").sort_values("scene_name")
+    cols = ["N", "R", "Q_h", "v_d", "h_d", "rmse_s", "rmse_v"]
+    pd.testing.assert_frame_equal(fits["serial"][cols].reset_index(drop=True), fits["ray"][cols].reset_index(drop=True))
+    with pytest.raises(ValueError, match="kind: ray only"):
+        BuildMemoryConfig(executor={"kind": "process", "address": "auto"})

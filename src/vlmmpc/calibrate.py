@@ -30,7 +30,7 @@ from vlmmpc.config import ScenesConfig, _Model
 from vlmmpc.control.mpc import MPCBank, MPCConfig
 from vlmmpc.executors import TaskError, run_tasks
 from vlmmpc.fileio import atomic_write_text
-from vlmmpc.experiment import MPCSection, SimSection, _json_default, git_sha, versions
+from vlmmpc.experiment import ExecutorSection, MPCSection, SimSection, _json_default, git_sha, versions
 from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
 from vlmmpc.types import DrivingParams, Scene
 
@@ -83,11 +83,6 @@ class CalibrationSection(_Model):
 class StatisticsSection(_Model):
     alpha: float = Field(0.05, gt=0, lt=1)
     test: Literal["welch", "mannwhitney", "either", "both"] = "welch"
-
-
-class ExecutorSection(_Model):
-    kind: Literal["serial", "process"] = "serial"
-    workers: int = Field(2, ge=1)
 
 
 class BuildMemoryConfig(_Model):
@@ -229,7 +224,7 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
         progress(done, len(scenes), "resumed" if done else "")
     errors = []
     for i, result in run_tasks(_fit_task, [(sc, cfg) for sc in todo], kind=cfg.executor.kind,
-                               workers=cfg.executor.workers):
+                               workers=cfg.executor.workers, address=cfg.executor.address):
         sc = todo[i]
         if isinstance(result, TaskError):
             errors.append(f"{sc.name}: {result.message}")
