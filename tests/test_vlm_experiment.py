@@ -75,6 +75,7 @@ def test_a_red_light_overrun_is_counted_and_reported(synth_root, tmp_path, monke
     assert not df.loc["real_world", "stop_line_overrun"] and not df.loc["mpc", "stop_line_overrun"]
     assert df.loc["vlm_mpc", "stop_line_overrun"]
     assert "red lights) overrun: **1** — scene-0553 (vlm_mpc)" in (tmp_path / "report.md").read_text()
+    assert not df["crossing_overrun"].any()  # no crossing road user in this scene
 
 
 def test_embedded_llamacpp_backend_answers_json():

@@ -381,6 +381,8 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     row["collision"] = bool(res.collisions)
     # a binding stop line (the logged driver stopped there: a red light) crossed by the front bumper
     row["stop_line_overrun"] = bool(((tr["obstacle_kind"] == "stop_line") & (tr["gap"] < 0)).any())
+    # the front bumper entered the crossing point of a road user still crossing (no yield)
+    row["crossing_overrun"] = bool(((tr["obstacle_kind"] == "crossing") & (tr["gap"] < 0)).any())
     if res.collisions:
         row["collision_time"] = res.collisions[0]["t"]
         row["collision_speed"] = res.collisions[0]["speed"]

@@ -200,14 +200,22 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
 
 
 def _overrun_line(df) -> str:
-    """Summary line: binding stop lines (red lights) crossed, per run."""
+    """Summary lines: binding stop lines (red lights) crossed and crossing road users not
+    yielded to, per run."""
     if "stop_line_overrun" not in df:
         return "- binding stop lines overrun: not recorded (results written before this metric existed)"
-    hit = df[df["stop_line_overrun"].fillna(False).astype(bool)]
-    text = f"- binding stop lines (red lights) overrun: **{len(hit)}**"
-    if len(hit):
-        text += " — " + ", ".join(f"{r.scene_name} ({r.controller})" for r in hit.itertuples())
-    return text
+    lines = []
+    for col, what in (("stop_line_overrun", "binding stop lines (red lights) overrun"),
+                      ("crossing_overrun", "crossing road users not yielded to (front bumper past their "
+                                           "crossing point while they crossed)")):
+        if col not in df:
+            continue
+        hit = df[df[col].fillna(False).astype(bool)]
+        text = f"- {what}: **{len(hit)}**"
+        if len(hit):
+            text += " — " + ", ".join(f"{r.scene_name} ({r.controller})" for r in hit.itertuples())
+        lines.append(text)
+    return "\n".join(lines)
 
 
 def markdown_to_html(text: str, base: Path, *, title: str) -> str:
