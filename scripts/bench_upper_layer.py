@@ -93,7 +93,6 @@ def prompt_and_env_costs(cfg, scenes) -> tuple[list, dict]:
 
 
 def embedded_latency(cfg, prompts, n_warm: int) -> dict:
-    from vlmmpc.policies import _PolicyBase  # noqa: F401  (import cost outside the timing)
     from vlmmpc.vlm.base import VLMRequest, theta_schema
     from vlmmpc.vlm.llamacpp import LlamaCppClient
 

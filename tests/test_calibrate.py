@@ -165,7 +165,7 @@ def test_ray_executor_fits_the_same_as_serial(noise_free, tmp_path):
     fits = {}
     for kind in ("serial", "ray"):
         cfg = BuildMemoryConfig(calibration={"popsize": 4, "maxiter": 2}, executor={"kind": kind, "workers": 2})
-        res = build_memory(cfg, tmp_path / kind, scenes=pick)
+        build_memory(cfg, tmp_path / kind, scenes=pick)
         fits[kind] = pd.read_csv(tmp_path / kind / "calibration.csv").sort_values("scene_name")
     cols = ["N", "R", "Q_h", "v_d", "h_d", "rmse_s", "rmse_v"]
     pd.testing.assert_frame_equal(fits["serial"][cols].reset_index(drop=True), fits["ray"][cols].reset_index(drop=True))
