@@ -184,7 +184,7 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
             lines += [T.to_markdown(paper[stem], title=f"### {published[stem]}", row_label=label), ""]
     if fig7 is not None:
         lines += ["## Fig. 7", "", f"![v–a distributions]({fig7.relative_to(out)})", ""]
-    lines += upper_layer_section(out, order, ablation=ablation)
+    lines += upper_layer_section(out, main, ablation, manifest=manifest, paper=paper)
     lines += ["## Files", "", "- `metrics.csv` — one row per scene × controller",
               "- `results/*.json` — each scene × controller result, written atomically as it finished",
               "- `trajectories/*.parquet` — control-rate trajectories (t, s, v, a, u, θ, gap, "
@@ -272,6 +272,11 @@ def markdown_to_html(text: str, base: Path, *, title: str) -> str:
             f"<style>{style}</style></head><body>" + "\n".join(out) + "</body></html>")
 
 
+def _made(calls):
+    """The calls actually made (rows of slots skipped while the upper layer was busy dropped)."""
+    return calls[calls["skipped"].isna()] if "skipped" in calls else calls
+
+
 def completion_table(calls, controllers: list[str]):
     """TABLE 6/7: per controller and model, the share of calls valid on the first attempt, the
     share of scenes whose every call was valid (after retries), fallbacks and latency."""
@@ -280,8 +285,7 @@ def completion_table(calls, controllers: list[str]):
     from vlmmpc import metrics as M
 
     rows = []
-    made = calls[calls.get("skipped").isna()] if "skipped" in calls else calls
-    for (ctl, model), g in made.groupby(["controller", "model"], sort=False):
+    for (ctl, model), g in _made(calls).groupby(["controller", "model"], sort=False):
         per_scene = {s: list(gs["valid"].astype(bool)) for s, gs in g.groupby("scene_name")}
         comp = M.completion_summary(list(g["valid_first"].astype(bool)), per_scene)
         lat = M.latency_summary(g["latency"].astype(float))
@@ -304,8 +308,7 @@ def plot_latency(calls, path: Path, *, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    made = calls[calls.get("skipped").isna()] if "skipped" in calls else calls
-    groups = list(made.groupby(["controller", "model"], sort=False))
+    groups = list(_made(calls).groupby(["controller", "model"], sort=False))
     fig, axes = plt.subplots(1, max(len(groups), 1), figsize=(4.2 * max(len(groups), 1), 3.3), squeeze=False,
                              sharey=True, layout="constrained")
     for ax, ((ctl, model), g) in zip(axes[0], groups):
@@ -345,12 +348,16 @@ def split_ablations(order: list[str], kinds: dict[str, str]) -> tuple[list[str],
     return main, [c for c in order if kind[c] in ABLATIONS or kind[c] == "vlm_mpc"]
 
 
-def upper_layer_section(out: Path, controllers: list[str], *, ablation: list[str] | None = None) -> list[str]:
-    """Report lines for the upper layer: TABLE 6 (completion and response time per controller
-    and model), TABLE 7 (the same for the ablations and ``vlm_mpc``, when ``ablation``), the
-    published TABLES 6–7 beside them, and Figs. 8/9 (if any calls)."""
-    import json
+#: Controller kinds without an image (Fig. 9 rather than Fig. 8).
+TEXT_ONLY = ("llm_mpc", "llm_to_action")
 
+
+def upper_layer_section(out: Path, main: list[str], ablation: list[str], *, manifest: dict,
+                        paper: dict) -> list[str]:
+    """Report lines for the upper layer: TABLE 6 (completion and response time per controller
+    and model, ``main`` controllers), TABLE 7 (the same for ``ablation``: the ablations and
+    ``vlm_mpc``), the published TABLES 6–7 (``paper``) beside them, and Figs. 8/9 (if any
+    calls). ``manifest``: the run's, for the E_t note and the controller kinds."""
     import pandas as pd
 
     from vlmmpc import tables as T
@@ -361,14 +368,8 @@ def upper_layer_section(out: Path, controllers: list[str], *, ablation: list[str
     calls = pd.read_csv(p)
     if not len(calls):
         return []
-    paper = T.paper_numbers()
-    man = {}
-    if (Path(out) / "manifest.json").is_file():
-        man = json.loads((Path(out) / "manifest.json").read_text())
-    main, split = split_ablations(list(controllers), controller_kinds(man))
-    ablation = list(split if ablation is None else ablation)
     lines = ["## Upper layer", ""]
-    note = man.get("environment_note")
+    note = manifest.get("environment_note")
     if note:
         lines += [f"- **{note}**"]
     lines += ["- completion: *valid first attempt* is the paper's completion rate (a call whose first "
@@ -385,18 +386,19 @@ def upper_layer_section(out: Path, controllers: list[str], *, ablation: list[str
         if not ctls or not len(sub):
             continue
         comp = completion_table(sub, ctls)
-        comp.to_csv(Path(out) / "tables" / f"{stem}.csv")
-        md = T.to_markdown(comp, title=f"### {title} — this run", floatfmt=".2f")
-        (Path(out) / "tables" / f"{stem}.md").write_text(md + "\n")
-        lines += [md, ""]
+        title = f"### {title} — this run"
+        T.write_table(comp, Path(out) / "tables", stem, title, floatfmt=".2f")
+        lines += [T.to_markdown(comp, title=title, floatfmt=".2f"), ""]
         if pub in paper:
             pt = paper[pub]
             pt = pt.set_index("controller") if "controller" in pt.columns else pt
             lines += [T.to_markdown(pt, title=f"### TABLE {pub[5]} as published (paper)"), ""]
-    vlm = calls[~calls["controller"].astype(str).str.startswith("llm")]
-    llm = calls[calls["controller"].astype(str).str.startswith("llm")]
-    for sub, stem, title in ((vlm, "fig8_response_time_vlm", "Fig. 8 — response times, image-input controllers"),
-                             (llm, "fig9_response_time_llm", "Fig. 9 — response times, text-only controllers")):
+    kinds = controller_kinds(manifest)
+    text_only = calls["controller"].map(lambda c: kinds.get(c, c) in TEXT_ONLY).astype(bool)
+    for sub, stem, title in ((calls[~text_only], "fig8_response_time_vlm",
+                              "Fig. 8 — response times, image-input controllers"),
+                             (calls[text_only], "fig9_response_time_llm",
+                              "Fig. 9 — response times, text-only controllers")):
         if len(sub):
             f = plot_latency(sub, Path(out) / "figures" / f"{stem}.png", title=title)
             lines += [f"![{title}]({f.relative_to(out)})", ""]
