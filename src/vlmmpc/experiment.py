@@ -30,7 +30,7 @@ from vlmmpc.control.mpc import MPCConfig
 from vlmmpc.controllers import CONTROLLERS, RealWorld, UpperLayerMPC
 from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
-from vlmmpc.fileio import atomic_write
+from vlmmpc.fileio import atomic_write, atomic_write_text
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
 from vlmmpc.sim import SimConfig, SimResult
 from vlmmpc.types import Scene
@@ -280,20 +280,13 @@ class UpperLayerFactory:
         self._clients[self.cfg.vlm.model_dump_json()] = value
 
     def new_scene(self) -> None:
-        """Forget what the clients carry from one scene to the next, so a scene's answers do not
-        depend on which scenes this worker ran before: a ``reset_state()`` of the client or of a
-        wrapped one, else llama.cpp's reuse of the previous prompt's evaluated prefix."""
+        """Forget what the clients carry from one scene to the next (``reset_state()``, e.g.
+        llama.cpp's reuse of the previous prompt's evaluated prefix), so a scene's answers do not
+        depend on which scenes this worker ran before."""
         for client in self._clients.values():
-            obj, depth = client, 0
-            while obj is not None and depth < 4:
-                reset = getattr(obj, "reset_state", None)
-                if callable(reset):
-                    reset()
-                else:
-                    llm = getattr(obj, "_llm", None)  # LlamaCppClient: the loaded llama_cpp.Llama
-                    if llm is not None and callable(getattr(llm, "reset", None)):
-                        llm.reset()
-                obj, depth = getattr(obj, "client", None), depth + 1
+            reset = getattr(client, "reset_state", None)
+            if callable(reset):
+                reset()
 
     def policy(self, kind: str, label: str, memory: ReferenceMemory, vlm: VLMSection | None = None):
         """The policy of one controller; ``vlm``: its own section (default the run's)."""
@@ -507,18 +500,18 @@ class _SharedEncoder:
 
 
 # Per-worker reuse of what is slow to build (the memory, the VLM client — an embedded model
-# loads once —, the E_t encoder — CLIP loads once per process), keyed by (config hash, run
-# token): a new run_experiment call builds afresh, and a process keeps one run's objects. The
+# loads once —, the E_t encoder — CLIP loads once per process), keyed by the run's token: a new
+# run_experiment call builds afresh, and a process keeps one run's objects. The
 # controllers themselves (their MPC solvers, whose qpOASES/OSQP hot starts carry over between
 # solves, and the policies) are built anew for every scene, so a result does not depend on
 # which scenes a worker ran before it.
 _SHARED_LOCK = threading.Lock()
-_SHARED: dict[tuple[str, str], dict] = {}
+_SHARED: dict[str, dict] = {}
 _LOCAL = threading.local()
 
 
 def _worker_parts(cfg: RunConfig, token: str) -> tuple[ReferenceMemory, UpperLayerFactory | None]:
-    key = (cfg.config_hash(), token)
+    key = token  # one run: one config (the workers' copy differs only in an equivalent E_t kind)
     mine = getattr(_LOCAL, "parts", None)
     if mine is not None and mine[0] == key:
         return mine[1], mine[2]
@@ -536,10 +529,9 @@ def _worker_parts(cfg: RunConfig, token: str) -> tuple[ReferenceMemory, UpperLay
 
 def _release_worker_parts(token: str) -> None:
     with _SHARED_LOCK:
-        for key in [k for k in _SHARED if k[1] == token]:
-            del _SHARED[key]
+        _SHARED.pop(token, None)
     mine = getattr(_LOCAL, "parts", None)
-    if mine is not None and mine[0][1] == token:
+    if mine is not None and mine[0] == token:
         del _LOCAL.parts
 
 
@@ -569,8 +561,7 @@ def _read_result(row_path: Path, traj_path: Path, config_hash: str) -> dict | No
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
-    atomic_write(out / "manifest.json",
-                        lambda p: p.write_text(json.dumps(manifest, indent=1, default=_json_default)))
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1, default=_json_default))
 
 
 def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, str], None] | None = None,
@@ -612,8 +603,7 @@ def _worker_config(cfg: RunConfig, upper: "UpperLayerFactory | None") -> RunConf
     to the scene tags (``fallback: scene_tags``), the workers take the scene tags directly instead
     of each importing torch and probing for the weights again — the same E_t, seconds less per
     worker. Results keep the run's config hash."""
-    enc = getattr(getattr(upper, "env_encoder", None), "_inner", getattr(upper, "env_encoder", None))
-    if cfg.environment.kind == "clip" and getattr(enc, "fell_back", False):
+    if cfg.environment.kind == "clip" and getattr(getattr(upper, "env_encoder", None), "fell_back", False):
         return cfg.model_copy(update={"environment": cfg.environment.model_copy(update={"kind": "scene_tags"})})
     return cfg
 
@@ -650,7 +640,8 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     if progress is not None:
         progress(done, total, f"{done} already done" if done else "")
     errors = []
-    tasks = [(scenes[k], _worker_config(cfg, upper), keys, token) for k, keys in todo]
+    worker_cfg = _worker_config(cfg, upper)
+    tasks = [(scenes[k], worker_cfg, keys, token) for k, keys in todo]
     for j, res_list in run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
                                  tasks_per_worker=plan.tasks_per_worker, address=plan.address):
         k = todo[j][0]
@@ -667,7 +658,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
             row = metrics_row(scene, key, res)
             row["config_hash"] = h
             row["calls"] = res.calls
-            atomic_write(row_path, lambda p: p.write_text(json.dumps(row, default=_json_default)))
+            atomic_write_text(row_path, json.dumps(row, default=_json_default))
             results[(k, key)] = row
             done += 1
             if progress is not None:

@@ -158,6 +158,12 @@ class CachedClient:
     def supports_images(self) -> bool:
         return self.client.supports_images
 
+    def reset_state(self) -> None:
+        """Reset the wrapped client's per-call state, if it keeps any."""
+        reset = getattr(self.client, "reset_state", None)
+        if callable(reset):
+            reset()
+
     def key(self, request: VLMRequest) -> str:
         return request_key(self.name, self.model, request, send_image=self.supports_images)
 

@@ -60,6 +60,12 @@ class LlamaCppClient:
                                   chat_format=self.chat_format, verbose=False)
         return self._llm
 
+    def reset_state(self) -> None:
+        """Forget the evaluated prompt llama.cpp keeps for prefix reuse, so the next answer does
+        not depend on the previous call (one scene's answers independent of the scene before)."""
+        if self._llm is not None:
+            self._llm.reset()
+
     def complete(self, request: VLMRequest) -> VLMResponse:
         llm = self._load()
         messages = [{"role": "system", "content": request.system}, {"role": "user", "content": request.user}]
