@@ -114,16 +114,16 @@ def embedded_latency(cfg, prompts, n_warm: int) -> dict:
             "warm_s": warm, "completion_tokens": toks, "prompt_tokens": ptoks}
 
 
-def cached_rerun(cfg, out: Path) -> dict:
+def cached_rerun(cfg, scenes, out: Path) -> dict:
     from vlmmpc.experiment import run_experiment
 
     cache = out / "responses.sqlite"
     c = cfg.model_copy(update={"vlm": cfg.vlm.model_copy(update={"cache": str(cache)})})
     t0 = time.perf_counter()
-    df1 = run_experiment(c, out / "run", force=True)
+    df1 = run_experiment(c, out / "run", scenes=scenes, force=True)
     cold = time.perf_counter() - t0
     t0 = time.perf_counter()
-    df2 = run_experiment(c, out / "run", force=True)
+    df2 = run_experiment(c, out / "run", scenes=scenes, force=True)
     warm = time.perf_counter() - t0
     cols = [k for k in ("min_pet", "rms_acc", "min_headway") if k in df1]
     same = bool(np.allclose(df1[cols].to_numpy(float), df2[cols].to_numpy(float), equal_nan=True))
@@ -168,7 +168,7 @@ def main() -> None:
               f"{sum(r['completion_tokens']) / sum(w):.1f} answer tokens/s")
     if "rerun" not in args.skip:
         with tempfile.TemporaryDirectory(prefix="vlmmpc-bench-") as d:
-            r = cached_rerun(cfg, Path(d))
+            r = cached_rerun(cfg, scenes, Path(d))
         print(f"\n3. {args.config.name}, {len(scenes)} scenes × {r['runs'] // len(scenes)} controllers")
         print(f"   first run (fresh response cache)       {r['cold_s']:.1f} s")
         print(f"   re-run from the cache                  {r['cached_s']:.1f} s  → speed-up {r['speedup']:.1f}× "

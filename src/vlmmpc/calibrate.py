@@ -305,6 +305,6 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
                 "versions": versions(), "git_sha": git_sha(), "wall_s": round(time.perf_counter() - t0, 2),
                 "budget_per_scene": cfg.calibration.budget, "memory": str(mem_path), "n_scenes": len(scenes),
                 "dropped": dropped}
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1, default=_json_default))
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1, default=_json_default))
     return {"calibration": df, "tests": tests, "memory": memory, "memory_path": mem_path,
             "dropped": dropped, "authors": comp}

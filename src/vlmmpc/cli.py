@@ -104,7 +104,6 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
            as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
            plot: Optional[Path] = typer.Option(None, "--plot", help="Write one PNG per scene into this folder.")) -> None:
     """List scenes with tags, duration, leader and stop-line counts (and plot them)."""
-    from vlmmpc.data.sources import load_configured_scenes
     from vlmmpc.report import plot_scene, scene_summary
 
     overrides = list(set_)
@@ -123,12 +122,8 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             with _progress() as prog:
-                task = prog.add_task("loading scenes", total=None, item="")
-                loaded = load_configured_scenes(
-                    cfg, progress=lambda i, n, nm: prog.update(task, completed=i, total=n, item=nm))
-                prog.update(task, total=max(len(loaded), 1), completed=max(len(loaded), 1))
-        for w in caught:
-            console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
+                loaded = _load_scenes(prog, cfg)
+        _print_warnings(caught)
     except (ConfigError, DataError) as exc:
         _fail(str(exc))
     rows = [scene_summary(s) for s in loaded]

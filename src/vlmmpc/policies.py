@@ -37,7 +37,7 @@ from vlmmpc.perception.scene_encoder import SceneState, encode_scene
 from vlmmpc.prompting.generator import ACTION_HORIZONS, EnvironmentLike, Prompt, PromptGenerator
 from vlmmpc.sim import UpperLayerAnswer, UpperLayerContext
 from vlmmpc.types import DrivingParams
-from vlmmpc.vlm.base import (MAX_PARSE_CHARS, Answer, AnswerError, VLMClient, VLMRequest, ask, ask_theta,
+from vlmmpc.vlm.base import (_NUM, MAX_PARSE_CHARS, Answer, AnswerError, VLMClient, VLMRequest, ask, ask_theta,
                              file_sha256, iter_json_objects, theta_schema)
 
 MemoryKey = Literal["ground_truth", "perceived"]
@@ -231,7 +231,6 @@ def plan_schema(n: int = len(ACTION_HORIZONS), v_max: float = 20.0, *, reasoning
             "required": ["s"], "additionalProperties": False}
 
 
-_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 
 
 def parse_plan(text: str, *, v_max: float = 20.0, horizons: Sequence[float] = ACTION_HORIZONS,

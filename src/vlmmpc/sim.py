@@ -24,7 +24,7 @@ from typing import Callable, Literal, Protocol
 import numpy as np
 import pandas as pd
 
-from vlmmpc.control.mpc import MPCBank, MPCConfig
+from vlmmpc.control.mpc import ControlOutput, MPCBank, MPCConfig
 from vlmmpc.control.plant import Plant
 from vlmmpc.types import DrivingParams, Scene
 
@@ -354,7 +354,6 @@ def _follow_plan(plan, t: float, x: np.ndarray, mpc: MPCConfig, k_s: float = 1.0
     """Kinematic tracking of the planned s(t) (LLM-to-Action, no MPC, no obstacle awareness):
     u = k_s (s_ref − s) + k_v (v_ref − v), clipped to the input bounds; beyond the last waypoint
     the last planned speed is held."""
-    from vlmmpc.control.mpc import ControlOutput
 
     pt, ps = plan
     if t <= pt[-1]:

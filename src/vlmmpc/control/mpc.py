@@ -89,24 +89,25 @@ _CASADI_LOCK = threading.RLock()
 
 @contextlib.contextmanager
 def _quiet_stdout():
-    """qpOASES prints a banner from C++ on first use; keep it off the user's terminal. Hold
-    ``_CASADI_LOCK`` around it: it redirects the process's file descriptor 1."""
-    try:
-        fd = os.dup(1)
-    except OSError:  # no real stdout (e.g. captured): nothing to silence
-        yield
-        return
-    import ctypes
-
-    libc = ctypes.CDLL(None)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
+    """qpOASES prints a banner from C++ on first use; keep it off the user's terminal. Holds
+    ``_CASADI_LOCK`` (re-entrant) while the process's file descriptor 1 is redirected."""
+    with _CASADI_LOCK:
+        try:
+            fd = os.dup(1)
+        except OSError:  # no real stdout (e.g. captured): nothing to silence
             yield
-            libc.fflush(None)  # flush C stdio while it still points at /dev/null
-    finally:
-        os.dup2(fd, 1)
-        os.close(fd)
+            return
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        try:
+            with open(os.devnull, "w") as null:
+                os.dup2(null.fileno(), 1)
+                yield
+                libc.fflush(None)  # flush C stdio while it still points at /dev/null
+        finally:
+            os.dup2(fd, 1)
+            os.close(fd)
 
 
 class LongitudinalMPC:
@@ -205,7 +206,7 @@ class LongitudinalMPC:
             if self.cfg.backend == "ipopt" and self._lam_g_prev is not None:
                 args["lam_g0"] = self._lam_g_prev
         if not self._warmed:
-            with _CASADI_LOCK, _quiet_stdout():
+            with _quiet_stdout():
                 sol = self._solver(**args)
             self._warmed = True
         else:
