@@ -213,3 +213,26 @@ def test_works_with_the_real_environment_description(scene):
                                    memory_key="perceived"))
     assert all(c["valid"] for c in res.calls)
     assert "Lighting: daytime" in client.requests[0].user and "Lighting: daytime" in res.calls[0]["env_text"]
+
+
+def test_a_step_without_a_camera_frame_gets_no_environment_description(scene):
+    """A CLIP-like encoder is not asked to describe a missing frame (it would fail on it); the
+    call goes on without E_t. An encoder that does not need the image is still asked."""
+    import dataclasses
+
+    no_frames = dataclasses.replace(scene, images=[None] * len(scene.images))
+
+    class NeedsFrame(FakeEnvEncoder):
+        def describe(self, image_path, scene):
+            assert image_path is not None, "asked to describe a missing frame"
+            return super().describe(image_path, scene)
+
+    enc, client = NeedsFrame(), ScriptedClient([js(A)] * 4)
+    res = _run(no_frames, VLMMPCPolicy(client, PromptGenerator(), enc, MEM))
+    made = [c for c in res.calls if not c.get("skipped")]
+    assert len(made) == 4 and not enc.calls and all(c["env_text"] == "" and not c["image_sent"] for c in made)
+    assert all("Weather" not in r.user for r in client.requests)
+    tags = FakeEnvEncoder()
+    tags.needs_image = False
+    _run(no_frames, VLMMPCPolicy(ScriptedClient([js(A)] * 4), PromptGenerator(), tags, MEM))
+    assert tags.calls == [None] * 4

@@ -90,7 +90,13 @@ class _PolicyBase:
     # --- inputs -------------------------------------------------------------------------------
 
     def _environment(self, ctx: UpperLayerContext) -> EnvironmentLike | None:
+        """E_t of this call; None without an encoder, or when the encoder needs the camera frame
+        (``needs_image``, true unless it says otherwise) and this step has none — the prompt then
+        carries no description, as in the ``no_env`` ablation, and the log row's ``env_text`` is
+        empty."""
         if self.env_encoder is None:
+            return None
+        if getattr(self.env_encoder, "needs_image", True) and (ctx.image is None or not Path(ctx.image).is_file()):
             return None
         return self.env_encoder.describe(ctx.image, ctx.scene)
 

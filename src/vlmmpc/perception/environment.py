@@ -641,6 +641,7 @@ class SceneTagsEncoder:
     """
 
     source = "scene_tags"
+    needs_image = False  # E_t from the tags: a step without a camera frame still has one
 
     def __init__(self) -> None:
         self.fell_back = False  # set by make_environment_encoder when CLIP was unavailable
