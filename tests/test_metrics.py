@@ -281,7 +281,7 @@ def test_completion_summary():
     s = completion_summary([True, False, True, False],
                            {"a": [True, True], "b": [True, False]})
     assert s == {"call_completion": 0.5, "scene_completion": 0.5, "n_calls": 4,
-                 "n_scenes": 2, "fallbacks": 1}
+                 "n_scenes": 2, "fallbacks": 1, "clamped": 0, "all_failed": False}
     s2 = completion_summary([False, True, True], {"a": [True, True, True]})
     assert s2["call_completion"] == pytest.approx(2 / 3)
     assert s2["scene_completion"] == 1.0 and s2["fallbacks"] == 0

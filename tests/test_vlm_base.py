@@ -156,7 +156,20 @@ def test_ask_transport_error_ends_the_call(exc):
 def test_ask_clamp_mode_records_clamping():
     c = ScriptedClient(['{"N": 50, "Q": 1, "R": 2.5, "Q_h": 1.5, "v_d": 8, "h_d": 0.1}'])
     ans = ask_theta(c, REQ, clamp=True)
-    assert ans.valid_first and ans.theta.N == 30 and ans.theta.h_d == 0.5 and len(ans.clamped) == 2
+    assert ans.valid and ans.theta.N == 30 and ans.theta.h_d == 0.5 and len(ans.clamped) == 2
+    assert ans.attempts == 1 and ans.was_clamped
+
+
+def test_a_clamped_answer_is_not_valid_on_the_first_attempt():
+    # issue #10 item 6: N=50, v_d=35 is clamped into the bounds; that is a repair, so the
+    # call is valid (the clamped θ is used) but not valid on the first attempt as answered
+    c = ScriptedClient(['{"N": 50, "Q": 1, "R": 2.5, "Q_h": 1.5, "v_d": 35, "h_d": 2}'])
+    ans = ask_theta(c, REQ, clamp=True, v_max=20.0)
+    assert ans.valid and not ans.valid_first and ans.was_clamped
+    assert ans.theta.N == 30 and ans.theta.v_d == 20.0 and len(ans.clamped) == 2
+    # an answer inside the bounds is still valid first in clamp mode
+    ok = ask_theta(ScriptedClient([GOOD]), REQ, clamp=True)
+    assert ok.valid_first and not ok.was_clamped and ok.clamped == []
 
 
 def test_scripted_client_exhaustion_is_loud():

@@ -384,9 +384,13 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     row["n_calls"] = len(made)
     row["calls_skipped_busy"] = len(res.calls) - len(made)
     if made:
-        row["calls_valid_first"] = int(sum(bool(c.get("valid_first")) for c in made))
+        # a clamped answer is a repair, never valid on the first attempt (SPEC §7)
+        clamped = [bool(c.get("clamped")) for c in made]
+        row["calls_valid_first"] = int(sum(bool(c.get("valid_first")) and not k for c, k in zip(made, clamped)))
+        row["calls_clamped"] = int(sum(clamped))
         row["calls_valid"] = int(sum(bool(c.get("valid")) for c in made))
         row["calls_fallback"] = int(sum(bool(c.get("fallback")) for c in made))
+        row["calls_transport_error"] = int(sum(bool(c.get("transport_error")) for c in made))
         row["latency_mean_s"] = float(np.mean([c["latency"] for c in made]))
     row["solver_failures"] = int(res.solver_failures)
     row["n_steps"] = int(len(tr))

@@ -413,18 +413,24 @@ def latency_summary(latencies: Iterable[float]) -> dict[str, float]:
 
 
 def completion_summary(first_attempt_valid: Iterable[bool],
-                       final_valid_per_scene: Mapping[str, Iterable[bool]]) -> dict[str, Any]:
+                       final_valid_per_scene: Mapping[str, Iterable[bool]],
+                       clamped: Iterable[bool] | None = None) -> dict[str, Any]:
     """Completion rates of the upper layer (paper TABLES 6–7, SPEC §7).
 
-    ``first_attempt_valid``: one bool per call — did the first answer parse into valid
-    parameters. ``final_valid_per_scene``: scene token → one bool per call of that scene —
-    valid after the retries (``False`` = the fallback parameters were used). Both describe the
-    same calls, so their lengths must agree (``ValueError`` otherwise).
+    ``first_attempt_valid``: one bool per call — did the first answer, *as answered*, parse
+    into parameters inside the bounds. ``final_valid_per_scene``: scene token → one bool per
+    call of that scene — valid after the retries (``False`` = the fallback parameters were
+    used). ``clamped``: optional, one bool per call — the accepted answer had to be clamped
+    into the bounds (clamp mode). Clamping is a repair: a clamped call never counts as valid on
+    the first attempt, whatever ``first_attempt_valid`` says, and is counted in ``clamped``.
+    All describe the same calls, so their lengths must agree (``ValueError`` otherwise).
 
-    Returns ``call_completion`` (share of calls valid on the first attempt, NaN with no calls),
-    ``scene_completion`` (share of scenes whose every call was valid after retries; a scene
-    with no calls counts as complete; NaN with no scenes), ``n_calls``, ``n_scenes`` and
-    ``fallbacks`` (calls still invalid after retries).
+    Returns ``call_completion`` (share of calls valid on the first attempt as answered, NaN with
+    no calls), ``scene_completion`` (share of scenes whose every call was valid after retries —
+    clamped answers included; a scene with no calls counts as complete; NaN with no scenes),
+    ``n_calls``, ``n_scenes``, ``fallbacks`` (calls still invalid after retries), ``clamped``
+    (calls whose answer was clamped) and ``all_failed`` (there were calls and none ended
+    valid: the results equal the fallback's).
     """
     first = [bool(x) for x in first_attempt_valid]
     final = {k: [bool(x) for x in v] for k, v in final_valid_per_scene.items()}
@@ -432,14 +438,22 @@ def completion_summary(first_attempt_valid: Iterable[bool],
     if n_final != len(first):
         raise ValueError(f"{len(first)} first-attempt flags but {n_final} per-scene flags: "
                          "both must describe the same calls")
+    clamp = [False] * len(first) if clamped is None else [bool(x) for x in clamped]
+    if len(clamp) != len(first):
+        raise ValueError(f"{len(first)} first-attempt flags but {len(clamp)} clamped flags: "
+                         "both must describe the same calls")
+    first = [f and not c for f, c in zip(first, clamp)]
     n_calls, n_scenes = len(first), len(final)
+    fallbacks = sum(v.count(False) for v in final.values())
     return {
         "call_completion": sum(first) / n_calls if n_calls else float("nan"),
         "scene_completion": (sum(all(v) for v in final.values()) / n_scenes
                              if n_scenes else float("nan")),
         "n_calls": n_calls,
         "n_scenes": n_scenes,
-        "fallbacks": sum(v.count(False) for v in final.values()),
+        "fallbacks": fallbacks,
+        "clamped": sum(clamp),
+        "all_failed": bool(n_calls) and fallbacks == n_calls,
     }
 
 

@@ -14,11 +14,13 @@ latency of all its turns (measured, or recorded for cached answers) and whose ``
 row of calls.csv: ``policy``, ``backend``, ``model``, ``call_index``, ``t``, ``prompt_kind``,
 ``prompt_sha256``, ``image_sha256`` ("" when no image was attached), ``image_sent``,
 ``env_text``, ``memory_cell``, ``raw_text`` (last answer, truncated to 20 000 characters),
-``theta`` (JSON list ``[N, Q, R, Q_h, v_d, h_d]`` or ""), ``valid_first``, ``valid``,
+``theta`` (JSON list ``[N, Q, R, Q_h, v_d, h_d]`` or ""), ``valid_first`` (the first answer was
+valid *as answered*: never for a clamped one), ``valid``,
 ``attempts``, ``prompt_tokens``, ``completion_tokens`` (summed over turns; None when the
 backend does not report them), ``turn_latencies`` and ``turn_errors`` (JSON lists),
 ``error`` ("" on success), ``transport_error``, ``fallback`` ("" | "previous" | "memory": what
-stays in force when no valid θ came back), ``cached``, ``clamped`` (JSON list, clamp mode).
+stays in force when no valid θ came back), ``cached``, ``clamped`` (JSON list of what clamp mode
+moved into the bounds, "" when nothing; such a call is valid but not ``valid_first``).
 Values are scalars or strings so the rows write to CSV and parquet alike.
 """
 

@@ -277,21 +277,37 @@ def _made(calls):
     return calls[calls["skipped"].isna()] if "skipped" in calls else calls
 
 
+def clamped_flags(calls):
+    """One bool per row of calls.csv: the accepted answer was clamped into the bounds (its
+    ``clamped`` column is a non-empty JSON list; "" / NaN / "[]" when nothing was)."""
+    import pandas as pd
+
+    if "clamped" not in calls:
+        return pd.Series(False, index=calls.index)
+    col = calls["clamped"].fillna("").astype(str).str.strip()
+    return ~col.isin(["", "[]", "nan", "None"])
+
+
 def completion_table(calls, controllers: list[str]):
-    """TABLE 6/7: per controller and model, the share of calls valid on the first attempt, the
-    share of scenes whose every call was valid (after retries), fallbacks and latency."""
+    """TABLE 6/7: per controller and model, the share of calls valid on the first attempt as
+    answered (a clamped answer is a repair, not valid first: SPEC §7), the share of scenes
+    whose every call was valid (after retries), clamped answers, fallbacks and latency."""
     import pandas as pd
 
     from vlmmpc import metrics as M
 
     rows = []
-    for (ctl, model), g in _made(calls).groupby(["controller", "model"], sort=False):
+    made = _made(calls)
+    made = made.assign(_clamped=clamped_flags(made))
+    for (ctl, model), g in made.groupby(["controller", "model"], sort=False):
         per_scene = {s: list(gs["valid"].astype(bool)) for s, gs in g.groupby("scene_name")}
-        comp = M.completion_summary(list(g["valid_first"].astype(bool)), per_scene)
+        comp = M.completion_summary(list(g["valid_first"].astype(bool)), per_scene,
+                                    clamped=list(g["_clamped"]))
         lat = M.latency_summary(g["latency"].astype(float))
         rows.append({"controller": ctl, "model": f"{g['backend'].iloc[0]}:{model}", "calls": len(g),
                      "valid first attempt (%)": 100 * comp["call_completion"],
                      "scenes all valid (%)": 100 * comp["scene_completion"],
+                     "clamped": comp["clamped"],
                      "fallbacks": comp["fallbacks"], "cached": int(g["cached"].astype(bool).sum()),
                      "latency mean (s)": lat["mean"], "median (s)": lat["median"], "p95 (s)": lat["p95"]})
     df = pd.DataFrame(rows)
@@ -373,8 +389,10 @@ def upper_layer_section(out: Path, main: list[str], ablation: list[str], *, mani
     if note:
         lines += [f"- **{note}**"]
     lines += ["- completion: *valid first attempt* is the paper's completion rate (a call whose first "
-              "answer parses and is inside the SPEC §4 bounds); *scenes all valid* counts scenes where "
-              "every call ended valid after re-asks; a fallback keeps the θ in force",
+              "answer, as answered, parses and is inside the SPEC §4 bounds; an answer clamped into the "
+              "bounds is a repair and counts under *clamped*, not as valid first); *scenes all valid* "
+              "counts scenes where every call ended valid after re-asks (or clamping); a fallback keeps "
+              "the θ in force",
               "- every call's rendered prompt, image hash, raw answer, parsed θ, validity, attempts, "
               "tokens and per-turn latency are in `calls.csv`", ""]
     for stem, ctls, title, pub in (

@@ -421,7 +421,9 @@ class Answer:
     """Outcome of :func:`ask_theta` (or :func:`ask`).
 
     ``value``: the parsed answer (θ for :func:`ask_theta`) or None. ``valid_first``: the first
-    answer was valid. ``valid``: some attempt was. ``attempts``: model calls made. ``turns``:
+    answer was valid *as answered* — an answer that had to be clamped into the bounds is a
+    repair, not a valid first attempt (SPEC §7), so ``valid_first`` is False for it while
+    ``valid`` is True and ``clamped`` says what was moved. ``valid``: some attempt was. ``attempts``: model calls made. ``turns``:
     one dict per call — ``text`` (truncated), ``text_chars``, ``latency_s``,
     ``prompt_tokens``, ``completion_tokens``, ``cached``, ``error`` ("" when valid).
     ``error``: the last error ("" on success), ``transport_error``: the call ended on a
@@ -442,6 +444,11 @@ class Answer:
     @property
     def theta(self):
         return self.value
+
+    @property
+    def was_clamped(self) -> bool:
+        """The accepted answer was out of bounds and clamped into them (a repair)."""
+        return bool(self.clamped)
 
     @property
     def raw_text(self) -> str:
@@ -473,7 +480,8 @@ T = TypeVar("T")
 def ask(client: VLMClient, request: VLMRequest, parse: Callable[[str], tuple[T, list[str]]], *,
         retries: int = 2) -> Answer:
     """Call ``client``; ``parse(text) -> (value, notes)`` raises :class:`AnswerError` on an
-    invalid answer, which is re-asked with the error appended to the user message (at most
+    invalid answer (``notes``: what ``parse`` repaired, e.g. clamped values; a repaired answer
+    is valid but not valid on the first attempt), which is re-asked with the error appended to the user message (at most
     ``retries`` re-asks). Transport errors end the call (no re-ask: a server that is down or
     timing out is not helped by another long request)."""
     if retries < 0:
@@ -508,9 +516,13 @@ def ask(client: VLMClient, request: VLMRequest, parse: Callable[[str], tuple[T, 
                 snippet = truncate_text((resp.text or "").strip(), 300).replace("\n", " ")
                 req = req.with_user(request.user + REASK.format(error=error, snippet=snippet or "(empty)"))
     valid = value is not None
-    return Answer(value=value, valid_first=valid and len(turns) == 1, valid=valid, attempts=len(turns), turns=turns,
+    notes = list(notes) if valid else []
+    # a first answer that ``parse`` had to repair (clamp mode: moved into the bounds) was not
+    # valid as answered: it counts as valid, not as valid on the first attempt (SPEC §7)
+    valid_first = valid and len(turns) == 1 and not notes
+    return Answer(value=value, valid_first=valid_first, valid=valid, attempts=len(turns), turns=turns,
                   total_latency_s=float(sum(t["latency_s"] for t in turns)), error=error,
-                  transport_error=transport, clamped=list(notes) if valid else [], image_sent=image_sent)
+                  transport_error=transport, clamped=notes, image_sent=image_sent)
 
 
 def ask_theta(client: VLMClient, request: VLMRequest, *, retries: int = 2, v_max: float = 20.0,
