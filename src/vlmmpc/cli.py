@@ -16,6 +16,7 @@ from rich.table import Table
 
 from vlmmpc.config import ConfigError, ScenesFileConfig, load_config
 from vlmmpc.data.errors import DataError
+from vlmmpc.fileio import OutputError, ensure_writable_dir, is_file_system_error, os_error_message
 from vlmmpc.types import InvalidParamsError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -161,6 +162,7 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
     try:
         cfg = load_config(config, RunConfig, list(set_))
         out_dir = out or cfg.out_dir or Path("runs") / cfg.name
+        ensure_writable_dir(out_dir, what="--out")
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             with _progress() as prog:
@@ -169,8 +171,12 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
                 df = run_experiment(cfg, out_dir, scenes=scenes_, force=force,
                                     progress=_bar_updater(prog, task2))
         _print_warnings(caught, skip="CAM_FRONT files are missing")
-    except (ConfigError, DataError, KeyError, InvalidParamsError, RuntimeError, RunStoreError) as exc:
+    except (ConfigError, DataError, KeyError, InvalidParamsError, RuntimeError, RunStoreError, OutputError) as exc:
         _fail(str(exc).strip('"'))
+    except OSError as exc:
+        if not is_file_system_error(exc):
+            raise
+        _fail(f"cannot write the run's outputs: {os_error_message(exc)} — free some space or choose another --out")
     summary = df.groupby("controller", sort=False).agg(
         scenes=("scene_name", "count"), min_pet=("min_pet", "min"), rms_acc=("rms_acc", "mean"),
         collisions=("collision", "sum"), solver_failures=("solver_failures", "sum"))
@@ -192,8 +198,13 @@ def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmm
 
     try:
         df = rebuild_report(run_dir)
-    except DataError as exc:
+    except (DataError, OutputError) as exc:
         _fail(str(exc))
+    except OSError as exc:
+        if not is_file_system_error(exc):
+            raise
+        _fail(f"cannot write the report: {os_error_message(exc)} — copy {run_dir} somewhere writable "
+              f"and run `vlmmpc report` on the copy")
     console.print(f"{len(df)} results → {run_dir / 'report.md'} and {run_dir / 'report.html'}")
 
 

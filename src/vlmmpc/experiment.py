@@ -559,9 +559,9 @@ def _read_result(row_path: Path, traj_path: Path, config_hash: str) -> dict | No
         return None
     try:
         row = json.loads(row_path.read_text())
-    except (json.JSONDecodeError, OSError):
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
         return None
-    return row if row.get("config_hash") == config_hash else None
+    return row if isinstance(row, dict) and row.get("config_hash") == config_hash else None
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
@@ -583,8 +583,9 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     old = out / "manifest.json"
     if old.is_file() and not force:
         try:
-            prev = json.loads(old.read_text()).get("config_hash")
-        except json.JSONDecodeError:
+            prev = json.loads(old.read_text())
+            prev = prev.get("config_hash") if isinstance(prev, dict) else None
+        except (json.JSONDecodeError, UnicodeDecodeError):  # a corrupt manifest is rewritten
             prev = None
         if prev is not None and prev != h:
             raise RunStoreError(f"{out} holds results of another config (hash {prev}, this one is {h}); "
@@ -698,19 +699,31 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
 def rebuild_report(out: Path) -> pd.DataFrame:
     """``vlmmpc report``: metrics.csv, tables, figures and report.md/.html from stored results,
     without re-simulating."""
+    from vlmmpc.fileio import ensure_writable_dir, read_json
     from vlmmpc.report import write_report
 
     out = Path(out)
     man_path = out / "manifest.json"
     if not man_path.is_file():
         raise DataError(f"{out} is not a run directory (no manifest.json) — pass the --out of a `vlmmpc run`")
-    man = json.loads(man_path.read_text())
+    rerun = f"re-run `vlmmpc run --config <its config> --out {out}` (finished results are kept)"
+    man = read_json(man_path, fix=f"it was edited or cut short; {rerun}")
+    if not (isinstance(man.get("scenes"), list) and all(isinstance(s, dict) and isinstance(s.get("name"), str)
+                                                        for s in man["scenes"])
+            and isinstance(man.get("controllers"), list) and all(isinstance(c, str) for c in man["controllers"])):
+        raise DataError(f"{man_path} lacks a list of `scenes` (each with a name) or of `controllers` — {rerun}")
+    ensure_writable_dir(out, what="run folder", fix=f"copy it somewhere writable (cp -r {out} NEW) and run "
+                                                    f"`vlmmpc report NEW`")
     rows = []
     for sc in man["scenes"]:
         for key in man["controllers"]:
             p = out / "results" / f"{_safe(sc['name'])}__{_safe(key)}.json"
             if p.is_file():
-                rows.append(json.loads(p.read_text()))
+                fix = f"re-run `vlmmpc run --config <its config> --out {out}`, which recomputes that result only"
+                row = read_json(p, fix=fix)
+                if not {"scene_name", "controller"} <= set(row):
+                    raise DataError(f"{p} lacks scene_name/controller: it is not a result — {fix}")
+                rows.append(row)
     if not rows:
         raise DataError(f"{out}/results holds no finished result yet")
     missing = len(man["scenes"]) * len(man["controllers"]) - len(rows)

@@ -1,10 +1,14 @@
-"""Crash-safe file writes: a temporary file beside the target, then an atomic rename."""
+"""Crash-safe file writes (a temporary file beside the target, then an atomic rename), checks of
+output folders, and reads of stored JSON that name the file and the fix when it is corrupt."""
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Callable
+
+from vlmmpc.data.errors import DataError
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
@@ -38,3 +42,67 @@ def save_figure(fig, path: str | Path, *, dpi: int = 120) -> Path:
     finally:
         plt.close(fig)
     return path
+
+
+class CorruptFileError(DataError):
+    """A stored file (manifest, result) that is truncated, edited or unreadable."""
+
+
+class OutputError(ValueError):
+    """An output folder that cannot be written (a file, under a file, read-only, full)."""
+
+
+def os_error_message(exc: OSError) -> str:
+    """``[Errno 13] Permission denied: 'x'`` → ``x: permission denied``."""
+    what = exc.filename if exc.filename is not None else "a file"
+    return f"{what}: {(exc.strerror or str(exc)).lower()}"
+
+
+def ensure_writable_dir(path: str | Path, *, what: str = "--out", fix: str = "") -> Path:
+    """Create ``path`` (and its parents) if needed and check that files can be written in it;
+    raise :class:`OutputError` naming the folder, what is wrong and what to do instead (``fix``:
+    a suggestion to append, default: choose another folder)."""
+    path = Path(path)
+    fix = fix or f"choose another {what}, e.g. a new folder under {Path.home()}"
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{what} {path} is a file, not a folder — {fix}")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputError(f"{what} {path} lies under {parent}, which is a file, not a folder — {fix}")
+            break
+    probe = path / f".vlmmpc-write-test.{os.getpid()}"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{what} {path} cannot be written ({os_error_message(exc)}) — {fix}") from None
+    return path
+
+
+def read_json(path: str | Path, *, fix: str, expect: type = dict):
+    """A JSON file that must hold ``expect`` (a dict by default); a missing, unreadable or
+    corrupt file raises :class:`CorruptFileError` naming it and ``fix``."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CorruptFileError(f"{path} is not valid JSON ({exc.msg}: line {exc.lineno}, column "
+                               f"{exc.colno}) — {fix}") from None
+    except UnicodeDecodeError:
+        raise CorruptFileError(f"{path} is not a text file — {fix}") from None
+    except OSError as exc:
+        raise CorruptFileError(f"{path} cannot be read ({os_error_message(exc)}) — {fix}") from None
+    if not isinstance(data, expect):
+        raise CorruptFileError(f"{path} holds a JSON {type(data).__name__}, expected a JSON "
+                               f"{'object' if expect is dict else expect.__name__} — {fix}")
+    return data
+
+
+def is_file_system_error(exc: BaseException) -> bool:
+    """An :class:`OSError` of the file system (permissions, a file where a folder should be, a
+    full or read-only disk), not of the network."""
+    return (isinstance(exc, OSError) and not isinstance(exc, (ConnectionError, TimeoutError))
+            and exc.filename is not None)

@@ -80,14 +80,35 @@ def check_layout(dataroot: Path, version: str) -> None:
             f"archive is incomplete; re-extract v1.0-*_meta.tgz (or regenerate with `vlmmpc synth`)")
 
 
+def _table_fix(dataroot: Path | str = "DATAROOT") -> str:
+    return (f"re-extract the metadata archive v1.0-*_meta.tgz into {dataroot} (or, for a synthetic "
+            f"set, regenerate it with `vlmmpc synth --out {dataroot}`)")
+
+
+def _bad_structure(table: str, rows, path: Path) -> str | None:
+    """Why ``rows`` (a loaded table) is not a list of records with tokens, or None."""
+    if not isinstance(rows, list):
+        return (f"{path} must be a JSON list of records, but holds a JSON "
+                f"{type(rows).__name__ if not isinstance(rows, dict) else 'object'}")
+    for i, rec in enumerate(rows):
+        if not isinstance(rec, dict):
+            return f"{path}: record #{i} is a {type(rec).__name__}, not a JSON object"
+        if not isinstance(rec.get("token"), str):
+            return f"{path}: record #{i} has no string field 'token'"
+    return None
+
+
 def _find_bad_table(vdir: Path) -> str:
     for t in TABLES:
         p = vdir / f"{t}.json"
         try:
             with open(p) as fh:
-                json.load(fh)
+                rows = json.load(fh)
         except json.JSONDecodeError as exc:
             return f"{p} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
+        why = _bad_structure(t, rows, p)
+        if why:
+            return why
     return f"a table under {vdir} is inconsistent"
 
 
@@ -105,16 +126,73 @@ def open_devkit(dataroot: Path, version: str, *, verbose: bool = False):
     sink = io.StringIO()
     try:
         with contextlib.redirect_stdout(sink):
-            return NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
+            nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
     except json.JSONDecodeError as exc:
         raise TableError(f"{_find_bad_table(vdir)} — the file is truncated or corrupt; "
                          f"re-extract it (or regenerate with `vlmmpc synth`)") from exc
     except AssertionError as exc:
         raise TableError(f"nuScenes devkit rejected {dataroot}: {exc} — a file listed in "
                          f"map.json or a lidarseg/panoptic folder is missing") from exc
-    except (KeyError, IndexError) as exc:
-        raise TableError(f"tables under {vdir} are inconsistent (a record refers to a missing "
-                         f"token {exc}) — check that all 13 tables come from the same release") from exc
+    except (KeyError, IndexError, TypeError, AttributeError, ValueError) as exc:
+        why = _find_bad_table(vdir)
+        if why.startswith("a table under"):
+            why = (f"tables under {vdir} are inconsistent (a record refers to a missing "
+                   f"token or field {exc}) — check that all 13 tables come from the same release")
+        else:
+            why += f" — {_table_fix(dataroot)}"
+        raise TableError(why) from exc
+    for t in TABLES:  # the devkit accepts e.g. `{}` for a table, then fails on a lookup
+        why = _bad_structure(t, getattr(nusc, t, None), vdir / f"{t}.json")
+        if why:
+            raise TableError(f"{why} — {_table_fix(dataroot)}")
+    return nusc
+
+
+class _Records:
+    """Checked access to the devkit's records: a missing record, a missing field or a field of
+    the wrong type raises :class:`TableError` naming the table file, the record's token, the
+    field and what to do, instead of a bare ``KeyError``/``TypeError``."""
+
+    def __init__(self, nusc, dataroot: Path):
+        self.nusc = nusc
+        self.vdir = Path(dataroot) / nusc.version
+        self.fix = _table_fix(dataroot)
+
+    def _where(self, table: str, rec: dict) -> str:
+        return f"{self.vdir / (table + '.json')} record {rec.get('token', '?')!r}"
+
+    def get(self, table: str, token, referrer: str) -> dict:
+        try:
+            return self.nusc.get(table, token)
+        except (KeyError, TypeError):
+            raise TableError(f"{self.vdir / (table + '.json')} has no record {token!r} (referred to by "
+                             f"{referrer}) — the tables do not come from one release; "
+                             f"{self.fix}") from None
+
+    def field(self, table: str, rec: dict, key: str, kind: type | tuple = object):
+        if key not in rec:
+            raise TableError(f"{self._where(table, rec)} has no field {key!r} — {self.fix}")
+        val = rec[key]
+        if not isinstance(val, kind) or (kind is int and isinstance(val, bool)):
+            raise TableError(f"{self._where(table, rec)}: field {key!r} is {val!r}, expected "
+                             f"{_kind_name(kind)} — {self.fix}")
+        return val
+
+    def numbers(self, table: str, rec: dict, key: str, n: int) -> list[float]:
+        """A field holding (at least) ``n`` numbers, as floats (NaN allowed: checked later)."""
+        val = self.field(table, rec, key)
+        ok = isinstance(val, list) and len(val) >= n and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in val[:n])
+        if not ok:
+            raise TableError(f"{self._where(table, rec)}: field {key!r} is {val!r}, expected a list of "
+                             f"{n} numbers — {self.fix}")
+        return [float(x) for x in val[:n]]
+
+
+def _kind_name(kind) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    names = {str: "a string", int: "an integer", dict: "a JSON object", list: "a list", float: "a number"}
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
 
 
 class _Maps:
@@ -174,8 +252,12 @@ class _CanBus:
             return None, str(exc)
         if len(msgs) < 2:
             return None, f"{scene_name} has fewer than 2 vehicle_monitor messages"
-        t = np.array([(m["utime"] - t0_us) / 1e6 for m in msgs])
-        v = np.array([m["vehicle_speed"] / 3.6 for m in msgs])  # km/h → m/s
+        try:
+            t = np.array([(m["utime"] - t0_us) / 1e6 for m in msgs], dtype=float)
+            v = np.array([m["vehicle_speed"] / 3.6 for m in msgs], dtype=float)  # km/h → m/s
+        except (KeyError, TypeError, ValueError) as exc:
+            return None, (f"{self.dir / (scene_name + '_vehicle_monitor.json')} has a message without "
+                          f"a numeric utime/vehicle_speed ({exc!r})")
         order = np.argsort(t)
         if not np.all(np.isfinite(v)):
             return None, f"{scene_name} vehicle_monitor has non-finite speeds"
@@ -224,53 +306,73 @@ def lane_extension(nmap, x: float, y: float, yaw: float, length: float = 120.0) 
 def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
              params: SceneBuildParams, ego: EgoGeometry, use_can_bus: bool,
              extend_with_lanes: bool = True) -> Scene:
-    name = scene_rec["name"]
-    log_rec = nusc.get("log", scene_rec["log_token"])
-    location = log_rec["location"]
+    db = _Records(nusc, dataroot)
+    name = db.field("scene", scene_rec, "name", str)
+    log_rec = db.get("log", db.field("scene", scene_rec, "log_token", str), f"scene {name}")
+    location = db.field("log", log_rec, "location", str)
+    db.field("scene", scene_rec, "description", str)
     samples = []
-    tok = scene_rec["first_sample_token"]
+    tok = db.field("scene", scene_rec, "first_sample_token", str)
+    seen: set[str] = set()
     while tok:
-        s = nusc.get("sample", tok)
+        if tok in seen:
+            raise TableError(f"{db.vdir / 'sample.json'}: the samples of {name} form a loop at "
+                             f"{tok!r} — {db.fix}")
+        seen.add(tok)
+        s = db.get("sample", tok, f"scene {name}" if not samples else f"sample {samples[-1]['token']!r}.next")
         samples.append(s)
-        tok = s["next"]
+        tok = db.field("sample", s, "next", str)
     if not samples:
         raise SceneDataError(f"{name} has no samples")
     ts, ex, ey, eyaw, images = [], [], [], [], []
     tracks: dict[str, dict] = {}
     n_cam = 0
     for s in samples:
-        if "LIDAR_TOP" not in s["data"]:
+        data = db.field("sample", s, "data", dict)
+        if "LIDAR_TOP" not in data:
             raise SceneDataError(f"{name}: sample {s['token']} has no LIDAR_TOP keyframe "
                                  f"(ego poses come from it; sample_data.json is incomplete)")
-        pose = nusc.get("ego_pose", nusc.get("sample_data", s["data"]["LIDAR_TOP"])["ego_pose_token"])
-        ts.append(int(s["timestamp"]))
-        ex.append(float(pose["translation"][0]))
-        ey.append(float(pose["translation"][1]))
-        eyaw.append(yaw_of(pose["rotation"]))
-        cam = s["data"].get("CAM_FRONT")
+        sd = db.get("sample_data", data["LIDAR_TOP"], f"sample {s['token']!r}.data.LIDAR_TOP")
+        pose = db.get("ego_pose", db.field("sample_data", sd, "ego_pose_token", str),
+                      f"sample_data {sd['token']!r}.ego_pose_token")
+        ts.append(db.field("sample", s, "timestamp", int))
+        px, py, _ = db.numbers("ego_pose", pose, "translation", 3)
+        ex.append(px)
+        ey.append(py)
+        eyaw.append(yaw_of(db.numbers("ego_pose", pose, "rotation", 4)))
+        cam = data.get("CAM_FRONT")
         if cam is not None:
             n_cam += 1
-            path = Path(dataroot) / nusc.get("sample_data", cam)["filename"]
+            cam_sd = db.get("sample_data", cam, f"sample {s['token']!r}.data.CAM_FRONT")
+            path = Path(dataroot) / db.field("sample_data", cam_sd, "filename", str)
             images.append(str(path) if path.is_file() else None)
         else:
             images.append(None)
-        for ann_tok in s["anns"]:
-            ann = nusc.get("sample_annotation", ann_tok)
-            cat = ann["category_name"]
+        for ann_tok in db.field("sample", s, "anns", list):
+            ann = db.get("sample_annotation", ann_tok, f"sample {s['token']!r}.anns")
+            cat = db.field("sample_annotation", ann, "category_name", str)
             if not cat.startswith(OBJECT_PREFIXES):
                 continue
-            tr = tracks.setdefault(ann["instance_token"], {"category": cat, "size": ann["size"],
-                                                          "t": [], "x": [], "y": [], "yaw": []})
+            inst = db.field("sample_annotation", ann, "instance_token", str)
+            size = db.numbers("sample_annotation", ann, "size", 3)
+            tr = tracks.setdefault(inst, {"category": cat, "size": size, "t": [], "x": [], "y": [], "yaw": []})
+            ax, ay, _ = db.numbers("sample_annotation", ann, "translation", 3)
             tr["t"].append(int(s["timestamp"]))
-            tr["x"].append(float(ann["translation"][0]))
-            tr["y"].append(float(ann["translation"][1]))
-            tr["yaw"].append(yaw_of(ann["rotation"]))
+            tr["x"].append(ax)
+            tr["y"].append(ay)
+            tr["yaw"].append(yaw_of(db.numbers("sample_annotation", ann, "rotation", 4)))
     if n_cam == 0:
         raise SceneDataError(f"{name} has no CAM_FRONT keyframe in sample_data.json — the upper "
                              f"layer needs the front camera; drop the scene from the config")
     bad = [i for i in range(len(ts)) if not (math.isfinite(ex[i]) and math.isfinite(ey[i]))]
     if bad:
         raise SceneDataError(f"{name}: ego_pose.json has NaN/inf translations at keyframes {bad}")
+    bad_tr = [inst for inst, tr in tracks.items()
+              if not (np.all(np.isfinite(tr["x"])) and np.all(np.isfinite(tr["y"]))
+                      and all(math.isfinite(v) and v > 0 for v in tr["size"]))]
+    if bad_tr:
+        raise SceneDataError(f"{name}: sample_annotation.json has NaN/inf translations or non-positive "
+                             f"sizes for instance(s) {bad_tr[:5]}")
     missing_files = sum(1 for im in images if im is None) - (len(samples) - n_cam)
     if missing_files:
         warnings.warn(f"{name}: {missing_files} of {n_cam} CAM_FRONT files are missing under "
