@@ -5,7 +5,7 @@ follow the exact ZOH plant (:mod:`vlmmpc.control.plant`) from the measured x_0, 
 is a convex QP in the inputs. Cost (state terms on the predicted states x_1…x_N; the term of
 the fixed x_0 is a constant and omitted):
 
-    J = Σ Q (v_k − v_d)² + Σ R u_k² + has_obs · Σ Q_h (Δx_k)² + ρ (ε_v² + ε_u²) [+ ρ_g ε_g²]
+    J = Σ Q (v_k − v_d)² + Σ R u_k² + has_obs · Σ Q_h (Δx_k)² + ρ (ε_v² + ε_u²) [+ ρ_g ε_g²] [+ ρ_h ε_h²]
     Δx_k = x⁻¹_k − front_k − (h_d v_k + d₀)
 
 ``x⁻¹_k`` is the predicted obstacle position (eq. 14: the minimum of the constant-speed
@@ -14,10 +14,22 @@ vector together with x_0 and θ; without an obstacle the Q_h term is switched of
 Soft bounds: v_min − ε_v ≤ v_k ≤ v_max + ε_v, u_min − ε_u ≤ u_k ≤ u_max + ε_u. The optional
 soft minimum gap ``gap_k + ε_g ≥ d_min`` is off by default; its weight must stay below ρ.
 
+Gap cost (``gap_cost``, SPEC §3): ``two_sided`` is eq. 15 as written (the default): it also
+penalises a gap *larger* than h_d·v + d₀, so a far or stationary obstacle pulls the ego above
+v_d. ``one_sided`` penalises only a gap shorter than that: slacks σ_k ≥ 0 with
+``has_obs · Δx_k + σ_k ≥ 0`` and cost Σ Q_h σ_k² in place of Σ Q_h (Δx_k)² (still a QP; without
+an obstacle the constraint is void and σ = 0). The optional soft minimum time headway
+(``min_time_headway`` T, the authors' code had a hard 1 s) adds
+``has_obs · (gap_k − T v_k) + ε_h ≥ 0`` with weight ρ_h (``rho_headway``) below ρ.
+
 Backends: ``ipopt`` (CasADi ``nlpsol``, the reference), ``qpoases`` and ``osqp`` (CasADi
 ``qpsol``; OSQP with tight 1e-9 tolerances — polishing is off: it prints to stdout on every
-solve, and the test agreement with IPOPT holds without it). Each call warm-starts from the shifted
-previous solution.
+solve, and the test agreement with IPOPT holds without it), and ``daqp`` (the same QP condensed
+by hand and solved by DAQP, :mod:`vlmmpc.control.daqp_backend`). Each call warm-starts from the
+shifted previous solution.
+
+A solve the user interrupted (Ctrl-C caught inside IPOPT or OSQP) is not a solver failure: it
+raises :class:`KeyboardInterrupt` so the run stops (:data:`INTERRUPTED_STATUSES`).
 """
 
 from __future__ import annotations
@@ -35,8 +47,24 @@ import numpy as np
 from vlmmpc.control.plant import discretize
 from vlmmpc.types import DrivingParams
 
-Backend = Literal["ipopt", "qpoases", "osqp"]
+Backend = Literal["ipopt", "qpoases", "osqp", "daqp"]
+BACKENDS = ("ipopt", "qpoases", "osqp", "daqp")
+GapCost = Literal["two_sided", "one_sided"]
 N_PARAMS_FIXED = 9  # s0, v0, a0, Q, R, Q_h, v_d, h_d, has_obs
+
+#: solver statuses that mean "the user interrupted" (IPOPT: CasADi's KeyboardInterruptException
+#: surfaces as NonIpopt_Exception_Thrown — our callbacks are plain SX arithmetic and throw nothing
+#: else; Ipopt's own SIGINT handling gives User_Requested_Stop; OSQP: "interrupted"). Never a result.
+INTERRUPTED_STATUSES = frozenset({"User_Requested_Stop", "NonIpopt_Exception_Thrown", "interrupted",
+                                  "KeyboardInterrupt", "KeyboardInterruptException", "OSQP_SIGINT"})
+#: error texts of a CasADi call that mean the same (OSQP returns non-zero from osqp_solve only when
+#: interrupted once set up; CasADi's own check raises KeyboardInterruptException).
+_INTERRUPTED_ERRORS = ("KeyboardInterrupt", "Problem in osqp_solve", "User_Requested_Stop")
+
+
+def is_interrupted_status(status: str) -> bool:
+    """True for a solver status that means the solve was interrupted (Ctrl-C), not that it failed."""
+    return status in INTERRUPTED_STATUSES or "interrupt" in status.lower()
 
 
 @dataclass(frozen=True)
@@ -56,6 +84,9 @@ class MPCConfig:
     soft_min_gap: bool = False
     d_min: float = 1.0
     rho_gap: float = 1e3
+    gap_cost: GapCost = "two_sided"
+    min_time_headway: float | None = None
+    rho_headway: float = 1e3
     osqp_eps: float = 1e-9
     ipopt_tol: float = 1e-9
 
@@ -63,8 +94,28 @@ class MPCConfig:
         if self.soft_min_gap and self.rho_gap >= self.rho:
             raise ValueError("mpc.rho_gap must be below mpc.rho: otherwise the solver trades "
                              "input-bound violations for gap violations (up to −10 m/s²)")
-        if self.backend not in ("ipopt", "qpoases", "osqp"):
-            raise ValueError(f"unknown MPC backend {self.backend!r}: use ipopt, qpoases or osqp")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown MPC backend {self.backend!r}: use {', '.join(BACKENDS)}")
+        if self.gap_cost not in ("two_sided", "one_sided"):
+            raise ValueError(f"unknown mpc.gap_cost {self.gap_cost!r}: use two_sided (eq. 15 as written) "
+                             f"or one_sided (penalise only a gap shorter than h_d·v + d0)")
+        t = self.min_time_headway
+        if t is not None and not (np.isfinite(t) and t >= 0):
+            raise ValueError(f"mpc.min_time_headway must be a time in seconds ≥ 0 (0 or null = off), got {t!r}")
+        if self.headway_on and not (0 < self.rho_headway < self.rho):
+            raise ValueError(f"mpc.rho_headway ({self.rho_headway:g}) must be positive and below mpc.rho "
+                             f"({self.rho:g}): otherwise the solver trades input-bound violations for "
+                             f"headway violations")
+
+    @property
+    def headway_on(self) -> bool:
+        """Whether the soft minimum time headway constraint is in the problem."""
+        return bool(self.min_time_headway)
+
+    @property
+    def n_eps(self) -> int:
+        """Scalar slacks: ε_v, ε_u [, ε_g] [, ε_h]."""
+        return 2 + int(self.soft_min_gap) + int(self.headway_on)
 
 
 @dataclass
@@ -114,6 +165,13 @@ class LongitudinalMPC:
     """The parametric problem for one horizon ``N``; call :meth:`solve` every control step."""
 
     def __init__(self, N: int, cfg: MPCConfig):
+        self._direct = None
+        if cfg.backend == "daqp":  # no CasADi: the condensed QP, built by hand
+            from vlmmpc.control.daqp_backend import DaqpMPC
+
+            self.N, self.cfg = int(N), cfg
+            self._direct = DaqpMPC(int(N), cfg)
+            return
         with _CASADI_LOCK:  # building CasADi solvers from several threads at once crashes
             self._build(N, cfg)
 
@@ -121,9 +179,15 @@ class LongitudinalMPC:
         self.N, self.cfg = int(N), cfg
         a_d, b_d = discretize(cfg.tau, cfg.dt)
         n = self.N
-        n_slack = 3 if cfg.soft_min_gap else 2
+        n_eps = cfg.n_eps
+        one_sided = cfg.gap_cost == "one_sided"
+        n_sigma = n if one_sided else 0
+        n_slack = n_eps + n_sigma
+        i_g = 2 if cfg.soft_min_gap else None
+        i_h = n_eps - 1 if cfg.headway_on else None
         u = ca.SX.sym("u", n)
-        eps = ca.SX.sym("eps", n_slack)
+        eps = ca.SX.sym("eps", n_eps)
+        sigma = ca.SX.sym("sigma", n_sigma)
         p = ca.SX.sym("p", N_PARAMS_FIXED + n)
         s0, v0, a0, Q, R, Qh, vd, hd, has_obs = (p[i] for i in range(N_PARAMS_FIXED))
         limit = p[N_PARAMS_FIXED:]
@@ -140,24 +204,39 @@ class LongitudinalMPC:
             x = ca.mtimes(A, x) + B * u[k]
             sk, vk = x[0], x[1]
             gap = limit[k] - (sk + cfg.front_offset)
-            J += Q * (vk - vd) ** 2 + has_obs * Qh * (gap - (hd * vk + cfg.d0)) ** 2
+            dx = gap - (hd * vk + cfg.d0)
+            J += Q * (vk - vd) ** 2
+            if one_sided:  # only a gap shorter than h_d·v + d0 costs: has_obs·Δx_k + σ_k ≥ 0
+                J += Qh * sigma[k] ** 2
+                g += [has_obs * dx + sigma[k]]
+                lbg += [0.0]
+                ubg += [ca.inf]
+            else:
+                J += has_obs * Qh * dx ** 2
             g += [vk + eps[0], vk - eps[0]]
             lbg += [cfg.v_min, -ca.inf]
             ubg += [ca.inf, cfg.v_max]
             if cfg.soft_min_gap:
-                g += [has_obs * gap + (1 - has_obs) * 1e3 + eps[2]]
+                g += [has_obs * gap + (1 - has_obs) * 1e3 + eps[i_g]]
                 lbg += [cfg.d_min]
+                ubg += [ca.inf]
+            if cfg.headway_on:
+                g += [has_obs * (gap - cfg.min_time_headway * vk) + eps[i_h]]
+                lbg += [0.0]
                 ubg += [ca.inf]
         J += cfg.rho * (eps[0] ** 2 + eps[1] ** 2)
         if cfg.soft_min_gap:
-            J += cfg.rho_gap * eps[2] ** 2
-        z = ca.vertcat(u, eps)
+            J += cfg.rho_gap * eps[i_g] ** 2
+        if cfg.headway_on:
+            J += cfg.rho_headway * eps[i_h] ** 2
+        z = ca.vertcat(u, eps, sigma)
         prob = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}
         self._lbg = np.array(lbg, dtype=float)
         self._ubg = np.array(ubg, dtype=float)
         self._lbx = np.r_[np.full(n, -np.inf), np.zeros(n_slack)]
         self._ubx = np.full(n + n_slack, np.inf)
         self._nz = n + n_slack
+        self._n_eps = n_eps
         if cfg.backend == "ipopt":
             opts = {"print_time": False, "error_on_fail": False,
                     "ipopt": {"print_level": 0, "sb": "yes", "tol": cfg.ipopt_tol,
@@ -181,12 +260,18 @@ class LongitudinalMPC:
 
     def reset(self) -> None:
         """Forget the warm start (new scene)."""
+        if self._direct is not None:
+            self._direct.reset()
+            return
         self._z_prev = None
         self._lam_g_prev = None
 
     def solve(self, x0: np.ndarray, theta: DrivingParams, limit: np.ndarray | None) -> MPCResult:
         """``x0`` = [s, v, a]; ``limit`` (N,): predicted obstacle position x⁻¹_k (m, along the
-        path) for the predicted states x_1…x_N, or None when there is no obstacle."""
+        path) for the predicted states x_1…x_N, or None when there is no obstacle.
+        Raises :class:`KeyboardInterrupt` when the solver reports that it was interrupted."""
+        if self._direct is not None:
+            return self._direct.solve(x0, theta, limit)
         t0 = time.perf_counter()
         n = self.N
         p = np.empty(N_PARAMS_FIXED + n)
@@ -205,21 +290,29 @@ class LongitudinalMPC:
             args["x0"] = z0
             if self.cfg.backend == "ipopt" and self._lam_g_prev is not None:
                 args["lam_g0"] = self._lam_g_prev
-        if not self._warmed:
-            with _quiet_stdout():
+        try:
+            if not self._warmed:
+                with _quiet_stdout():
+                    sol = self._solver(**args)
+                self._warmed = True
+            else:
                 sol = self._solver(**args)
-            self._warmed = True
-        else:
-            sol = self._solver(**args)
+        except RuntimeError as exc:
+            if any(m in str(exc) for m in _INTERRUPTED_ERRORS):
+                raise KeyboardInterrupt(f"MPC solve interrupted ({self.cfg.backend})") from None
+            raise
         stats = self._solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        if is_interrupted_status(status):  # Ctrl-C caught inside the solver: stop, never a result
+            raise KeyboardInterrupt(f"MPC solve interrupted ({self.cfg.backend}: {status})")
         z = np.asarray(sol["x"], dtype=float).ravel()
         success = bool(stats.get("success", False)) and np.all(np.isfinite(z))
-        status = str(stats.get("return_status", "unknown"))
         if success:
             self._z_prev = z
             self._lam_g_prev = np.asarray(sol["lam_g"], dtype=float).ravel()
         return MPCResult(u0=float(z[0]), plan=z[:n].copy(), status=status, success=success,
-                         solve_time=time.perf_counter() - t0, slack=float(np.max(z[n:])) if success else np.nan)
+                         solve_time=time.perf_counter() - t0,
+                         slack=float(np.max(z[n:n + self._n_eps])) if success else np.nan)
 
 
 @dataclass
