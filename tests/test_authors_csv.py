@@ -8,6 +8,7 @@ VLM-MPC authors (Keke-Long/VLM-MPC). The data is read in place, never copied int
 from __future__ import annotations
 
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -350,3 +351,121 @@ def test_object_row_off_keyframe(tmp_path):
 
 def test_error_is_a_value_error():
     assert issubclass(AuthorsSceneError, ValueError)
+
+
+# ------------------------------------------------------------------------------------------
+# tags table, images, the authors' front vehicle (issue #10 items 7, 9)
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED_TABLE = REPO / "configs" / "authors_scenes_tags.csv"
+
+
+def test_shipped_tags_table_tags_both_scenes():
+    from vlmmpc.data.authors_csv import load_authors_dir, read_tags_table
+
+    table = read_tags_table(SHIPPED_TABLE)
+    assert set(table) == {NIGHT, TRUCK}
+    assert table[NIGHT].tags.cell == (False, True, False) and table[NIGHT].location == "singapore"
+    assert table[TRUCK].tags.cell == (False, False, True) and table[TRUCK].location == "boston-seaport"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # tagged scenes with images: nothing to warn about
+        loaded = {s.token: s for s in load_authors_dir(DATA, tags_table=SHIPPED_TABLE)}
+    assert loaded[NIGHT].tags.night and not loaded[NIGHT].tags.intersection
+    assert loaded[TRUCK].tags.intersection and "truck" in loaded[TRUCK].description
+    assert all(s.data_notes == () for s in loaded.values())
+
+
+def test_configs_scenes_authors_points_at_the_shipped_table():
+    from vlmmpc.config import ScenesFileConfig, load_config
+
+    cfg = load_config(REPO / "configs" / "scenes_authors.yaml", ScenesFileConfig).scenes
+    assert cfg.source == "authors" and (REPO / cfg.tags_table).resolve() == SHIPPED_TABLE.resolve()
+
+
+def _folder_with(tmp_path: Path, tok: str, *, images: str = "none") -> Path:
+    """A copy of a shipped scene folder: ``images`` = none | single | frames."""
+    dst = _copy_scene(tmp_path, tok)
+    if images == "single":
+        shutil.copy(DATA / tok / "cam_front" / "frame_00.jpg", dst / "cam_front_data.png")
+    elif images == "frames":
+        shutil.copytree(DATA / tok / "cam_front", dst / "cam_front")
+    return dst
+
+
+def test_tags_table_beside_the_scenes_is_found_by_default_and_untagged_scenes_are_reported(tmp_path):
+    from vlmmpc.data.authors_csv import load_authors_dir
+
+    root = tmp_path / "mine"
+    root.mkdir()
+    _folder_with(root, NIGHT, images="frames")
+    _folder_with(root, TRUCK, images="frames")
+    (root / "scenes.csv").write_text("token,rain,night,intersection,parking_lot,location,description\n"
+                                     f"{TRUCK},1,0,1,yes,somewhere,\"wet, with a truck\"\n")
+    with pytest.warns(UserWarning, match=f"{NIGHT}: untagged: no row for it in the tags table"):
+        loaded = {s.token: s for s in load_authors_dir(root)}
+    truck, night = loaded[TRUCK], loaded[NIGHT]
+    assert truck.tags.as_dict() == {"rain": True, "night": False, "intersection": True, "parking_lot": True}
+    assert truck.location == "somewhere" and truck.description == "wet, with a truck" and truck.data_notes == ()
+    assert night.tags.cell == (False, False, False)
+    assert len(night.data_notes) == 1 and night.data_notes[0].startswith("untagged")
+    # an explicit table wins over the one beside the scenes
+    other = tmp_path / "other.csv"
+    other.write_text(f"token,rain,night,intersection,parking_lot\n{NIGHT},0,1,0,0\n{TRUCK},0,0,0,0\n")
+    loaded = {s.token: s for s in load_authors_dir(root, tags_table=other)}
+    assert loaded[NIGHT].tags.night and not loaded[TRUCK].tags.rain
+
+
+def test_no_tags_table_at_all_is_reported(tmp_path):
+    from vlmmpc.data.authors_csv import load_authors_dir
+
+    _folder_with(tmp_path, TRUCK, images="frames")
+    with pytest.warns(UserWarning, match="untagged: no tags table"):
+        (sc,) = load_authors_dir(tmp_path)
+    assert sc.data_notes and "scenes.tags_table" in sc.data_notes[0]
+
+
+@pytest.mark.parametrize("text, match", [
+    ("token,rain,night,intersection\nabc,0,0,0\n", r"missing column\(s\) \['parking_lot'\]"),
+    ("token,rain,night,intersection,parking_lot,weather\nabc,0,0,0,0,sun\n", "unknown column"),
+    ("token,rain,night,intersection,parking_lot\nabc,0,maybe,0,0\n", "line 2: column 'night'"),
+    ("token,rain,night,intersection,parking_lot\nabc,0,,0,0\n", "empty: write 0"),
+    ("token,rain,night,intersection,parking_lot\nabc,0,0,0,0\nabc,1,0,0,0\n", "line 3: token abc appears twice"),
+])
+def test_bad_tags_table_is_one_clear_error(tmp_path, text, match):
+    from vlmmpc.data.authors_csv import read_tags_table
+
+    p = tmp_path / "scenes.csv"
+    p.write_text(text)
+    with pytest.raises(AuthorsSceneError, match=match) as err:
+        read_tags_table(p)
+    assert str(p) in str(err.value)
+    with pytest.raises(AuthorsSceneError, match="not found"):
+        read_tags_table(tmp_path / "absent.csv")
+
+
+def test_single_cam_front_data_png_is_the_image_of_every_keyframe(tmp_path):
+    folder = _folder_with(tmp_path, TRUCK, images="single")
+    with pytest.warns(UserWarning, match="cam_front_data.png\\) is used for every keyframe"):
+        sc = load_authors_scene(folder)
+    assert sc.images == (str(folder / "cam_front_data.png"),) * sc.n_keyframes
+    assert any("every keyframe" in n for n in sc.data_notes)
+
+
+def test_a_scene_without_any_image_is_reported(tmp_path):
+    folder = _folder_with(tmp_path, TRUCK, images="none")
+    with pytest.warns(UserWarning, match="no camera image"):
+        sc = load_authors_scene(folder)
+    assert all(im is None for im in sc.images) and any("no camera image" in n for n in sc.data_notes)
+
+
+@pytest.mark.parametrize("tok, want", [(NIGHT, 4.510), (TRUCK, 5.778)])
+def test_scene_carries_the_authors_front_vehicle(scenes, tok, want):
+    from vlmmpc.data.authors_csv import authors_pet_paper_arrays
+    from vlmmpc.metrics import pet_paper
+
+    sc = scenes[tok]
+    _, ego_xy, lead_xy = authors_pet_paper_arrays(DATA / tok)
+    assert sc.authors_front_xy.shape == (sc.n_keyframes, 2)
+    np.testing.assert_array_equal(sc.authors_front_xy, lead_xy)
+    np.testing.assert_array_equal(np.column_stack([sc.ego_x, sc.ego_y]), ego_xy)
+    assert pet_paper(sc.t, ego_xy, sc.authors_front_xy) == pytest.approx(want, abs=5e-3)

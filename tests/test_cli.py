@@ -41,8 +41,15 @@ def test_synth_then_scenes_json_and_plot(tmp_path):
 
 @pytest.mark.skipif(not AUTHORS_DIR.is_dir(), reason="authors' scenes absent")
 def test_scenes_on_the_authors_folders(tmp_path):
+    # tags come from the table that configs/scenes_authors.yaml names (the shared folder is
+    # read-only, so the repository ships it); without one the scenes are loaded untagged, loudly
     res = runner.invoke(app, ["scenes", "--dataroot", str(AUTHORS_DIR), "--json"])
     assert res.exit_code == 0, res.output
+    assert "untagged" in res.stderr
+    res = runner.invoke(app, ["scenes", "--config", "configs/scenes_authors.yaml", "--dataroot", str(AUTHORS_DIR),
+                              "--json"])
+    assert res.exit_code == 0, res.output
+    assert "untagged" not in res.stderr
     rows = {r["name"]: r for r in json.loads(res.stdout[res.stdout.index("["):])}
     assert rows["28e4134bcd664522907277f1ceec2893"]["intersection"] is True
     assert rows["19640fe4b6894f97b16e0faad51432b4"]["night"] is True

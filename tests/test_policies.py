@@ -236,3 +236,21 @@ def test_a_step_without_a_camera_frame_gets_no_environment_description(scene):
     tags.needs_image = False
     _run(no_frames, VLMMPCPolicy(ScriptedClient([js(A)] * 4), PromptGenerator(), tags, MEM))
     assert tags.calls == [None] * 4
+
+
+def test_clamped_answer_is_used_but_not_valid_first(scene):
+    # issue #10 item 6: with clamp on (the embedded default) N=50, v_d=35 is clamped and used,
+    # but calls.csv must not count it as valid on the first attempt
+    wild = json.dumps({"N": 50, "Q": 1, "R": 2.0, "Q_h": 1.5, "v_d": 35, "h_d": 2.0})
+    client = ScriptedClient([wild, js(A)], latency_s=0.5, cycle=True)
+    res = _run(scene, VLMMPCPolicy(client, PromptGenerator(), FakeEnvEncoder(), MEM, clamp=True))
+    c = res.calls
+    assert c[0]["valid"] and not c[0]["valid_first"] and c[0]["attempts"] == 1
+    assert json.loads(c[0]["theta"])[0] == 30 and json.loads(c[0]["theta"])[4] == 20.0
+    assert len(json.loads(c[0]["clamped"])) == 2 and c[0]["fallback"] == ""
+    assert c[1]["valid_first"] and c[1]["clamped"] == ""
+    from vlmmpc.experiment import metrics_row
+
+    row = metrics_row(scene, "vlm_mpc", res)
+    assert row["calls_clamped"] == 2 and row["calls_valid_first"] == row["n_calls"] - 2
+    assert row["calls_valid"] == row["n_calls"]

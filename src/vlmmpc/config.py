@@ -66,12 +66,17 @@ class ScenesConfig(_Model):
     ``source``: ``synthetic`` (generated into ``dataroot`` on first use, default
     ``data/synthetic``), ``nuscenes`` (a real copy at ``dataroot``), or ``authors`` (the
     authors' scene folders under ``dataroot``). ``names``: scene names to keep (all if empty).
+    ``tags_table`` (authors only): the CSV of per-scene tags (columns token, rain, night,
+    intersection, parking_lot, location, description; see data/README.md); default: a
+    ``scenes.csv`` beside the scene folders. A scene without a row is loaded untagged and
+    reported.
     """
 
     source: Literal["synthetic", "nuscenes", "authors"] = "synthetic"
     dataroot: Path | None = None
     version: str = "v1.0-mini"
     names: list[str] = Field(default_factory=list)
+    tags_table: Path | None = None
     use_can_bus: bool = True
     cache_dir: Path | None = None
     use_cache: bool = True

@@ -208,6 +208,14 @@ class Scene:
     (``speed_source`` says which). ``leader_tokens``: the preceding vehicle of the *logged*
     ego at each keyframe (``None`` where none), ``leader_gap``: its bumper-to-bumper gap (m, NaN
     where none). ``images``: CAM_FRONT file per keyframe (``None`` where missing).
+
+    ``authors_front_xy``: only for the authors' CSV scenes — the global centre (m) of the
+    vehicle the authors flagged as the front vehicle (``front_vehicle == 1`` in
+    ``vehs_trj2.csv``; the nearest where several are flagged) at each keyframe, shape (T, 2),
+    NaN where none; ``None`` for every other source. The logged drive's ``pet_paper`` uses it
+    so that it reproduces the authors' number (SPEC §7, §8). ``data_notes``: problems of the
+    data a user must hear about (no tags, no camera image, one image for every keyframe...);
+    the run prints them, and writes them to the manifest and the report.
     """
 
     token: str
@@ -233,6 +241,8 @@ class Scene:
     leader_gap: np.ndarray
     ego: EgoGeometry = field(default_factory=EgoGeometry)
     source: str = "nuscenes"
+    authors_front_xy: np.ndarray | None = None
+    data_notes: tuple[str, ...] = ()
 
     @property
     def duration(self) -> float:

@@ -10,19 +10,30 @@ holds
   centre), ``delta_x``/``delta_y`` (forward/left offset in the ego frame), ``front_vehicle`` (1 =
   the authors' chosen preceding vehicle), ``stop_line_token`` and ``stop_line_need_stop`` (ego
   rows only);
-- ``cam_front/frame_NN.jpg``, the CAM_FRONT image of keyframe ``NN`` (only the first 40 exist).
+- ``cam_front/frame_NN.jpg``, the CAM_FRONT image of keyframe ``NN`` (only the first 40 exist),
+  or a single ``cam_front_data.png`` (the authors' own image file), then used for every keyframe.
+
+The CSV carries no scene description, so a scene's tags (rain, night, intersection, parking lot),
+location and description come from a user-editable **tags table** (:func:`read_tags_table`): a
+CSV with the columns ``token, rain, night, intersection, parking_lot, location, description``, by
+default ``scenes.csv`` beside the scene folders, or the file ``scenes.tags_table`` names. A scene
+without a row is loaded *untagged* (every tag false) and reported, never silently.
 
 :func:`load_authors_scene` reduces this to raw ego poses, object tracks and stop-line entries and
 hands them to the shared assembler :func:`vlmmpc.data.scene_build.assemble_scene`, so the Frenet
 projection, the speed estimate, the preceding-vehicle rule and the stop-line binding rule are the
 same as for nuScenes. The authors' own choices (their ``front_vehicle`` flags and
 ``stop_line_need_stop``) are *not* used to build the scene; they are exposed by
-:func:`authors_front_vehicle_flags` and :func:`authors_stop_lines` for comparison.
+:func:`authors_front_vehicle_flags` and :func:`authors_stop_lines` for comparison, and the
+flagged front vehicle's position is carried as :attr:`Scene.authors_front_xy` so that the
+logged drive's ``pet_paper`` in ``vlmmpc run`` is the authors' own number (SPEC §7).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,19 +47,36 @@ from vlmmpc.types import EgoGeometry, Scene, SceneTags
 
 __all__ = [
     "AuthorsSceneError",
+    "AuthorsSceneMeta",
     "CSV_NAME",
     "EGO_ID",
+    "SINGLE_IMAGE",
     "STOP_LINE_TYPE_UNKNOWN",
+    "TAGS_TABLE",
+    "TAGS_TABLE_COLUMNS",
     "authors_front_vehicle_flags",
     "authors_pet_paper_arrays",
     "authors_stop_lines",
+    "find_authors_folders",
+    "load_authors_dir",
     "load_authors_scene",
     "pet_paper_from_authors_csv",
+    "read_tags_table",
 ]
 
 CSV_NAME = "vehs_trj2.csv"
 EGO_ID = "ego_vehicle"
 IMAGE_DIR = "cam_front"
+#: The authors' own single camera image of a scene, used for every keyframe when there are no
+#: per-keyframe frames in ``cam_front/``.
+SINGLE_IMAGE = "cam_front_data.png"
+#: Default name of the tags table beside the scene folders.
+TAGS_TABLE = "scenes.csv"
+#: Columns of the tags table: ``token`` and the four tags are required, the rest optional.
+TAGS_TABLE_COLUMNS = ("token", "rain", "night", "intersection", "parking_lot", "location", "description")
+_TAG_COLUMNS = ("rain", "night", "intersection", "parking_lot")
+_TRUE = {"1", "true", "yes", "y", "t"}
+_FALSE = {"0", "false", "no", "n", "f"}
 #: The authors' CSV does not carry the stop-line type of the map layer.
 STOP_LINE_TYPE_UNKNOWN = "UNKNOWN"
 #: Category of every non-ego track: the authors' CSV only holds vehicles, without a class.
@@ -151,6 +179,136 @@ def _keyframe_index(ego_ts: np.ndarray, ts: np.ndarray, csv: Path) -> np.ndarray
 
 
 # --------------------------------------------------------------------------------------------
+# the tags table
+
+
+@dataclass(frozen=True)
+class AuthorsSceneMeta:
+    """One row of the tags table: the scene's tags, location and description."""
+
+    token: str
+    tags: SceneTags
+    location: str = ""
+    description: str = ""
+
+
+def _parse_bool(value, *, path: Path, line: int, column: str) -> bool:
+    text = "" if value is None or (isinstance(value, float) and np.isnan(value)) else str(value).strip().lower()
+    if text in _TRUE:
+        return True
+    if text in _FALSE:
+        return False
+    raise AuthorsSceneError(f"{path}, line {line}: column {column!r} must be 1/0 (or true/false, yes/no), "
+                            f"got {value!r}" + (" (empty: write 0 for no)" if text == "" else ""))
+
+
+def read_tags_table(path: str | Path) -> dict[str, AuthorsSceneMeta]:
+    """The tags table of authors' scenes: scene token → :class:`AuthorsSceneMeta`.
+
+    A CSV file (UTF-8, header row, one row per scene) with the columns
+
+    - ``token`` (required): the scene folder name (the nuScenes scene token);
+    - ``rain``, ``night``, ``intersection``, ``parking_lot`` (required): ``1``/``0`` (also
+      ``true``/``false``, ``yes``/``no``); an empty cell is an error, not a silent "no";
+    - ``location``, ``description`` (optional): free text (quote it when it holds a comma).
+
+    ``(rain, night, intersection)`` is the scene's scenario cell (the memory lookup and the
+    paper's tables). Other columns are an error (a misspelt tag would otherwise be ignored);
+    so are duplicate tokens. Raises :class:`AuthorsSceneError` naming the file and line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise AuthorsSceneError(f"tags table {path} not found; write a CSV with the columns "
+                                f"{', '.join(TAGS_TABLE_COLUMNS)} (see data/README.md)")
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise AuthorsSceneError(f"tags table {path} cannot be read as CSV ({exc})") from exc
+    df.columns = [str(c).strip() for c in df.columns]
+    missing = [c for c in ("token", *_TAG_COLUMNS) if c not in df.columns]
+    unknown = [c for c in df.columns if c not in TAGS_TABLE_COLUMNS]
+    if missing or unknown:
+        raise AuthorsSceneError(
+            f"tags table {path}: " + "; ".join(
+                ([f"missing column(s) {missing}"] if missing else [])
+                + ([f"unknown column(s) {unknown}"] if unknown else []))
+            + f". Expected the columns {', '.join(TAGS_TABLE_COLUMNS)} (location and description optional)")
+    out: dict[str, AuthorsSceneMeta] = {}
+    for i, rec in enumerate(df.to_dict("records")):
+        line = i + 2  # the header is line 1
+        token = str(rec["token"]).strip()
+        if not token:
+            raise AuthorsSceneError(f"{path}, line {line}: empty token")
+        if token in out:
+            raise AuthorsSceneError(f"{path}, line {line}: token {token} appears twice")
+        flags = {c: _parse_bool(rec[c], path=path, line=line, column=c) for c in _TAG_COLUMNS}
+        out[token] = AuthorsSceneMeta(token=token, tags=SceneTags(**flags),
+                                      location=str(rec.get("location", "")).strip(),
+                                      description=str(rec.get("description", "")).strip())
+    return out
+
+
+def find_authors_folders(root: str | Path) -> list[Path]:
+    """The authors' scene folders under ``root`` (every sub-folder holding ``vehs_trj2.csv``,
+    sorted), or ``[root]`` when ``root`` is one itself; empty when there is none."""
+    root = Path(root)
+    if (root / CSV_NAME).is_file():
+        return [root]
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if (p / CSV_NAME).is_file())
+
+
+def load_authors_dir(root: str | Path, *, tags_table: str | Path | None = None,
+                     names: list[str] | tuple[str, ...] = (), ego: EgoGeometry | None = None,
+                     params: SceneBuildParams | None = None) -> list[Scene]:
+    """Every authors' scene folder under ``root`` (or ``root`` itself if it is one).
+
+    Tags, location and description come from the tags table (:func:`read_tags_table`):
+    ``tags_table`` when given (it must exist), else ``scenes.csv`` beside the scene folders
+    (in ``root``; for a single scene folder, in it or its parent) when there is one. A scene
+    without a row in it — or with no table at all — is loaded **untagged** (every tag false, so
+    the memory cell (0, 0, 0)): a warning says so and the scene's ``data_notes`` carry it into
+    the run's manifest and report. ``names``: folder names to keep (all if empty).
+    Raises :class:`~vlmmpc.data.errors.DatasetNotFoundError` when ``root`` holds no scene folder.
+    """
+    from vlmmpc.data.errors import DatasetNotFoundError
+
+    root = Path(root)
+    folders = find_authors_folders(root)
+    if not folders:
+        raise DatasetNotFoundError(f"{root} holds no authors' scene folder (a folder with "
+                                   f"{CSV_NAME}) — point scenes.dataroot at "
+                                   f"shared/data/authors-example-scenes or one scene in it")
+    if tags_table is not None:
+        table_path: Path | None = Path(tags_table)
+    else:
+        beside = [root / TAGS_TABLE] + ([root.parent / TAGS_TABLE] if folders == [root] else [])
+        table_path = next((p for p in beside if p.is_file()), None)
+    table = read_tags_table(table_path) if table_path is not None else {}
+    out = []
+    for f in folders:
+        if names and f.name not in names:
+            continue
+        meta = table.get(f.name)
+        notes: list[str] = []
+        if meta is None:
+            where = (f"no row for it in the tags table {table_path}" if table_path is not None else
+                     f"no tags table (put a {TAGS_TABLE} beside the scene folders or set scenes.tags_table)")
+            note = (f"untagged: {where}; its tags are all false (memory cell rain=0, night=0, "
+                    f"intersection=0)")
+            warnings.warn(f"authors' scene {f.name}: {note}", stacklevel=2)
+            notes.append(note)
+            meta = AuthorsSceneMeta(token=f.name, tags=SceneTags())
+        scene = load_authors_scene(f, tags=meta.tags, description=meta.description, location=meta.location,
+                                   ego=ego, params=params)
+        if notes:
+            scene = dataclasses.replace(scene, data_notes=tuple(notes) + scene.data_notes)
+        out.append(scene)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 # the scene
 
 
@@ -190,7 +348,15 @@ def load_authors_scene(folder: str | Path, *, tags: SceneTags | None = None,
     authors' ``stop_line_need_stop`` flag (compare with :func:`authors_stop_lines`).
 
     **Images.** ``cam_front/frame_NN.jpg`` (``NN`` = keyframe index, two digits) where the file
-    exists, else ``None`` (only the first 40 exist).
+    exists; else the folder's single ``cam_front_data.png`` (the authors' own image file) when it
+    has one — with no ``cam_front/`` frames at all it is then the image of every call; else
+    ``None``. Each such case is warned about and recorded in ``Scene.data_notes`` (a scene with
+    no image at all is reported, never silently given to a "VLM" without one).
+
+    **The authors' front vehicle.** ``Scene.authors_front_xy`` holds the centre of the vehicle
+    flagged ``front_vehicle == 1`` at each keyframe (the nearest to the ego where several are
+    flagged; NaN where none; ``None`` when the CSV has no ``front_vehicle`` column): the input of
+    their "PET", so the logged drive's ``pet_paper`` reproduces their number.
 
     Raises :class:`AuthorsSceneError` for a missing folder/CSV, missing columns, no ego rows,
     NaN ego positions, duplicate ego timestamps or object rows that match no keyframe.
@@ -227,12 +393,7 @@ def load_authors_scene(folder: str | Path, *, tags: SceneTags | None = None,
                                    t=t_scene[g["_kf"].to_numpy()], x=g["x"].to_numpy(dtype=float),
                                    y=g["y"].to_numpy(dtype=float)))
 
-    # images
-    img_dir = folder / IMAGE_DIR
-    images: list[str | None] = []
-    for i in range(len(ego_df)):
-        p = img_dir / f"frame_{i:02d}.jpg"
-        images.append(str(p) if p.is_file() else None)
+    images, image_notes = _images(folder, len(ego_df))
 
     # stop lines: entry edge bracketed by the rear-axle poses (same path as the assembler)
     es = _ego_s(ex, ey)
@@ -251,7 +412,58 @@ def load_authors_scene(folder: str | Path, *, tags: SceneTags | None = None,
         # the assembler built its path differently from build_path(x, y): recompute the entries
         # in its own frame so that s is consistent with scene.path
         scene = build(_stop_line_entries(first_inside, scene.ego_s))
-    return scene
+    front_xy = (_front_vehicle_xy(df, ego_df, csv) if "front_vehicle" in df.columns else None)
+    for note in image_notes:
+        warnings.warn(f"authors' scene {folder.name}: {note}", stacklevel=2)
+    return dataclasses.replace(scene, authors_front_xy=front_xy,
+                               data_notes=scene.data_notes + tuple(image_notes))
+
+
+def _images(folder: Path, n: int) -> tuple[list[str | None], list[str]]:
+    """Per-keyframe image files and the notes to report: ``cam_front/frame_NN.jpg`` where it
+    exists; a keyframe without one gets the single ``cam_front_data.png`` when the folder has
+    it; a scene with no image at all, or with one image for every keyframe, is noted."""
+    img_dir = folder / IMAGE_DIR
+    frames = [img_dir / f"frame_{i:02d}.jpg" for i in range(n)]
+    have = [p.is_file() for p in frames]
+    single = folder / SINGLE_IMAGE
+    images: list[str | None] = [str(p) if ok else None for p, ok in zip(frames, have)]
+    notes: list[str] = []
+    if not all(have) and single.is_file():
+        images = [im if im is not None else str(single) for im in images]
+        if not any(have):
+            notes.append(f"one camera image ({SINGLE_IMAGE}) is used for every keyframe: the "
+                         f"upper layer sees the same frame at every call")
+        else:
+            notes.append(f"{SINGLE_IMAGE} stands in for the {n - sum(have)} of {n} keyframes "
+                         f"without a {IMAGE_DIR}/frame_NN.jpg")
+    elif not any(have):
+        notes.append(f"no camera image (neither {IMAGE_DIR}/frame_NN.jpg nor {SINGLE_IMAGE}): "
+                     f"image-based controllers get no frame and E_t no description")
+    elif not all(have):
+        notes.append(f"no camera image for {n - sum(have)} of {n} keyframes "
+                     f"(no {IMAGE_DIR}/frame_NN.jpg there)")
+    return images, notes
+
+
+def _front_vehicle_xy(df: pd.DataFrame, ego_df: pd.DataFrame, csv: Path) -> np.ndarray:
+    """Centre of the authors' flagged front vehicle per ego keyframe, (T, 2), NaN where none
+    (the nearest to the ego where several are flagged), as :func:`authors_pet_paper_arrays`."""
+    ego_xy = ego_df[["x", "y"]].to_numpy(dtype=float)
+    ego_ts = ego_df["timestamp"].to_numpy(dtype=float)
+    lead_xy = np.full_like(ego_xy, np.nan)
+    flag = pd.to_numeric(df["front_vehicle"], errors="coerce").fillna(0).to_numpy() == 1
+    f = df[flag & (df["vehicle_id"] != EGO_ID).to_numpy()]
+    if not len(f):
+        return lead_xy
+    kf = _keyframe_index(ego_ts, f["timestamp"].to_numpy(dtype=float), csv)
+    best = np.full(len(ego_xy), np.inf)
+    for k, x, y in zip(kf, f["x"].to_numpy(dtype=float), f["y"].to_numpy(dtype=float)):
+        dist = float(np.hypot(x - ego_xy[k, 0], y - ego_xy[k, 1]))
+        if np.isfinite(dist) and dist < best[k]:
+            best[k] = dist
+            lead_xy[k] = (x, y)
+    return lead_xy
 
 
 def _ego_s(ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
@@ -348,15 +560,7 @@ def authors_pet_paper_arrays(folder: str | Path) -> tuple[np.ndarray, np.ndarray
     ts_us = _timestamps_us(ego_df["timestamp"].to_numpy(dtype=float))
     t = (ts_us - ts_us[0]) / 1e6
     ego_xy = ego_df[["x", "y"]].to_numpy(dtype=float)
-    lead_xy = np.full_like(ego_xy, np.nan)
-    flags = authors_front_vehicle_flags(folder)
-    best = np.full(len(t), np.inf)
-    for kf, x, y in zip(flags["keyframe"], flags["x"], flags["y"]):
-        dist = float(np.hypot(x - ego_xy[kf, 0], y - ego_xy[kf, 1]))
-        if np.isfinite(dist) and dist < best[kf]:
-            best[kf] = dist
-            lead_xy[kf] = (x, y)
-    return t, ego_xy, lead_xy
+    return t, ego_xy, _front_vehicle_xy(df, ego_df, csv)
 
 
 def pet_paper_from_authors_csv(folder: str | Path, *, nominal_dt: float | None = 0.5) -> float:

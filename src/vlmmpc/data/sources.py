@@ -11,26 +11,14 @@ from pathlib import Path
 from typing import Callable
 
 from vlmmpc.config import ScenesConfig
-from vlmmpc.data.authors_csv import CSV_NAME, load_authors_scene
-from vlmmpc.data.errors import DatasetNotFoundError
+from vlmmpc.data.authors_csv import load_authors_dir as _load_authors_dir
 from vlmmpc.data.nuscenes import load_scenes
 from vlmmpc.data.synthetic import generate
-from vlmmpc.types import Scene, SceneTags
+from vlmmpc.types import Scene
 
 log = logging.getLogger(__name__)
 
 Progress = Callable[[int, int, str], None]
-
-# What is known of the two scenes the authors published (their README): place, local time and
-# what the scene shows. The CSV carries no description, so the tags come from here.
-AUTHORS_SCENE_META: dict[str, dict] = {
-    "19640fe4b6894f97b16e0faad51432b4": {
-        "location": "singapore", "description": "Night, two moving leaders, stop line not stopped at",
-        "tags": SceneTags(rain=False, night=True, intersection=False)},
-    "28e4134bcd664522907277f1ceec2893": {
-        "location": "boston-seaport", "description": "Cloudy, intersection, stopped truck ahead",
-        "tags": SceneTags(rain=False, night=False, intersection=True)},
-}
 
 
 def ensure_synthetic(cfg: ScenesConfig, progress: Progress | None = None) -> Path:
@@ -45,23 +33,11 @@ def ensure_synthetic(cfg: ScenesConfig, progress: Progress | None = None) -> Pat
 
 
 def load_authors_dir(root: Path, cfg: ScenesConfig) -> list[Scene]:
-    """Every authors' scene folder under ``root`` (or ``root`` itself if it is one)."""
-    root = Path(root)
-    folders = [root] if (root / CSV_NAME).is_file() else sorted(
-        p for p in root.iterdir() if (p / CSV_NAME).is_file()) if root.is_dir() else []
-    if not folders:
-        raise DatasetNotFoundError(f"{root} holds no authors' scene folder (a folder with "
-                                   f"{CSV_NAME}) — point scenes.dataroot at "
-                                   f"shared/data/authors-example-scenes or one scene in it")
-    out = []
-    for f in folders:
-        if cfg.names and f.name not in cfg.names:
-            continue
-        meta = AUTHORS_SCENE_META.get(f.name, {})
-        out.append(load_authors_scene(f, tags=meta.get("tags"), description=meta.get("description", ""),
-                                      location=meta.get("location", ""), ego=cfg.ego.geometry(),
-                                      params=cfg.build.params()))
-    return out
+    """Every authors' scene folder under ``root`` (or ``root`` itself if it is one), tagged from
+    ``cfg.tags_table`` or the ``scenes.csv`` beside the folders (see
+    :func:`vlmmpc.data.authors_csv.load_authors_dir`; an untagged scene is warned about)."""
+    return _load_authors_dir(root, tags_table=cfg.tags_table, names=cfg.names, ego=cfg.ego.geometry(),
+                             params=cfg.build.params())
 
 
 def load_configured_scenes(cfg: ScenesConfig, progress: Progress | None = None) -> list[Scene]:

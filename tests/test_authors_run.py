@@ -1,0 +1,56 @@
+"""`vlmmpc run` on the authors' two real scenes (nuScenes, CC BY-NC-SA 4.0, read in place from
+``shared/data/authors-example-scenes``): the logged drive's ``pet_paper`` in metrics.csv is the
+authors' own number (their flagged front vehicle and formula; SPEC §7–8, issue #10 item 7), and
+the tags come from the shipped table (item 9)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from conftest import AUTHORS_DIR
+from vlmmpc.config import load_config
+from vlmmpc.experiment import RunConfig, run_experiment
+
+REPO = Path(__file__).resolve().parents[1]
+NIGHT = "19640fe4b6894f97b16e0faad51432b4"
+TRUCK = "28e4134bcd664522907277f1ceec2893"
+
+pytestmark = pytest.mark.skipif(not AUTHORS_DIR.is_dir(), reason="authors' scenes absent")
+
+
+def _cfg(**scenes) -> RunConfig:
+    cfg = load_config(REPO / "configs" / "scenes_authors.yaml", RunConfig,
+                      [f"scenes.dataroot={AUTHORS_DIR}",
+                       f"scenes.tags_table={REPO / 'configs' / 'authors_scenes_tags.csv'}",
+                       "controllers=[{name: real_world}, {name: mpc}]", "mpc.backend=qpoases"])
+    return cfg.model_copy(update={"scenes": cfg.scenes.model_copy(update=scenes)}) if scenes else cfg
+
+
+@pytest.fixture(scope="module")
+def authors_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("authors_run")
+    df = run_experiment(_cfg(), out)
+    return out, df
+
+
+def test_logged_pet_paper_in_the_run_is_the_authors_number(authors_run):
+    out, df = authors_run
+    m = pd.read_csv(out / "metrics.csv").set_index(["scene_name", "controller"])
+    assert m.loc[(NIGHT, "real_world"), "pet_paper"] == pytest.approx(4.510, abs=5e-3)
+    assert m.loc[(TRUCK, "real_world"), "pet_paper"] == pytest.approx(5.778, abs=5e-3)
+    # simulated runs keep their own leader choice (the authors' flags describe the logged ego)
+    assert m.loc[(NIGHT, "mpc"), "pet_paper"] > 0 and m.loc[(TRUCK, "mpc"), "pet_paper"] > 0
+
+
+def test_the_run_takes_the_tags_from_the_shipped_table(authors_run):
+    out, _ = authors_run
+    m = pd.read_csv(out / "metrics.csv").set_index(["scene_name", "controller"])
+    assert bool(m.loc[(NIGHT, "real_world"), "night"]) and not bool(m.loc[(NIGHT, "real_world"), "intersection"])
+    assert bool(m.loc[(TRUCK, "real_world"), "intersection"])
+    man = json.loads((out / "manifest.json").read_text())
+    assert all(not s.get("notes") for s in man["scenes"])
+    assert "untagged" not in (out / "report.md").read_text()
