@@ -154,9 +154,14 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
 def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g. configs/mpc.yaml."),
         out: Optional[Path] = typer.Option(None, "--out", help="Output directory (default runs/<name>)."),
         set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value."),
-        force: bool = typer.Option(False, "--force", help="Redo finished results (default: resume).")) -> None:
+        force: bool = typer.Option(False, "--force", help="Redo finished results (default: resume)."),
+        strict: bool = typer.Option(False, "--strict", help="Exit with status 1 when every upper-layer call of "
+                                    "a controller failed (e.g. server unreachable): its results are the fallback's.")
+        ) -> None:
     """Run the configured controllers over the configured scenes and write metrics, tables,
-    figures, trajectories, manifest.json and report.md. Re-running resumes."""
+    figures, trajectories, manifest.json and report.md. Re-running resumes. A controller whose
+    every upper-layer call failed is reported loudly at the end (and in the report's first
+    lines); ``--strict`` makes that an exit status of 1."""
     from vlmmpc.experiment import RunConfig, RunStoreError, run_experiment
 
     try:
@@ -187,7 +192,39 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         table.add_row(str(name), str(int(r.scenes)), f"{r.min_pet:.2f}", f"{r.rms_acc:.3f}", str(int(r.collisions)),
                       str(int(r.solver_failures)))
     Console(width=None if sys.stdout.isatty() else 150).print(table)
+    failed = _end_of_run_warnings(df, out_dir, scenes_)
     console.print(f"report: {out_dir / 'report.md'}")
+    if strict and failed:
+        console.print(f"[bold red]--strict:[/] every upper-layer call of {', '.join(failed)} failed; exiting with "
+                      f"status 1", highlight=False, soft_wrap=True)
+        raise typer.Exit(code=1)
+
+
+def _end_of_run_warnings(df, out_dir: Path, scenes_) -> list[str]:
+    """Say loudly which controllers' upper layer failed (every call: their results equal the
+    fallback's) and which scenes have data problems; returns the controllers whose every call
+    failed."""
+    from vlmmpc.report import scene_notes, upper_layer_failures
+
+    all_failed = []
+    for f in upper_layer_failures(df, out_dir):
+        err = f" First error: {f['error'][:300]}" if f["error"] else ""
+        if f["all_failed"]:
+            all_failed.append(f["controller"])
+            console.print(f"[bold red]EVERY UPPER-LAYER CALL OF {f['controller']} FAILED[/] ({f['n_calls']} of "
+                          f"{f['n_calls']}, {f['n_transport']} transport errors): its results equal the fallback's "
+                          f"(the memory θ̄ with the MPC) and say nothing about the model.{err}",
+                          highlight=False, soft_wrap=True)
+        else:
+            console.print(f"[yellow]warning:[/] {f['controller']}: {f['n_failed']} of {f['n_calls']} upper-layer "
+                          f"calls failed ({f['n_transport']} transport errors); the θ in force was kept.{err}",
+                          highlight=False, soft_wrap=True)
+    noted = [s.name for s in scenes_ if scene_notes(s)]
+    if noted:
+        console.print(f"[yellow]data:[/] {len(noted)} scene(s) with data notes (untagged, no image, ...): "
+                      f"{', '.join(noted[:10])}{' ...' if len(noted) > 10 else ''} — see the report's first lines",
+                      highlight=False, soft_wrap=True)
+    return all_failed
 
 
 @app.command()
