@@ -234,3 +234,98 @@ def test_report_on_a_read_only_run_for_real(run_copy):
         for p in (run_copy, *run_copy.rglob("*")):
             p.chmod(0o755 if p.is_dir() else 0o644)
     assert res.exit_code == 2 and "Traceback" not in res.output and "cannot be written" in res.output
+
+
+# --- item 4: a memory the MPC cannot use fails before any scene runs ---------------------------
+
+def _memory_with(tmp_path: Path, edit) -> Path:
+    import yaml
+
+    doc = yaml.safe_load(MEMORY.read_text())
+    edit(doc)
+    p = tmp_path / "memory.yaml"
+    p.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return p
+
+
+def _nothing_ran(out: Path) -> bool:
+    results = list((out / "results").glob("*.json")) if (out / "results").is_dir() else []
+    man = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").is_file() else {}
+    return not results and man.get("status") != "running"
+
+
+def test_memory_above_the_speed_limit_fails_before_any_scene(small_synth, tmp_path):
+    def fast(doc):
+        doc["cells"][0]["v_d"] = 25.0
+
+    mem = _memory_with(tmp_path, fast)
+    out = tmp_path / "run"
+    res = _run(["--out", str(out)], small_synth, "--set", f"memory={mem}")
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    msg = " ".join(res.stderr.split())
+    assert f"memory file {mem}" in msg and "v_d must be in [0, 20], got 25.0" in msg and "mpc.v_max" in msg
+    assert "runs failed for" not in msg and _nothing_ran(out)
+
+
+def test_speed_limit_below_the_memory_fails_before_any_scene(small_synth, tmp_path):
+    out = tmp_path / "run"
+    res = _run(["--out", str(out)], small_synth, "--set", "mpc.v_max=5")
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    msg = " ".join(res.stderr.split())
+    assert "mpc.v_max = 5 m/s" in msg and "v_d must be in [0, 5]" in msg and _nothing_ran(out)
+
+
+def test_memory_missing_a_cell_fails_before_any_scene(small_synth, tmp_path):
+    from vlmmpc.data.nuscenes import load_scenes
+
+    scene = load_scenes(small_synth, scene_names=["scene-0061"], cache_dir=tmp_path / "c")[0]
+    cell = scene.tags.cell
+
+    def drop(doc):
+        doc["cells"] = [c for c in doc["cells"] if (c["rain"], c["night"], c["intersection"]) != cell]
+
+    mem = _memory_with(tmp_path, drop)
+    out = tmp_path / "run"
+    res = _run(["--out", str(out)], small_synth, "--set", f"memory={mem}")
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    msg = " ".join(res.stderr.split())
+    assert f"memory file {mem} has no cell" in msg and "scene-0061" in msg and "vlmmpc build-memory" in msg
+    assert _nothing_ran(out)
+
+
+def test_a_run_that_ends_with_failures_marks_its_manifest(small_synth, tmp_path, monkeypatch):
+    from vlmmpc.controllers import UpperLayerMPC
+
+    def boom(self, scene):
+        raise RuntimeError("solver exploded")
+
+    monkeypatch.setattr(UpperLayerMPC, "run", boom)
+    out = tmp_path / "run"
+    res = _run(["--out", str(out)], small_synth)
+    assert res.exit_code == 2 and "runs failed for: scene-0061" in res.output
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["status"] == "failed" and "solver exploded" in man["failures"][0] and man["finished"]
+
+
+# --- item 8: a scene skipped for bad data is in the manifest and the report ---------------------
+
+def test_a_skipped_scene_is_in_the_manifest_and_the_report(ds, tmp_path):
+    names = [r["name"] for r in _table(ds, "scene")][:2]
+    tok = _first_lidar_pose_token(ds)  # of the first scene
+    rows = _table(ds, "ego_pose")
+    for r in rows:
+        if r["token"] == tok:
+            r["translation"][0] = float("nan")
+    _write_table(ds, "ego_pose", rows)
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["run", "--config", str(MPC_CONFIG), "--out", str(out), "--set", f"scenes.dataroot={ds}",
+                              "--set", f"scenes.names={json.dumps(names)}", "--set", "mpc.backend=qpoases",
+                              "--set", f"memory={MEMORY}", "--set", f"scenes.cache_dir={tmp_path / 'c'}"])
+    assert res.exit_code == 0, res.output
+    man = json.loads((out / "manifest.json").read_text())
+    assert [s["name"] for s in man["skipped_scenes"]] == [names[0]]
+    assert "NaN" in man["skipped_scenes"][0]["reason"] and [s["name"] for s in man["scenes"]] == names[1:]
+    for _ in range(2):  # the run's report, then `vlmmpc report`'s rebuild
+        rep = (out / "report.md").read_text()
+        assert "Skipped for bad data" in rep and names[0] in rep and "NaN" in rep
+        assert runner.invoke(app, ["report", str(out)]).exit_code == 0

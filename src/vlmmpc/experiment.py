@@ -341,19 +341,9 @@ def make_client(v: VLMSection):
     return CachedClient(client, ResponseCache(path))
 
 
-def pet_paper_of_run(scene: Scene, traj: pd.DataFrame, *, logged: bool = False) -> float:
-    """The authors' "PET" (centre distance / forward-difference speed over 0.5 s, at the
-    keyframes; :func:`vlmmpc.metrics.pet_paper`) of a run.
-
-    ``logged`` (the replayed log, ``real_world``) on an authors' scene — one that carries
-    :attr:`Scene.authors_front_xy` — is exactly the authors' number: their flagged front
-    vehicle (``front_vehicle == 1``) and their formula on the global positions, so it
-    reproduces 4.510 s / 5.778 s on their two scenes (SPEC §7, §8). Otherwise — a simulated ego,
-    whose position the authors' flags (chosen relative to the logged ego) do not describe, or a
-    nuScenes/synthetic scene, which has no such flags — it is taken along the path from the
-    run's own choice: ego rear axle to the centre of the vehicle the run followed."""
-    if logged and scene.authors_front_xy is not None:
-        return M.pet_paper(scene.t, np.column_stack([scene.ego_x, scene.ego_y]), scene.authors_front_xy)
+def pet_paper_of_run(scene: Scene, traj: pd.DataFrame) -> float:
+    """The authors' "PET" (centre distance / forward-difference speed at the keyframes) of a
+    run, along the path: ego rear axle to the followed vehicle's centre."""
     t = scene.t
     k = np.clip(np.searchsorted(traj["t"].to_numpy(), t - 1e-9), 0, len(traj) - 1)
     rows = traj.iloc[k]
@@ -378,10 +368,9 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}
     row.update(M.scalar_metrics(data))
-    logged = controller == "real_world" or res.trajectory["u"].isna().all()
-    if logged:
+    if controller == "real_world" or res.trajectory["u"].isna().all():
         row["rms_acc"] = M.rms_acc_logged(scene.t, scene.ego_v)
-    row["pet_paper"] = pet_paper_of_run(scene, tr, logged=logged)
+    row["pet_paper"] = pet_paper_of_run(scene, tr)
     row["collision"] = bool(res.collisions)
     # a binding stop line (the logged driver stopped there: a red light) crossed by the front bumper
     row["stop_line_overrun"] = bool(((tr["obstacle_kind"] == "stop_line") & (tr["gap"] < 0)).any())
@@ -605,7 +594,9 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     t0 = time.perf_counter()
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
     if not scenes:
-        raise DataError("no scenes to run: check scenes.names and the dataset (`vlmmpc scenes`)")
+        skipped = "; ".join(f"{r}" for r in getattr(scenes, "skipped", {}).values())
+        raise DataError("no scenes to run: " + (f"every scene was skipped for bad data ({skipped})" if skipped
+                                                else "check scenes.names and the dataset (`vlmmpc scenes`)"))
     plan = executor_plan(cfg)
     token = uuid.uuid4().hex
     try:
@@ -627,9 +618,13 @@ def _worker_config(cfg: RunConfig, upper: "UpperLayerFactory | None") -> RunConf
 def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scenes: list[Scene], started: str,
          t0: float, progress, force: bool) -> pd.DataFrame:
     from vlmmpc.executors import TaskError, run_tasks
-    from vlmmpc.report import scene_notes
 
     memory, upper = _worker_parts(cfg, token)  # a serial run reuses them
+    if any(s.name != "real_world" for s in cfg.controllers):  # before any scene runs
+        needed: dict[tuple, list[str]] = {}
+        for s in scenes:
+            needed.setdefault(s.tags.cell, []).append(s.name)
+        memory.check(v_max=cfg.mpc.v_max, needed=needed)
     controllers = build_controllers(cfg, memory=memory, upper=upper)  # validates the memory and controllers up front
     env_notes = sorted({str(getattr(getattr(c.policy, "env_encoder", None), "manifest_note", "") or "")
                         for c in controllers.values() if isinstance(c, UpperLayerMPC)} - {""})
@@ -637,8 +632,9 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
                 "versions": versions(), "git_sha": git_sha(), "seed": cfg.seed, "started": started,
                 "n_scenes": len(scenes), "controllers": list(controllers), "memory": str(cfg.memory),
                 "executor": plan.as_dict(),
-                "scenes": [{"name": s.name, "token": s.token, "source": s.source, "notes": scene_notes(s)}
-                           for s in scenes]}
+                "scenes": [{"name": s.name, "token": s.token, "source": s.source} for s in scenes]}
+    # scenes the loader left out for bad data (NaN poses...): in the manifest and the report too
+    manifest["skipped_scenes"] = [{"name": n, "reason": r} for n, r in getattr(scenes, "skipped", {}).items()]
     _write_manifest(out, manifest)
     results: dict[tuple[int, str], dict] = {}
     todo: list[tuple[int, list[str]]] = []
@@ -682,6 +678,9 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
             if progress is not None:
                 progress(done, total, f"{scene.name} · {key}")
     if errors:
+        manifest.update(status="failed", failures=errors, wall_s=round(time.perf_counter() - t0, 3),
+                        finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+        _write_manifest(out, manifest)
         raise RuntimeError("runs failed for: " + "; ".join(errors))
     rows = [results[(k, key)] for k in range(len(scenes)) for key in controllers]
     df = _write_tables_of_rows(out, rows)

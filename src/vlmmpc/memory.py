@@ -87,6 +87,26 @@ class ReferenceMemory:
                            f"rebuild it with `vlmmpc build-memory` on data covering that cell")
         return self.cells[cell]
 
+    def check(self, *, v_max: float, needed: dict[Cell, list[str]] | None = None) -> None:
+        """Raise :class:`ConfigError` before any scene runs when a cell's θ̄ is outside the MPC's
+        bounds (SPEC §4, ``v_d`` up to ``mpc.v_max``) or a cell that scenes need is absent.
+        ``needed``: cell → names of the scenes that look it up."""
+        where = f"memory file {self.path}" if self.path is not None else f"memory {self.name!r}"
+        bad = [f"cell {_cell_name(c)}: {'; '.join(self.cells[c].problems(v_max))}"
+               for c in sorted(self.cells) if self.cells[c].problems(v_max)]
+        if bad:
+            raise ConfigError(f"{where}: θ̄ outside the MPC's bounds (mpc.v_max = {v_max:g} m/s) — "
+                              + "; ".join(bad) + " — correct those values in the file, or raise "
+                              "mpc.v_max if the speed limit is what is wrong")
+        missing = {c: names for c, names in (needed or {}).items() if c not in self.cells}
+        if missing:
+            have = ", ".join(_cell_name(c) for c in sorted(self.cells)) or "none"
+            lst = "; ".join(f"{_cell_name(c)} (scenes {', '.join(sorted(n)[:5])}{' …' if len(n) > 5 else ''})"
+                            for c, n in sorted(missing.items()))
+            raise ConfigError(f"{where} has no cell for {lst} (it has: {have}) — add those cells to the "
+                              f"file, rebuild it with `vlmmpc build-memory` on data covering them, or "
+                              f"leave those scenes out with scenes.names")
+
     def to_yaml(self) -> str:
         rows: list[dict[str, Any]] = []
         for cell in sorted(self.cells):

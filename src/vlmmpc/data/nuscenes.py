@@ -54,6 +54,15 @@ OBJECT_PREFIXES = ("vehicle.", "human.pedestrian.")
 LOADER_VERSION = 1
 
 
+class SceneList(list):
+    """The loaded scenes, plus ``skipped``: name → why, for each scene the loader left out for bad
+    data (NaN poses, no CAM_FRONT keyframe…), so a run can record them (manifest, report)."""
+
+    def __init__(self, scenes: Iterable[Scene] = (), skipped: dict[str, str] | None = None):
+        super().__init__(scenes)
+        self.skipped: dict[str, str] = dict(skipped or {})
+
+
 def yaw_of(q: list[float]) -> float:
     """Yaw (rad) of a nuScenes quaternion ``[w, x, y, z]``."""
     w, x, y, z = q
@@ -429,8 +438,9 @@ def load_scenes(dataroot: str | Path, version: str = "v1.0-mini", *,
                 scene_names: Iterable[str] | None = None, params: SceneBuildParams | None = None,
                 ego: EgoGeometry | None = None, use_can_bus: bool = True,
                 cache_dir: str | Path | None = None, use_cache: bool = True, strict: bool = False,
-                progress: Callable[[int, int, str], None] | None = None) -> list[Scene]:
-    """Load scenes (all, or those named) in the order of ``scene.json``.
+                progress: Callable[[int, int, str], None] | None = None) -> SceneList:
+    """Load scenes (all, or those named) in the order of ``scene.json``; the scenes skipped for
+    bad data are listed in the result's ``skipped``.
 
     ``cache_dir`` defaults to :func:`~vlmmpc.data.cache.default_cache_dir`. ``progress(i, n,
     name)`` is called after each extracted scene. See the module docstring for errors.
@@ -488,11 +498,11 @@ def load_scenes(dataroot: str | Path, version: str = "v1.0-mini", *,
         old["skipped"].update(skipped)
         cache.write_index({"scenes": sorted(known.values(), key=lambda e: order.index(e["token"])),
                            "skipped": old["skipped"], "all_names": all_names})
-    return out
+    return SceneList(out, skipped)
 
 
 def _from_index(cache: SceneCache, index: dict, wanted: list[str] | None,
-                strict: bool) -> list[Scene] | None:
+                strict: bool) -> SceneList | None:
     """Scenes from the cache alone, or None when something must come from the devkit."""
     all_names = index.get("all_names")
     if all_names is None:
@@ -500,12 +510,13 @@ def _from_index(cache: SceneCache, index: dict, wanted: list[str] | None,
     names = wanted if wanted is not None else all_names
     by_name = {e["name"]: e for e in index["scenes"]}
     skipped = index.get("skipped", {})
-    out = []
+    out = SceneList()
     for n in names:
         if n in skipped:
             if strict:
                 raise SceneDataError(skipped[n])
             warnings.warn(f"skipping {skipped[n]}", stacklevel=3)
+            out.skipped[n] = skipped[n]
             continue
         e = by_name.get(n)
         if e is None:
