@@ -290,6 +290,9 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
     memory = CS.build_memory(stats_df, alpha=cfg.statistics.alpha, test=cfg.statistics.test, name=cfg.name,
                              source=f"vlmmpc build-memory (git {git_sha()})", dataset=dataset,
                              config_hash=cfg.config_hash(), dropped=dropped)
+    # the lower layer the fits hold for (a memory fitted with one gap cost is not the other's)
+    memory.meta["fitted_with_mpc"] = {"gap_cost": cfg.mpc.gap_cost, "min_time_headway": cfg.mpc.min_time_headway,
+                                      "soft_min_gap": cfg.mpc.soft_min_gap}
     if unidentified:
         memory.meta["identified_by_no_scene"] = {
             p: "no kept scene identifies it; mean of all kept fits (the loss is flat in it)"

@@ -37,9 +37,12 @@ from vlmmpc.types import Scene
 
 
 class MPCSection(_Model):
-    """Lower layer (SPEC §3): SI units; ``backend`` ipopt (reference) | qpoases | osqp."""
+    """Lower layer (SPEC §3): SI units; ``backend`` ipopt (reference) | qpoases | osqp | daqp.
+    ``gap_cost``: two_sided (eq. 15 as written, the default) | one_sided (only a gap shorter
+    than h_d·v + d0 costs). ``min_time_headway`` (s, null/0 = off): soft gap ≥ T·v, slack weight
+    ``rho_headway`` below ``rho``. ``soft_min_gap``: soft gap ≥ ``d_min``, weight ``rho_gap``."""
 
-    backend: Literal["ipopt", "qpoases", "osqp"] = "ipopt"
+    backend: Literal["ipopt", "qpoases", "osqp", "daqp"] = "ipopt"
     tau: float = Field(0.5, gt=0)
     d0: float = Field(2.0, ge=0)
     v_min: float = 0.0
@@ -50,6 +53,14 @@ class MPCSection(_Model):
     soft_min_gap: bool = False
     d_min: float = 1.0
     rho_gap: float = 1e3
+    gap_cost: Literal["two_sided", "one_sided"] = "two_sided"
+    min_time_headway: float | None = Field(None, ge=0)
+    rho_headway: float = Field(1e3, gt=0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "MPCSection":
+        MPCConfig(**self.model_dump())  # the weight rules (rho_gap, rho_headway below rho): ValueError
+        return self
 
 
 class SimSection(_Model):
@@ -136,11 +147,14 @@ class ControllerSpec(_Model):
     """One controller to run. ``name``: a registered controller; ``label``: column name in the
     tables (default: the name); ``vlm``: keys of the ``vlm`` section that differ for this
     controller (merged over it), e.g. another model for TABLE 6 —
-    ``{name: vlm_mpc, label: vlm_mpc_gpt4o, vlm: {backend: openai, model: gpt-4o}}``."""
+    ``{name: vlm_mpc, label: vlm_mpc_gpt4o, vlm: {backend: openai, model: gpt-4o}}``; ``mpc``:
+    the same for the ``mpc`` section (the lower layer this controller drives), e.g.
+    ``{name: mpc, label: mpc_one_sided, mpc: {gap_cost: one_sided}}`` beside a plain ``mpc``."""
 
     name: str
     label: str | None = None
     vlm: dict[str, Any] | None = None
+    mpc: dict[str, Any] | None = None
 
     @field_validator("name")
     @classmethod
@@ -180,6 +194,7 @@ class RunConfig(_Model):
             raise ValueError(f"controllers: the label(s) {', '.join(dup)} appear more than once; give each "
                              f"controller a distinct `label:`")
         for i, spec in enumerate(self.controllers):
+            self._check_mpc_override(i, spec)
             if spec.vlm is None:
                 continue
             if spec.name in BASELINES:
@@ -201,9 +216,35 @@ class RunConfig(_Model):
 
         return VLMSection.model_validate(deep_merge(self.vlm.model_dump(), spec.vlm))
 
-    def mpc_config(self) -> MPCConfig:
+    def _check_mpc_override(self, i: int, spec: "ControllerSpec") -> None:
+        if spec.mpc is None:
+            return
+        where = f"controllers[{i}] ({spec.key})"
+        if spec.name == "real_world":
+            raise ValueError(f"{where}: `mpc:` is set, but real_world replays the log and has no MPC")
+        if "v_max" in spec.mpc and spec.name not in BASELINES:
+            raise ValueError(f"{where}: `mpc: {{v_max: ...}}` per controller is not supported for an upper-layer "
+                             f"controller (its answers are bounded by the run's mpc.v_max); set mpc.v_max for the run")
+        try:
+            self.mpc_for(spec)
+        except ValidationError as exc:
+            errs = "; ".join(f"{where}: mpc{''.join('.' + str(x) for x in e['loc'])}: {e['msg']}"
+                             for e in exc.errors())
+            raise ValueError(errs) from None
+
+    def mpc_for(self, spec: "ControllerSpec | None" = None) -> MPCSection:
+        """The ``mpc`` section a controller uses: the run's, with the controller's ``mpc:`` keys
+        merged over it."""
+        if spec is None or not spec.mpc:
+            return self.mpc
+        from vlmmpc.config import deep_merge
+
+        return MPCSection.model_validate(deep_merge(self.mpc.model_dump(), spec.mpc))
+
+    def mpc_config(self, spec: "ControllerSpec | None" = None) -> MPCConfig:
+        """The lower layer of controller ``spec`` (the run's ``mpc`` section when None)."""
         return MPCConfig(dt=self.sim.dt, front_offset=self.scenes.ego.rear_axle_to_front,
-                         **self.mpc.model_dump())
+                         **self.mpc_for(spec).model_dump())
 
     def sim_config(self) -> SimConfig:
         return SimConfig(corridor_half_width=self.scenes.build.corridor_half_width,
@@ -227,12 +268,13 @@ def build_controllers(cfg: RunConfig, *, memory: ReferenceMemory | None = None,
     table has the logged trajectory to compare with. ``memory`` and ``upper`` (the VLM client and
     E_t encoder): reuse ones already built (loaded from the config when None)."""
     memory = memory if memory is not None else _load_memory(cfg)
-    mpc, sim = cfg.mpc_config(), cfg.sim_config()
+    sim = cfg.sim_config()
     specs = list(cfg.controllers)
     if not any(s.name == "real_world" for s in specs):
         specs.insert(0, ControllerSpec(name="real_world"))
     out = {}
     for spec in specs:
+        mpc = cfg.mpc_config(spec)  # this controller's lower layer (its `mpc:` keys over the run's)
         if spec.name == "real_world":
             out[spec.key] = RealWorld(sim=sim, name=spec.key)
         elif spec.name == "mpc":
