@@ -383,9 +383,19 @@ def make_client(v: VLMSection):
     return CachedClient(client, ResponseCache(path))
 
 
-def pet_paper_of_run(scene: Scene, traj: pd.DataFrame) -> float:
-    """The authors' "PET" (centre distance / forward-difference speed at the keyframes) of a
-    run, along the path: ego rear axle to the followed vehicle's centre."""
+def pet_paper_of_run(scene: Scene, traj: pd.DataFrame, *, logged: bool = False) -> float:
+    """The authors' "PET" (centre distance / forward-difference speed over 0.5 s, at the
+    keyframes; :func:`vlmmpc.metrics.pet_paper`) of a run.
+
+    ``logged`` (the replayed log, ``real_world``) on an authors' scene — one that carries
+    :attr:`Scene.authors_front_xy` — is exactly the authors' number: their flagged front
+    vehicle (``front_vehicle == 1``) and their formula on the global positions, so it
+    reproduces 4.510 s / 5.778 s on their two scenes (SPEC §7, §8). Otherwise — a simulated ego,
+    whose position the authors' flags (chosen relative to the logged ego) do not describe, or a
+    nuScenes/synthetic scene, which has no such flags — it is taken along the path from the
+    run's own choice: ego rear axle to the centre of the vehicle the run followed."""
+    if logged and scene.authors_front_xy is not None:
+        return M.pet_paper(scene.t, np.column_stack([scene.ego_x, scene.ego_y]), scene.authors_front_xy)
     t = scene.t
     k = np.clip(np.searchsorted(traj["t"].to_numpy(), t - 1e-9), 0, len(traj) - 1)
     rows = traj.iloc[k]
@@ -410,9 +420,10 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}
     row.update(M.scalar_metrics(data))
-    if controller == "real_world" or res.trajectory["u"].isna().all():
+    logged = controller == "real_world" or res.trajectory["u"].isna().all()
+    if logged:
         row["rms_acc"] = M.rms_acc_logged(scene.t, scene.ego_v)
-    row["pet_paper"] = pet_paper_of_run(scene, tr)
+    row["pet_paper"] = pet_paper_of_run(scene, tr, logged=logged)
     row["collision"] = bool(res.collisions)
     # a binding stop line (the logged driver stopped there: a red light) crossed by the front bumper
     row["stop_line_overrun"] = bool(((tr["obstacle_kind"] == "stop_line") & (tr["gap"] < 0)).any())
@@ -660,6 +671,7 @@ def _worker_config(cfg: RunConfig, upper: "UpperLayerFactory | None") -> RunConf
 def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scenes: list[Scene], started: str,
          t0: float, progress, force: bool) -> pd.DataFrame:
     from vlmmpc.executors import TaskError, run_tasks
+    from vlmmpc.report import scene_notes
 
     memory, upper = _worker_parts(cfg, token)  # a serial run reuses them
     if any(s.name != "real_world" for s in cfg.controllers):  # before any scene runs
@@ -674,7 +686,8 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
                 "versions": versions(), "git_sha": git_sha(), "seed": cfg.seed, "started": started,
                 "n_scenes": len(scenes), "controllers": list(controllers), "memory": str(cfg.memory),
                 "executor": plan.as_dict(),
-                "scenes": [{"name": s.name, "token": s.token, "source": s.source} for s in scenes]}
+                "scenes": [{"name": s.name, "token": s.token, "source": s.source, "notes": scene_notes(s)}
+                           for s in scenes]}
     # scenes the loader left out for bad data (NaN poses...): in the manifest and the report too
     manifest["skipped_scenes"] = [{"name": n, "reason": r} for n, r in getattr(scenes, "skipped", {}).items()]
     _write_manifest(out, manifest)

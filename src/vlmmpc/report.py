@@ -14,6 +14,16 @@ if TYPE_CHECKING:
     import pandas as pd
 
 
+def scene_notes(scene: Scene) -> list[str]:
+    """What a user must hear about a scene's data (SPEC §1): the loader's ``data_notes``
+    (untagged, one image for every keyframe...) and, for any source, a scene without a single
+    camera image."""
+    notes = list(scene.data_notes)
+    if all(im is None for im in scene.images) and not any("no camera image" in n for n in notes):
+        notes.append("no camera image: image-based controllers get no frame and E_t no description")
+    return notes
+
+
 def scene_summary(scene: Scene) -> dict:
     """One row of ``vlmmpc scenes``: tags, duration, leaders, stop lines, images."""
     return {
@@ -27,6 +37,7 @@ def scene_summary(scene: Scene) -> dict:
         "binding_stop_lines": sum(1 for s in scene.stop_lines if s.binds),
         "images": sum(1 for im in scene.images if im is not None),
         "speed_source": scene.speed_source, "source": scene.source,
+        "notes": scene_notes(scene),
     }
 
 
@@ -155,6 +166,7 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     skipped = [s for s in manifest.get("skipped_scenes") or [] if isinstance(s, dict)]  # bad data
     lines += [f"> **Skipped for bad data**: scene `{s.get('name', '?')}` — {s.get('reason', '')}" for s in skipped]
     lines += [""] if skipped else []
+    lines += headline_lines(df, out, manifest)
     if manifest:
         lines += [f"- config hash `{manifest.get('config_hash')}`, git `{manifest.get('git_sha')}`, "
                   f"started {manifest.get('started')}, {manifest.get('wall_s')} s",
@@ -200,6 +212,65 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     (out / "report.html").write_text(markdown_to_html("\n".join(lines), out,
                                                       title=f"Run report: {manifest.get('name', out.name)}"))
     return path
+
+
+def upper_layer_failures(df, out: Path | None = None) -> list[dict]:
+    """Controllers whose upper layer failed (SPEC §7), from metrics.csv rows (``df``) and, for
+    the error text, ``out/calls.csv``. One dict per controller with calls that did not all end
+    valid: ``controller``, ``n_calls``, ``n_failed`` (no valid θ after the re-asks: the fallback
+    stayed in force), ``n_transport`` (transport errors: server down, timeout), ``all_failed``
+    (every call failed — the results then equal the fallback's, i.e. the memory θ̄ with the MPC)
+    and ``error`` (the first error recorded, "" when unknown). Sorted as in ``df``."""
+    import pandas as pd
+
+    if "n_calls" not in df or "calls_valid" not in df:
+        return []
+    errors: dict[str, str] = {}
+    calls_path = Path(out) / "calls.csv" if out is not None else None
+    if calls_path is not None and calls_path.is_file():
+        calls = pd.read_csv(calls_path)
+        if "error" in calls:
+            bad = _made(calls)
+            bad = bad[bad["error"].fillna("").astype(str).str.len() > 0]
+            errors = {str(c): str(g["error"].iloc[0]) for c, g in bad.groupby("controller", sort=False)}
+    out_rows = []
+    for ctl, g in df.groupby("controller", sort=False):
+        n = int(pd.to_numeric(g["n_calls"], errors="coerce").fillna(0).sum())
+        if n == 0:
+            continue
+        valid = int(pd.to_numeric(g["calls_valid"], errors="coerce").fillna(0).sum())
+        transport = (int(pd.to_numeric(g["calls_transport_error"], errors="coerce").fillna(0).sum())
+                     if "calls_transport_error" in g else 0)
+        if valid < n:
+            out_rows.append({"controller": str(ctl), "n_calls": n, "n_failed": n - valid,
+                             "n_transport": transport, "all_failed": valid == 0,
+                             "error": errors.get(str(ctl), "")})
+    return out_rows
+
+
+def _short(text: str, limit: int = 200) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+def headline_lines(df, out: Path, manifest: dict) -> list[str]:
+    """The report's first lines: controllers whose every upper-layer call failed (their results
+    are the fallback's, not the model's), partial failures, and scenes with data problems
+    (untagged, no camera image...) from the manifest's scene notes."""
+    lines: list[str] = []
+    for f in upper_layer_failures(df, out):
+        err = f" First error: `{_short(f['error'])}`." if f["error"] else ""
+        if f["all_failed"]:
+            lines.append(f"> **Every upper-layer call of `{f['controller']}` failed ({f['n_calls']} of "
+                         f"{f['n_calls']}, {f['n_transport']} transport errors): its results equal the "
+                         f"fallback's (the memory θ̄ with the MPC) and say nothing about the model.**{err}")
+        else:
+            lines.append(f"> `{f['controller']}`: {f['n_failed']} of {f['n_calls']} upper-layer calls failed "
+                         f"({f['n_transport']} transport errors); the θ in force was kept for them.{err}")
+    noted = [(sc.get("name", "?"), n) for sc in manifest.get("scenes") or [] for n in sc.get("notes") or []]
+    for name, note in noted:
+        lines.append(f"> **Data**: scene `{name}`: {note}")
+    return lines + [""] if lines else []
 
 
 def _overrun_line(df) -> str:
