@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import AUTHORS_DIR
-from vlmmpc.calibrate import AUTHORS_FIT_MSE, BuildMemoryConfig, build_memory, calibrate, fit_scene
+from vlmmpc.calibrate import BuildMemoryConfig, NoUsableSceneError, build_memory, calibrate, fit_scene
 from vlmmpc.cli import app
 from vlmmpc.data.nuscenes import load_scenes
 from vlmmpc.data.scene_build import assemble_scene
@@ -110,14 +110,20 @@ def test_constant_speed_without_leader_is_reported_unidentifiable():
 
 @pytest.mark.skipif(not AUTHORS_DIR.is_dir(), reason="authors' scenes absent")
 def test_fits_the_authors_scenes_better_than_they_did(tmp_path):
-    cfg = CFG.model_copy(update={"scenes": CFG.scenes.model_copy(update={"source": "authors",
-                                                                        "dataroot": AUTHORS_DIR})})
+    cfg = CFG.model_copy(update={"scenes": CFG.scenes.model_copy(update={
+        "source": "authors", "dataroot": AUTHORS_DIR, "tags_table": "configs/authors_scenes_tags.csv"})})
     scenes = load_authors_dir(AUTHORS_DIR, cfg.scenes)
-    res = build_memory(cfg, tmp_path, scenes=scenes)
-    comp = res["authors"]
+    try:
+        comp = build_memory(cfg, tmp_path, scenes=scenes)["authors"]
+    except NoUsableSceneError as exc:  # both scenes may be dropped: then no memory, but the comparison
+        comp = exc.authors
+        assert not (tmp_path / "memory.yaml").exists()
     assert comp is not None and len(comp) == 2
-    for r in res["calibration"].itertuples():
-        assert r.mse_s < AUTHORS_FIT_MSE[r.scene_token], (r.scene_name, r.mse_s)
+    # their best θ (last row of best_MPC_parameter.csv) replayed in our closed loop and scored by
+    # the same loss as our fit — no hard-coded numbers of theirs
+    for r in comp.itertuples():
+        assert r.theirs_note == "" and np.isfinite(r.theirs_loss) and np.isfinite(r.theirs_mse_m2), r
+        assert r.ours_loss <= r.theirs_loss + 1e-9, (r.scene, r.ours_loss, r.theirs_loss)
     assert (tmp_path / "authors_comparison.csv").is_file()
 
 
@@ -144,18 +150,17 @@ def test_cli_build_memory_then_run_with_it(noise_free, tmp_path):
     assert res.exit_code == 2 and "calibration" in res.output
 
 
-def test_an_uncovered_cell_is_reported_not_zero_filled(noise_free, tmp_path):
-    """When the quality filter drops every scene, every cell is reported empty and a lookup
-    names the missing cell: nothing is filled with zeros or defaults."""
+def test_every_scene_dropped_is_an_error_not_an_empty_memory(noise_free, tmp_path):
+    """When the quality filter drops every scene there is nothing to build a memory from: an
+    error naming each scene's reason, and no memory file (issue #10 item 10) — never a memory
+    filled with zeros or defaults, nor an empty one that exits 0."""
     root, scenes, truth = noise_free
     pick = [s for s in scenes if truth[s.token]["scenario"] == "free_road"][:1]
     cfg = BuildMemoryConfig(calibration={"popsize": 4, "maxiter": 3, "max_rmse": 1e-6})  # drops it
-    res = build_memory(cfg, tmp_path, scenes=pick)
-    assert res["dropped"] and "max_rmse" in res["dropped"][0]
-    mem = res["memory"]
-    assert not mem.cells and len(mem.meta["empty_cells"]) == 8
-    with pytest.raises(KeyError, match="has no cell"):
-        mem.lookup((False, False, False))
+    with pytest.raises(NoUsableSceneError, match="every scene was dropped") as err:
+        build_memory(cfg, tmp_path, scenes=pick)
+    assert err.value.dropped and "max_rmse" in err.value.dropped[0]
+    assert not (tmp_path / "memory.yaml").exists() and (tmp_path / "calibration.csv").is_file()
 
 
 def test_ray_executor_fits_the_same_as_serial(noise_free, tmp_path):

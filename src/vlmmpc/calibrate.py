@@ -32,13 +32,24 @@ from vlmmpc.executors import TaskError, run_tasks
 from vlmmpc.fileio import atomic_write_text
 from vlmmpc.experiment import ExecutorSection, MPCSection, SimSection, _json_default, git_sha, versions
 from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
-from vlmmpc.types import DrivingParams, Scene
+from vlmmpc.types import DrivingParams, InvalidParamsError, Scene
 
 FIT_PARAMS = ("N", "R", "Q_h", "v_d", "h_d")
 
-# The authors' published fit quality (straight-line simulation, their best random-search row in
-# best_MPC_parameter.csv), quoted in the project's issue for comparison: MSE of position, m².
-AUTHORS_FIT_MSE = {"19640fe4b6894f97b16e0faad51432b4": 94.6, "28e4134bcd664522907277f1ceec2893": 8.45}
+#: The authors' calibration history beside each of their scene folders (last row: their best θ).
+AUTHORS_BEST_FILE = "best_MPC_parameter.csv"
+
+
+class NoUsableSceneError(RuntimeError):
+    """``build-memory`` dropped every scene: there is nothing to build a memory from, so none is
+    written. ``calibration`` (the per-scene fits, also in calibration.csv), ``dropped`` (one
+    "scene: reason" per scene) and ``authors`` (authors_comparison, or None) are kept for
+    diagnosis."""
+
+    def __init__(self, message: str, calibration: pd.DataFrame, dropped: list[str],
+                 authors: pd.DataFrame | None = None):
+        super().__init__(message)
+        self.calibration, self.dropped, self.authors = calibration, dropped, authors
 
 
 class CalibrationSection(_Model):
@@ -245,19 +256,89 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
     return df
 
 
-def authors_comparison(df: pd.DataFrame, scenes_dir: Path) -> pd.DataFrame | None:
-    """Our fit beside the authors' best row of ``best_MPC_parameter.csv`` and their MSE."""
+def authors_best_theta(path: Path) -> list[float]:
+    """The last row of an authors' ``best_MPC_parameter.csv`` — their best
+    ``[N, Q, R, Q_h, v_d, h_d]`` (header row ``0,…,5``, one random-search step per row)."""
+    try:
+        tab = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path} cannot be read as CSV ({exc})") from exc
+    if tab.shape[1] != 6 or not len(tab):
+        raise ValueError(f"{path}: expected rows of 6 values [N, Q, R, Q_h, v_d, h_d], got shape {tab.shape}")
+    return [float(v) for v in tab.iloc[-1].to_numpy(dtype=float)]
+
+
+def authors_comparison(df: pd.DataFrame, scenes_dir: Path, scenes: list[Scene] | None = None,
+                       cfg: "BuildMemoryConfig | None" = None) -> pd.DataFrame | None:
+    """Our fit beside the authors' best θ (last row of ``best_MPC_parameter.csv`` in each scene
+    folder), both scored the same way: their θ is *replayed in our closed loop* (same scene,
+    simulator, MPC and loss as our fit; ``scenes`` and ``cfg`` needed, else their columns are
+    NaN). Their own fit quality came from a straight-line simulation we do not have, so it is
+    not quoted. Columns: ``scene``, ``theirs_theta``, ``theirs_loss`` (w_s·RMSE(s) + w_v·RMSE(v)),
+    ``theirs_mse_m2`` (MSE of s, m²), ``theirs_collisions``, ``theirs_note`` (why their θ could
+    not be replayed, e.g. outside the MPC's bounds), ``ours_theta``, ``ours_loss``,
+    ``ours_mse_m2``, ``ours_collisions``. None when no scene has the file."""
+    by_token = {sc.token: sc for sc in scenes or []}
     rows = []
     for r in df.itertuples():
-        f = Path(scenes_dir) / r.scene_token / "best_MPC_parameter.csv"
+        f = Path(scenes_dir) / r.scene_token / AUTHORS_BEST_FILE
+        if not f.is_file() and Path(scenes_dir).name == r.scene_token:
+            f = Path(scenes_dir) / AUTHORS_BEST_FILE  # dataroot is the scene folder itself
         if not f.is_file():
             continue
-        best = pd.read_csv(f).iloc[-1].to_numpy(dtype=float)
+        loss = mse = math.nan
+        coll: float | int = math.nan
+        note = ""
+        try:
+            best = authors_best_theta(f)
+            theta = DrivingParams.from_list([int(round(best[0])), *best[1:]])
+            probs = theta.problems(cfg.mpc.v_max if cfg is not None else 20.0)
+        except (ValueError, InvalidParamsError) as exc:
+            best, probs, note = [], [], str(exc)
+        if probs:
+            note = "not replayable: " + "; ".join(probs)
+        elif best and (cfg is None or r.scene_token not in by_token):
+            note = "not replayed (no scene or config given)"
+        elif best:
+            obj = SceneObjective(by_token[r.scene_token], cfg.mpc_config(), cfg.sim_config(), cfg.calibration)
+            rs, rv, coll = obj.errors(theta)
+            loss = cfg.calibration.weight_s * rs + cfg.calibration.weight_v * rv
+            mse = rs * rs
         rows.append({"scene": r.scene_token, "theirs_theta": [round(float(v), 3) for v in best],
-                     "theirs_mse_m2 (straight line)": AUTHORS_FIT_MSE.get(r.scene_token, math.nan),
+                     "theirs_loss": round(loss, 4), "theirs_mse_m2": round(mse, 3), "theirs_collisions": coll,
+                     "theirs_note": note,
                      "ours_theta": [r.N, r.Q, round(r.R, 3), round(r.Q_h, 3), round(r.v_d, 3), round(r.h_d, 3)],
-                     "ours_mse_m2 (curved Frenet path)": round(r.mse_s, 3)})
+                     "ours_loss": round(float(r.rmse), 4), "ours_mse_m2": round(float(r.mse_s), 3),
+                     "ours_collisions": int(r.collisions)})
     return pd.DataFrame(rows) if rows else None
+
+
+def _write_authors_comparison(cfg: BuildMemoryConfig, df: pd.DataFrame, scenes: list[Scene],
+                              out: Path) -> pd.DataFrame | None:
+    if cfg.scenes.source != "authors":
+        return None
+    comp = authors_comparison(df, cfg.scenes.resolved_dataroot(), scenes=scenes, cfg=cfg)
+    if comp is not None:
+        comp.to_csv(out / "authors_comparison.csv", index=False)
+    return comp
+
+
+def _no_usable_scene(cfg: BuildMemoryConfig, df: pd.DataFrame, scenes: list[Scene], out: Path,
+                     memory_path: Path | None) -> None:
+    """Every scene was dropped: keep calibration.csv (and authors_comparison.csv) for
+    diagnosis, write no memory, raise :class:`NoUsableSceneError` naming each scene's reason."""
+    dropped = [f"{r.scene_name}: {r.drop_reason}" for r in df.itertuples()]
+    comp = _write_authors_comparison(cfg, df, scenes, out)
+    target = memory_path or out / "memory.yaml"
+    stale = (f" (the {target} already there is from an earlier build, not from these scenes)"
+             if Path(target).exists() else "")
+    shown = "; ".join(dropped[:20]) + (f"; … {len(dropped) - 20} more" if len(dropped) > 20 else "")
+    raise NoUsableSceneError(
+        f"every scene was dropped ({len(dropped)} of {len(df)}), so no memory was written{stale}: {shown}. "
+        f"The fits are in {out / 'calibration.csv'}. Loosen calibration.max_rmse "
+        f"(now {cfg.calibration.max_rmse}), raise the budget (calibration.popsize/maxiter), or add scenes "
+        f"that excite the parameters (free driving for v_d, following a moving vehicle for h_d and Q_h)",
+        df, dropped, comp)
 
 
 def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None = None,
@@ -273,6 +354,8 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
     df = calibrate(cfg, scenes, out, progress=progress, force=force)
     df.to_csv(out / "calibration.csv", index=False)
+    if not df["kept"].any():
+        _no_usable_scene(cfg, df, scenes, out, memory_path)  # raises: no memory from nothing
     # A parameter that no kept scene identifies (typically N: the closed loop barely reacts to
     # it) would leave every cell empty although any value fits equally well: pool all kept fits
     # for it instead, and say so in the memory.
@@ -301,9 +384,7 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
     figs = out / "figures"
     CS.plot_pvalue_heatmap(tests, figs / "fig4_pvalues.png", alpha=cfg.statistics.alpha)
     CS.plot_cell_histograms(df, figs / "cell_histograms.png")
-    comp = authors_comparison(df, cfg.scenes.resolved_dataroot()) if cfg.scenes.source == "authors" else None
-    if comp is not None:
-        comp.to_csv(out / "authors_comparison.csv", index=False)
+    comp = _write_authors_comparison(cfg, df, scenes, out)
     manifest = {"name": cfg.name, "config_hash": cfg.config_hash(), "config": json.loads(cfg.model_dump_json()),
                 "versions": versions(), "git_sha": git_sha(), "wall_s": round(time.perf_counter() - t0, 2),
                 "budget_per_scene": cfg.calibration.budget, "memory": str(mem_path), "n_scenes": len(scenes),
