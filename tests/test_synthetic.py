@@ -11,9 +11,12 @@ import pytest
 from PIL import Image
 
 from vlmmpc.data.nuscenes import load_scenes
-from vlmmpc.data.scenarios import CELL_SCENARIOS, CELLS, cell_law, make_scenario, simulate_ego
+from vlmmpc.data.scenarios import (CELL_SCENARIOS, CELLS, FOLLOWER_GAP, INTERSECTION_KINDS, KINDS,
+                                   cell_law, drive, make_scenario, simulate_ego)
 from vlmmpc.data.synthetic import (MAP_TOKENS, SynthError, _CAN_BLACKLIST,
                                    generate)
+from vlmmpc.metrics import min_pet
+from vlmmpc.types import EgoGeometry
 
 REQUIRED_MAP_KEYS = {"version", "canvas_edge", "node", "polygon", "line", "drivable_area",
                      "road_segment", "road_block", "lane", "lane_connector", "ped_crossing",
@@ -71,8 +74,7 @@ def test_all_cells_and_scenarios_present(synth_truth):
     cells = {(s["rain"], s["night"], s["intersection"]) for s in synth_truth.values()}
     assert cells == set(CELLS)
     kinds = {s["scenario"] for s in synth_truth.values()}
-    assert {"leader_brake_accel", "stopped_vehicle", "cut_in", "cut_out", "red_light",
-            "crossing_vehicle", "pedestrian_crossing", "free_road"} <= kinds
+    assert kinds == set(KINDS)  # every kind, incl. late crossing, follower and the red-light queue
     assert any(s["curved"] for s in synth_truth.values())
     assert any(s["parking_lot"] for s in synth_truth.values())
 
@@ -130,6 +132,10 @@ def test_scenarios_exercise_the_controller(scenes, synth_truth):
         kind = g["scenario"]
         if kind in ("cut_in", "cut_out"):
             assert len(sc.leader_ids) == 2, sc.name  # the leader's identity changes
+        if kind == "red_light_queue":  # the ego queues behind a leader stopped at the red light
+            lead = sc.obstacle(g["instances"]["leader"])
+            assert sc.leader_ids == [lead.instance_token] and lead.v.min() < 0.3 < 3 < lead.v.max()
+            assert sc.stop_lines and sc.stop_lines[0].binds
         if kind == "stopped_vehicle":
             truck = sc.obstacle(g["instances"]["truck"])
             assert np.max(np.abs(truck.v)) < 0.3
@@ -140,7 +146,7 @@ def test_scenarios_exercise_the_controller(scenes, synth_truth):
             for p in parked:
                 ob = sc.obstacle(p)
                 assert np.all(np.abs(ob.d) - ob.width / 2 >= 1.5)
-        if kind == "crossing_vehicle":
+        if kind in ("crossing_vehicle", "late_crossing"):
             car = sc.obstacle(g["instances"]["crossing_car"])
             assert np.all(np.abs(np.abs(car.yaw_rel) - math.pi / 2) < 0.2)
             assert car.d.min() < -1.5 and car.d.max() > 1.5  # it crosses the ego path (2 Hz samples)
@@ -157,18 +163,32 @@ def test_scenarios_exercise_the_controller(scenes, synth_truth):
 
 
 def test_logged_ego_never_collides_and_stays_in_bounds():
+    """Every kind in every cell it fits, 4 seeds: the logged drive keeps a positive gap to all
+    it follows, stops before red lights and crossing traffic, and never touches the follower."""
+    ego = EgoGeometry()
     for cell in CELLS:
-        for kind, curved in CELL_SCENARIOS[cell]:
+        for kind in KINDS:
+            if (kind in INTERSECTION_KINDS) != cell[2]:
+                continue
             for seed in range(4):
                 rng = np.random.default_rng(seed)
                 law = cell_law(cell, 1.0)
-                sc = make_scenario(kind, curved, law, rng)
-                sim = simulate_ego(sc, law, rng)
+                sc, sim = drive(kind, seed % 2 == 1 and not cell[2], law, rng)
                 gap = sim["gap"][sc.t >= 0]
                 if np.isfinite(gap).any():
                     assert np.nanmin(gap) > 0.5, (kind, cell, seed)
                 assert sim["u"].min() >= law.u_min - 1e-9 and sim["u"].max() <= law.u_max + 1e-9
                 assert sim["v"].min() >= 0
+                front, rear = sim["s"] + ego.rear_axle_to_front, sim["s"] - (ego.length - ego.rear_axle_to_front)
+                for ob in sc.objects:  # no box overlap in the Frenet frame with anything
+                    half_l = 0.5 * (ob.length * np.abs(np.cos(ob.yaw_rel)) + ob.width * np.abs(np.sin(ob.yaw_rel)))
+                    half_w = 0.5 * (ob.length * np.abs(np.sin(ob.yaw_rel)) + ob.width * np.abs(np.cos(ob.yaw_rel)))
+                    lon = (ob.s - half_l < front) & (ob.s + half_l > rear)
+                    lat = np.abs(ob.d) - half_w < ego.width / 2
+                    assert not np.any(lon & lat), (kind, cell, seed, ob.key)
+                if sc.stop_line_s is not None and sc.red_until is not None:
+                    red = sc.t < sc.red_until
+                    assert np.all(front[red] < sc.stop_line_s + 0.5), (kind, cell, seed)
 
 
 def test_noise_free_law_reaches_its_known_steady_state():
@@ -215,3 +235,106 @@ def test_ground_truth_sidecar_records_the_law(synth_truth):
 def test_too_many_scenes_is_a_clear_error(tmp_path):
     with pytest.raises(SynthError, match="at most"):
         generate(tmp_path, n_scenes=10_000, images=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 10: every cell of the default set has car following; late crossing; follower
+# ---------------------------------------------------------------------------------------------
+
+
+def _logged_pet(sc) -> float:
+    """TABLE 4's PET of the logged drive: every followed leader segment of the log."""
+    ego = EgoGeometry()
+    front = sc.ego_s + ego.rear_axle_to_front
+    segs = []
+    toks = list(sc.leader_tokens)
+    for tok in dict.fromkeys(t for t in toks if t):
+        ob = sc.obstacle(tok)
+        on = np.array([t == tok for t in toks])
+        t_on = sc.t[on]
+        keep = (ob.t >= t_on.min() - 1e-6) & (ob.t <= t_on.max() + 1e-6)
+        if keep.sum() >= 2:
+            segs.append((ob.t[keep], ob.s[keep] - ob.length / 2))
+    return min_pet(sc.t, front, segs)
+
+
+def test_every_cell_of_the_default_set_has_a_moving_leader(scenes, synth_truth):
+    pet_by_cell: dict = {}
+    for tok, sc in scenes.items():
+        g = synth_truth[tok]
+        cell = (g["rain"], g["night"], g["intersection"])
+        pet = _logged_pet(sc)
+        if g["moving_leader"]:
+            lead = sc.obstacle(sc.leader_ids[0])
+            assert lead.v.max() > 3.0, sc.name  # a moving vehicle ahead, not a parked one
+            assert np.isfinite(pet) and pet > 0.5, (sc.name, pet)
+        pet_by_cell.setdefault(cell, []).append(pet)
+    assert set(pet_by_cell) == set(CELLS)
+    for cell, pets in pet_by_cell.items():
+        assert len(pets) == 2 and np.isfinite(pets).any(), cell  # TABLE 4 has a PET in every cell
+
+
+def test_late_crossing_enters_a_2s_look_ahead_about_12m_ahead(scenes, synth_truth):
+    """The crossing car is 2 s from the ego corridor (what a fixed 2 s look-ahead sees) when its
+    near side is 10–14 m ahead of the ego's front bumper at 6.5–8.5 m/s: closer than the ego's
+    stopping distance. A look-ahead of the stopping time v/|u_min| + τ + 0.5 s sees it early
+    enough to stop with the 2 m standstill gap. Measured from the loaded data: the ego at the
+    speed it holds before the logged driver reacts (4 s before), carried on at that speed."""
+    ego, corridor, u_min, tau = EgoGeometry(), 1.5, 3.5, 0.5
+    found = 0
+    for tok, sc in scenes.items():
+        g = synth_truth[tok]
+        if g["scenario"] != "late_crossing":
+            continue
+        found += 1
+        car = sc.obstacle(g["instances"]["crossing_car"])
+        assert np.all(np.abs(np.abs(car.yaw_rel) - math.pi / 2) < 0.2)
+        t = np.arange(car.t[0], car.t[-1], 0.01)
+        d = np.interp(t, car.t, car.d)
+        v_lat = np.gradient(d, t)
+        half_perp = car.length / 2
+        t_enter = t[np.argmax(np.abs(d) - half_perp < corridor)]
+
+        def first_within(look_ahead):  # first time the car is predicted inside within look_ahead
+            return t[np.argmax((-(corridor + half_perp) - d) / np.maximum(v_lat, 1e-6) <= look_ahead)]
+
+        t_ref = t_enter - 4.3  # before the logged driver (4 s look-ahead) reacts
+        v0 = float(np.interp(t_ref, sc.t, sc.ego_v))
+        front_ref = float(np.interp(t_ref, sc.t, sc.ego_s)) + ego.rear_axle_to_front
+        near = float(np.mean(car.s)) - car.width / 2
+
+        def gap_at(tt):
+            return near - (front_ref + v0 * (tt - t_ref))
+
+        assert 6.5 <= v0 <= 8.5, (sc.name, v0)
+        gap2 = gap_at(first_within(2.0))
+        assert 10.0 <= gap2 <= 14.0, (sc.name, gap2)
+        stop_dist = v0 * tau + v0**2 / (2 * u_min)  # full braking through the engine lag
+        t_stop = v0 / u_min + tau + 0.5
+        assert 3.0 <= t_stop <= 3.3
+        assert gap2 < stop_dist + 2.0 < gap_at(first_within(t_stop)), sc.name
+        # the logged driver yields: it stops or nearly so before the crossing point
+        assert np.min(sc.ego_v) < 0.4 * v0
+        front_log = sc.ego_s + ego.rear_axle_to_front
+        in_path = (np.interp(sc.t, car.t, np.abs(car.d)) - half_perp) < ego.width / 2
+        assert np.all(front_log[in_path] < near), sc.name
+    assert found == 1
+
+
+def test_follower_is_behind_the_ego_in_its_lane_5_to_8m(scenes, synth_truth):
+    ego = EgoGeometry()
+    found = 0
+    for tok, sc in scenes.items():
+        g = synth_truth[tok]
+        if not g["follower"]:
+            continue
+        found += 1
+        f = sc.obstacle(g["instances"]["follower"])
+        assert f.instance_token not in sc.leader_ids
+        rear = np.interp(f.t, sc.t, sc.ego_s) - (ego.length - ego.rear_axle_to_front)
+        gap = rear - (f.s + f.length / 2)
+        lo, hi = FOLLOWER_GAP
+        assert lo - 0.2 <= gap.min() and gap.max() <= hi + 0.2, (sc.name, gap.min(), gap.max())
+        assert np.all(np.abs(f.d) < 0.5) and len(f.t) >= 0.9 * len(sc.t)  # same lane, all scene
+        assert f.v.max() > 3.0  # it drives with the ego
+    assert found >= 2

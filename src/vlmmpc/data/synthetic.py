@@ -26,8 +26,8 @@ from typing import Callable
 
 import numpy as np
 
-from vlmmpc.data.scenarios import (CELL_SCENARIOS, CELLS, ObjectScript, Scenario,
-                                   cell_law, make_scenario, simulate_ego)
+from vlmmpc.data.scenarios import (CROSS_ARM, MOVING_LEADER, ObjectScript, Scenario, SceneSpec,
+                                   SynthMix, cell_law, drive, plan_scenes)
 from vlmmpc.fileio import atomic_write_text
 from vlmmpc.types import EgoGeometry
 
@@ -82,7 +82,9 @@ CAM_DELAY_US = 35_000  # CAM_FRONT keyframe is ~35 ms before the LIDAR_TOP one i
 
 LANE_WIDTH = 3.5
 ANNOTATION_RANGE = 70.0  # m: objects farther from the ego are not annotated
-ROAD_S = (-60.0, 340.0)  # m: road centreline extent along s
+ROAD_S = (-40.0, 325.0)  # m: road centreline extent along s (the ego starts at s ~ 0)
+LAYOUT_MARGIN = 15.0  # m: from the canvas edge to the first scene
+LAYOUT_GAP = 8.0  # m: between the map footprints of two scenes
 GROUND_TRUTH_FILE = "synthetic_ground_truth.json"
 
 
@@ -109,11 +111,16 @@ def _r(x: float, nd: int = 4) -> float:
 
 
 class Road:
-    """Centreline of the ego's lane: straight, or straight–arc–straight; s from ROAD_S[0]."""
+    """Centreline of the ego's lane: straight, or an S-bend (arc of R = 120 m over s 30–80 m,
+    straight, the opposite arc over 130–180 m: 24° of heading change either way); s from
+    ROAD_S[0]. ``turn`` = +1 bends left first."""
 
     def __init__(self, x0: float, y0: float, heading: float, curved: bool, turn: int):
         self.s = np.arange(ROAD_S[0], ROAD_S[1] + 0.25, 0.25)
-        kappa = np.where(curved & (self.s >= 30.0) & (self.s < 130.0), turn / 150.0, 0.0)
+        kappa = np.zeros_like(self.s)
+        if curved:
+            kappa[(self.s >= 30.0) & (self.s < 80.0)] = turn / 120.0
+            kappa[(self.s >= 130.0) & (self.s < 180.0)] = -turn / 120.0
         h = heading + np.concatenate([[0.0], np.cumsum(kappa[:-1] * np.diff(self.s))])
         i0 = int(np.argmin(np.abs(self.s)))
         h = h - h[i0] + heading
@@ -183,21 +190,65 @@ class _MapBuilder:
         return out
 
 
+def _scene_numbers_pool() -> list[int]:
+    """Real v1.0-mini numbers first, then 1..9999 without the devkit's blacklists."""
+    mini = set(_MINI_NUMBERS)
+    return list(_MINI_NUMBERS) + [k for k in range(1, 10000) if k not in mini
+                                  and k not in _CAN_BLACKLIST and k not in _ROUTE_BLACKLIST]
+
+
 def _scene_numbers(n: int) -> list[int]:
-    nums = list(_MINI_NUMBERS)
-    k = 1
-    while len(nums) < n:
-        if k not in _CAN_BLACKLIST and k not in _ROUTE_BLACKLIST and k not in nums:
-            nums.append(k)
-        k += 1
-    return nums[:n]
+    return _scene_numbers_pool()[:n]
 
 
-def _slots(location: str) -> list[tuple[float, float]]:
-    w, h = CANVAS[location]
-    xs = [200.0 + 450.0 * c for c in range(20) if 200.0 + 450.0 * c + 180 < w]
-    ys = [150.0 + 450.0 * r for r in range(20) if 150.0 + 450.0 * r + ROAD_S[1] + 20 < h]
-    return [(x, y) for y in ys for x in xs]
+def _lateral_extent(spec: SceneSpec) -> tuple[float, float]:
+    """d range (m, left positive) of everything a scene adds to the map."""
+    right, left = -LANE_WIDTH / 2, LANE_WIDTH / 2 + LANE_WIDTH
+    if spec.cell[2]:
+        return right - CROSS_ARM, left + CROSS_ARM
+    return (right - 30.5 if spec.parking_lot else right - 3.5), left + 1.0
+
+
+def _footprint(spec: SceneSpec) -> tuple[float, float, float, float]:
+    """Bounding box (x_lo, y_lo, x_hi, y_hi) of a scene's map features relative to its ego
+    start, for a road heading north (+y)."""
+    road = Road(0.0, 0.0, math.pi / 2, spec.curved, spec.turn)
+    d_lo, d_hi = _lateral_extent(spec)
+    # lateral offsets point along -x (left) / +x (right) for a northbound road, and pick up a
+    # y component of at most sin(24°) on the bend
+    ext_y = 0.41 * max(abs(d_lo), abs(d_hi)) if spec.curved else 0.0
+    return (float(road.x.min()) - d_hi - 1.0, float(road.y.min()) - ext_y - 1.0,
+            float(road.x.max()) - d_lo + 1.0, float(road.y.max()) + ext_y + 1.0)
+
+
+class _Layout:
+    """Places scene footprints side by side in rows (shelves) on the four canvases, without
+    overlap, so no scene's map features reach another scene's path."""
+
+    def __init__(self) -> None:
+        variants = [SceneSpec(cell=(False, False, inter), kind="", curved=c, turn=tn, parking_lot=lot)
+                    for inter in (False, True) for c in (False, True) for tn in (1, -1)
+                    for lot in (False, True)]
+        self.row_h = max(f[3] - f[1] for f in map(_footprint, variants))
+        self.rows = {loc: int((CANVAS[loc][1] - 2 * LAYOUT_MARGIN) // (self.row_h + LAYOUT_GAP))
+                     for loc in LOCATIONS}
+        self.cursor = {loc: (0, LAYOUT_MARGIN) for loc in LOCATIONS}  # (row, x)
+
+    def place(self, spec: SceneSpec, prefer: int) -> tuple[str, float, float] | None:
+        """(location, x0, y0) of the ego start, or None when no canvas has room left."""
+        x_lo, y_lo, x_hi, _ = _footprint(spec)
+        w = x_hi - x_lo
+        for j in range(len(LOCATIONS)):
+            loc = LOCATIONS[(prefer + j) % len(LOCATIONS)]
+            row, x = self.cursor[loc]
+            if x + w > CANVAS[loc][0] - LAYOUT_MARGIN:
+                row, x = row + 1, LAYOUT_MARGIN
+            if row >= self.rows[loc]:
+                continue
+            self.cursor[loc] = (row, x + w + LAYOUT_GAP)
+            y_base = LAYOUT_MARGIN + row * (self.row_h + LAYOUT_GAP)
+            return loc, x - x_lo, y_base - y_lo
+        return None
 
 
 def _keyframe_times(rng: np.random.Generator, duration: float) -> np.ndarray:
@@ -211,10 +262,14 @@ def _keyframe_times(rng: np.random.Generator, duration: float) -> np.ndarray:
 
 
 def _annotated(ob: ObjectScript, k: int, ego_s: float) -> bool:
-    return abs(ob.s[k] - ego_s) < ANNOTATION_RANGE and abs(ob.d[k]) < ANNOTATION_RANGE
+    if ob.max_abs_d is not None and abs(ob.d[k]) > ob.max_abs_d:
+        return False
+    return (abs(ob.s[k] - ego_s) < ANNOTATION_RANGE and abs(ob.d[k]) < ANNOTATION_RANGE
+            and ROAD_S[0] + 1.0 < ob.s[k] < ROAD_S[1] - 1.0)
 
 
 def _description(cell: tuple[bool, bool, bool], sc: Scenario, after_rain: bool) -> str:
+    """Comma-separated tags like the real descriptions (night, rain, parking lot first)."""
     rain, night, inter = cell
     words = []
     if night:
@@ -232,21 +287,44 @@ def _description(cell: tuple[bool, bool, bool], sc: Scenario, after_rain: bool) 
     return text[0].upper() + text[1:]
 
 
+def plan_layout(specs: list[SceneSpec]) -> list[tuple[str, float, float]]:
+    """Map and ego start (location, x0, y0) of each scene; SynthError when they do not fit."""
+    layout = _Layout()
+    out = []
+    for i, spec in enumerate(specs):
+        placed = layout.place(spec, prefer=i % len(LOCATIONS))
+        if placed is None:
+            raise SynthError(f"the four maps are full after {i} of {len(specs)} synthetic scenes "
+                             f"with this mix (each scene keeps its own stretch of road; "
+                             f"intersections take the most room)")
+        out.append(placed)
+    return out
+
+
 def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str = "v1.0-mini",
              noise: float = 1.0, duration: float = 20.0, images: bool = True,
+             mix: SynthMix | None = None,
              progress: Callable[[int, int, str], None] | None = None) -> SynthSummary:
     """Write the dataset under ``out`` and return a summary.
 
-    ``n_scenes`` cycles through the 8 (rain, night, intersection) cells, two scenarios each;
-    ``noise`` scales the driver's acceleration noise and the annotation jitter (0 = noise-free);
+    The first 16 scenes are the default set (:data:`vlmmpc.data.scenarios.DEFAULT_SET`: two per
+    (rain, night, intersection) cell, each cell with a moving leader); more scenes are allotted
+    to cells and scenario kinds by ``mix`` (:class:`SynthMix`; default: every cell equally,
+    mostly car following) — distinct scenes, each on its own stretch of road. ``noise`` scales
+    the driver's acceleration noise and the annotation jitter (0 = noise-free);
     ``images=False`` skips the CAM_FRONT JPEGs (the tables still reference them).
     ``progress(i, n, scene_name)`` is called after each scene.
     """
     if n_scenes < 1:
         raise SynthError(f"--scenes must be at least 1, got {n_scenes}")
-    cap = sum(len(_slots(loc)) for loc in LOCATIONS)
-    if n_scenes > cap:
-        raise SynthError(f"at most {cap} synthetic scenes fit on the four maps, asked for {n_scenes}")
+    try:
+        specs = plan_scenes(n_scenes, seed, mix)
+    except ValueError as exc:
+        raise SynthError(f"synthetic mix: {exc}") from exc
+    if n_scenes > len(_scene_numbers_pool()):
+        raise SynthError(f"at most {len(_scene_numbers_pool())} synthetic scene numbers are free "
+                         f"of the devkit's CAN-bus and route blacklists, asked for {n_scenes}")
+    placements = plan_layout(specs)
     root = Path(out)
     salt = f"vlmmpc-synth/{seed}/"
 
@@ -269,8 +347,6 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
     attr_tok = {n: tok("attribute", n) for n in ATTRIBUTES}
 
     maps = {loc: _MapBuilder(loc, tok) for loc in LOCATIONS}
-    slots = {loc: _slots(loc) for loc in LOCATIONS}
-    used_slots = {loc: 0 for loc in LOCATIONS}
     map_logs: dict[str, list[str]] = {loc: [] for loc in LOCATIONS}
     numbers = _scene_numbers(n_scenes)
     truth_scenes = []
@@ -278,21 +354,15 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
     (root / "can_bus").mkdir(parents=True, exist_ok=True)
     if images:
         from vlmmpc.data.render import render_cam_front, save_jpeg
-    for i in range(n_scenes):
-        cell = CELLS[(i // 2) % 8]
-        kind, curved = CELL_SCENARIOS[cell][i % 2]
-        variant = i // 16  # repeated cycles get other seeds, same structure
+    for i, spec in enumerate(specs):
+        cell, kind, curved = spec.cell, spec.kind, spec.curved
         rng = np.random.default_rng([seed, i])
         law = cell_law(cell, noise)
-        sc = make_scenario(kind, curved, law, rng, duration)
-        sc.parking_lot = kind == "free_road" and cell[0] and cell[1]
-        sim = simulate_ego(sc, law, rng)
-        location = LOCATIONS[i % 4] if variant == 0 else LOCATIONS[(i + variant) % 4]
-        if used_slots[location] >= len(slots[location]):
-            location = next(loc for loc in LOCATIONS if used_slots[loc] < len(slots[loc]))
-        x0, y0 = slots[location][used_slots[location]]
-        used_slots[location] += 1
-        road = Road(x0, y0, math.pi / 2, curved, turn=1 if i % 4 < 2 else -1)
+        sc, sim = drive(kind, curved, law, rng, duration)
+        sc.parking_lot = spec.parking_lot
+        follower = next((ob for ob in sc.objects if ob.key == "follower"), None)
+        location, x0, y0 = placements[i]
+        road = Road(x0, y0, math.pi / 2, curved, turn=spec.turn)
         name = f"scene-{numbers[i]:04d}"
         scene_tok = tok("scene", name)
         # ---- log / time base ----
@@ -419,8 +489,7 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
         tables["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": len(kt),
                                 "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1],
                                 "name": name,
-                                "description": _description(cell, sc, after_rain=(kind == "free_road"
-                                                                                  and not cell[0]))})
+                                "description": _description(cell, sc, after_rain=spec.after_rain)})
         sl_truth = _write_scene_map(maps[location], sc, road, name, tok)
         for rec in sl_truth:
             rec["s"] = _r(rec.pop("s_road") - ego_s0)
@@ -431,7 +500,8 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
         truth_scenes.append({
             "token": scene_tok, "name": name, "location": location, "scenario": kind,
             "curved": curved, "rain": cell[0], "night": cell[1], "intersection": cell[2],
-            "parking_lot": sc.parking_lot, "law": law.as_dict(),
+            "parking_lot": sc.parking_lot, "moving_leader": kind in MOVING_LEADER,
+            "follower": follower is not None, "law": law.as_dict(),
             "instances": {ob.key: tok("instance", name, ob.key) for ob in sc.objects},
             "keyframes": {"timestamp_us": [int(v) for v in ts_us], "ego_s": truth_s,
                           "ego_v": truth_v, "ego_a": truth_a, "leader": truth_leaders,
@@ -518,7 +588,7 @@ def _write_scene_map(mb: _MapBuilder, sc: Scenario, road: Road, name: str, tok) 
     if sc.intersection is not None:  # the crossing road, both arms
         a, b = sc.intersection
         mid = 0.5 * (a + b)
-        for side, (d0, d1) in enumerate([(right - 60.0, right - 6.0), (left + 6.0, left + 60.0)]):
+        for side, (d0, d1) in enumerate([(right - CROSS_ARM, right - 6.0), (left + 6.0, left + CROSS_ARM)]):
             key = f"{name}/cross{side}"
             poly = mb.polygon(road.band(mid - 3.5, mid + 3.5, d0, d1), key)
             seg_polys.append(poly)
@@ -612,7 +682,9 @@ def _render_frame(sc: Scenario, road: Road, grid: np.ndarray, tc: float, ex: flo
     kk = int(np.clip(np.searchsorted(grid, tc), 0, len(grid) - 1))
     for ob in sc.objects:
         s_o, d_o = float(np.interp(tc, grid, ob.s)), float(np.interp(tc, grid, ob.d))
-        if not (-20 < s_o - s_e < 160) or abs(d_o) > 60:
+        if not (-20 < s_o - s_e < 160) or abs(d_o) > 60 or not (ROAD_S[0] < s_o < ROAD_S[1]):
+            continue
+        if ob.max_abs_d is not None and abs(d_o) > ob.max_abs_d:
             continue
         xo, yo = road.to_xy(s_o, d_o)
         yaw = float(road.heading(s_o)) + float(np.interp(tc, grid, ob.yaw_rel))
