@@ -335,7 +335,9 @@ def _no_usable_scene(cfg: BuildMemoryConfig, df: pd.DataFrame, scenes: list[Scen
     shown = "; ".join(dropped[:20]) + (f"; … {len(dropped) - 20} more" if len(dropped) > 20 else "")
     raise NoUsableSceneError(
         f"every scene was dropped ({len(dropped)} of {len(df)}), so no memory was written{stale}: {shown}. "
-        f"The fits are in {out / 'calibration.csv'}. Loosen calibration.max_rmse "
+        f"The fits are in {out / 'calibration.csv'}"
+        + (f" (the authors' θ replayed beside ours: {out / 'authors_comparison.csv'})" if comp is not None else "")
+        + f". Loosen calibration.max_rmse "
         f"(now {cfg.calibration.max_rmse}), raise the budget (calibration.popsize/maxiter), or add scenes "
         f"that excite the parameters (free driving for v_d, following a moving vehicle for h_d and Q_h)",
         df, dropped, comp)
