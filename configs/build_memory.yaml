@@ -4,8 +4,7 @@
 # Welch t / Mann-Whitney U tests per parameter and factor decide which cells are merged.
 name: memory
 scenes:
-  source: synthetic            # synthetic | nuscenes (set dataroot) | authors
-  dataroot: data/synthetic
+  source: synthetic            # synthetic (no dataroot: generated on first use) | nuscenes | authors (set dataroot)
   version: v1.0-mini
 mpc:
   backend: qpoases             # the QP backend: ~0.13 ms a step, agrees with ipopt to 1e-3

@@ -2,14 +2,14 @@
 # cell, fixed for the whole scene, against the logged real-world trajectory.
 #   vlmmpc run --config configs/mpc.yaml [--out DIR] [--set mpc.backend=qpoases ...]
 name: mpc
+# Relative paths in a config are read from the config file's folder.
 scenes:
-  source: synthetic            # generated into data/synthetic on first use
-  dataroot: data/synthetic
+  source: synthetic            # no dataroot: generated on first use into the cache (the path is printed)
   version: v1.0-mini
 controllers:
   - {name: real_world}
   - {name: mpc}
-memory: configs/memory/paper_table2.yaml
+memory: memory/paper_table2.yaml   # the paper's TABLE 2 (relative to this folder)
 mpc:
   backend: ipopt               # ipopt (reference) | qpoases | osqp
   tau: 0.5                     # s, engine lag

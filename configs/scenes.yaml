@@ -2,7 +2,9 @@
 # `vlmmpc build-memory` configs embed the same `scenes:` section).
 scenes:
   source: synthetic            # synthetic | nuscenes | authors
-  dataroot: data/synthetic     # generated here on first use when source = synthetic
+  dataroot: null               # synthetic + null: generated on first use into the cache (the path is
+                               # printed); a folder must already hold a dataset (`vlmmpc synth --out DIR`);
+                               # a relative path is read from this file's folder
   version: v1.0-mini
   names: []                    # empty = all scenes
   use_can_bus: true            # ego speed from CAN bus vehicle_monitor when present

@@ -10,7 +10,10 @@ def test_defaults_and_overrides(tmp_path):
                                                "scenes.names=[scene-0061]"])
     assert cfg.scenes.build.corridor_half_width == 2.0
     assert cfg.scenes.names == ["scene-0061"]
-    assert cfg.scenes.resolved_dataroot() == Path("data/synthetic")
+    # no dataroot: the synthetic set of these settings, generated on first use into the cache
+    from vlmmpc.data.cache import default_cache_dir
+
+    assert cfg.scenes.resolved_dataroot() == default_cache_dir().parent / "synthetic" / "v1.0-mini-n16-seed0-noise1-20s"
 
 
 def test_unknown_key_and_wrong_type_name_the_key_path(tmp_path):

@@ -168,6 +168,10 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         cfg = load_config(config, RunConfig, list(set_))
         out_dir = out or cfg.out_dir or Path("runs") / cfg.name
         ensure_writable_dir(out_dir, what="--out")
+        if any(c.name != "real_world" for c in cfg.controllers):  # a bad memory fails before the scenes load
+            from vlmmpc.memory import ReferenceMemory
+
+            ReferenceMemory.load(cfg.memory).check(v_max=cfg.mpc.v_max)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             with _progress() as prog:

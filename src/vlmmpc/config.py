@@ -3,10 +3,23 @@
 Unknown keys are errors; every validation error is reported as one message listing each bad
 key by its dotted path, e.g. ``scenes.build.corridor_half_width: Input should be a valid
 number (got 'wide')``.
+
+Paths: every relative path in a config file (each key the schema types as a path, e.g.
+``memory``, ``prompts``, ``scenes.dataroot``) resolves from the folder of the file that sets it
+— a ``base:`` file's paths from the base file's folder — so a config reads the same files
+whatever the current directory. ``~`` expands; ``package:NAME`` names a file shipped inside
+the package and stays as it is. Paths given with ``--set`` are relative to the current
+directory, as on any command line. Transition: a relative path that does not exist from the
+config's folder but does from the current directory (configs written before this rule) is
+used, with a warning naming the path to write instead.
 """
 
 from __future__ import annotations
 
+import logging
+import os
+import types
+import typing
 from pathlib import Path
 from typing import Any, Literal
 
@@ -15,6 +28,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from vlmmpc.data.scene_build import SceneBuildParams
 from vlmmpc.types import EgoGeometry
+
+
+log = logging.getLogger(__name__)
+
+#: a path that names a file shipped inside the package (``package:memory/paper_table2.yaml``)
+PACKAGE_PREFIX = "package:"
 
 
 class ConfigError(ValueError):
@@ -86,12 +105,24 @@ class ScenesConfig(_Model):
     ego: EgoConfig = EgoConfig()
 
     def resolved_dataroot(self) -> Path:
+        """``dataroot``, or for the synthetic source left unset: :meth:`default_synthetic_root`."""
         if self.dataroot is not None:
             return Path(self.dataroot)
         if self.source == "synthetic":
-            return Path("data/synthetic")
+            return self.default_synthetic_root()
         raise ConfigError(f"scenes.dataroot: required for source {self.source!r} "
                           f"(the folder holding your nuScenes copy or the authors' scenes)")
+
+    def default_synthetic_root(self) -> Path:
+        """Where the synthetic set is generated on first use when ``dataroot`` is unset: a folder
+        of the cache ($VLMMPC_CACHE or ~/.cache/vlmmpc) named by the generation settings, so
+        another ``synthetic:`` section gets its own set and no folder is ever guessed."""
+        from vlmmpc.data.cache import default_cache_dir
+
+        syn = self.synthetic
+        name = (f"{self.version}-n{syn.n_scenes}-seed{syn.seed}-noise{syn.noise:g}-{syn.duration:g}s"
+                f"{'' if syn.images else '-noimages'}")
+        return default_cache_dir().parent / "synthetic" / name
 
 
 class ScenesFileConfig(_Model):
@@ -165,13 +196,77 @@ def deep_merge(base: dict, over: dict) -> dict:
     return out
 
 
-def read_config_yaml(path: Path, _seen: tuple[Path, ...] = ()) -> dict:
+def _path_kind(annotation) -> tuple[bool, type[BaseModel] | None, type[BaseModel] | None]:
+    """(is a path, the model of a section, the model of list items) of a field's annotation."""
+    args = typing.get_args(annotation) if typing.get_origin(annotation) in (typing.Union, types.UnionType) \
+        else (annotation,)
+    is_path, section, item = False, None, None
+    for a in args:
+        if a is Path:
+            is_path = True
+        elif isinstance(a, type) and issubclass(a, BaseModel):
+            section = a
+        elif typing.get_origin(a) is list:
+            inner = typing.get_args(a)
+            if inner and isinstance(inner[0], type) and issubclass(inner[0], BaseModel):
+                item = inner[0]
+    return is_path, section, item
+
+
+def _resolve_one(value: str, folder: Path, key: str, source: Path) -> str:
+    if value.startswith(PACKAGE_PREFIX) or not value.strip():
+        return value
+    p = Path(os.path.expanduser(value))
+    if p.is_absolute():
+        return str(p)
+    mine = Path(os.path.normpath(folder / p))
+    if not mine.exists() and p.exists() and Path.cwd().resolve() != folder.resolve():
+        rel = os.path.relpath(p.resolve(), folder)
+        log.warning("%s: %s: %s is resolved from the current directory (%s); paths in a config are "
+                    "relative to its folder — write %s: %s", source, key, value, p.resolve(), key, rel)
+        return str(p.resolve())
+    return str(mine)
+
+
+def resolve_config_paths(data: dict, model: type[BaseModel], folder: Path, *, source: Path | None = None,
+                         _top: type[BaseModel] | None = None, _prefix: str = "") -> dict:
+    """``data`` (one config file's keys) with each relative path that ``model`` types as a path
+    made absolute from ``folder`` (see the module docstring). Unknown keys and values of the
+    wrong type are left for validation to report."""
+    top = _top or model
+    out = dict(data)
+    for key, value in data.items():
+        field = model.model_fields.get(key) if isinstance(key, str) else None
+        if field is None:
+            continue
+        dotted = f"{_prefix}{key}"
+        is_path, section, item = _path_kind(field.annotation)
+        if is_path and isinstance(value, str):
+            out[key] = _resolve_one(value, folder, dotted, source or folder)
+        elif section is not None and isinstance(value, dict):
+            out[key] = resolve_config_paths(value, section, folder, source=source, _top=top, _prefix=f"{dotted}.")
+        elif item is not None and isinstance(value, list):
+            out[key] = [resolve_config_paths(v, item, folder, source=source, _top=top, _prefix=f"{dotted}[{i}].")
+                        if isinstance(v, dict) else v for i, v in enumerate(value)]
+        elif isinstance(value, dict) and key in top.model_fields:
+            # a per-controller override merged over the run's section (controllers[i].vlm)
+            _, over, _ = _path_kind(top.model_fields[key].annotation)
+            if over is not None and over is not model:
+                out[key] = resolve_config_paths(value, over, folder, source=source, _top=top,
+                                                _prefix=f"{dotted}.")
+    return out
+
+
+def read_config_yaml(path: Path, _seen: tuple[Path, ...] = (), *, model: type[BaseModel] | None = None) -> dict:
     """A config file with its ``base:`` chain resolved: ``base: vlm_mpc.yaml`` (relative to
     the file) is read first and this file's keys are merged over it (mappings key by key,
-    lists such as ``controllers`` replaced)."""
+    lists such as ``controllers`` replaced). With ``model``, each file's relative paths are
+    resolved from that file's folder first (:func:`resolve_config_paths`)."""
     path = Path(path)
     data = read_yaml(path)
     base = data.pop("base", None)
+    if model is not None:
+        data = resolve_config_paths(data, model, path.resolve().parent, source=path)
     if base is None:
         return data
     if not isinstance(base, str):
@@ -182,13 +277,13 @@ def read_config_yaml(path: Path, _seen: tuple[Path, ...] = ()) -> dict:
                           f"({' -> '.join(str(p) for p in (*_seen, path.resolve(), bpath))})")
     if not bpath.is_file():
         raise ConfigError(f"config file {path}: base {base} does not exist (looked for {bpath})")
-    return deep_merge(read_config_yaml(bpath, (*_seen, path.resolve())), data)
+    return deep_merge(read_config_yaml(bpath, (*_seen, path.resolve()), model=model), data)
 
 
 def load_config(path: Path | None, model: type[BaseModel], overrides: list[str] | None = None):
-    """Read (with its ``base:`` chain), override and validate a config; raises
-    :class:`ConfigError` with key paths."""
-    data = read_config_yaml(path) if path is not None else {}
+    """Read (with its ``base:`` chain, paths resolved from each file's folder), override and
+    validate a config; raises :class:`ConfigError` with key paths."""
+    data = read_config_yaml(path, model=model) if path is not None else {}
     data = apply_overrides(data, list(overrides or []))
     try:
         return model.model_validate(data)

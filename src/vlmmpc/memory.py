@@ -56,8 +56,9 @@ class ReferenceMemory:
         """Read a memory YAML (default: the paper's TABLE 2)."""
         path = Path(path) if path is not None else DEFAULT_MEMORY
         if not path.is_file():
-            raise ConfigError(f"memory file {path} does not exist — use "
-                              f"configs/memory/paper_table2.yaml or run `vlmmpc build-memory`")
+            raise ConfigError(f"memory file {path} does not exist — set `memory:` to an existing memory "
+                              f"YAML (a relative path is read from the config file's folder), leave it "
+                              f"unset for the paper's TABLE 2, or write one with `vlmmpc build-memory`")
         try:
             raw = yaml.safe_load(path.read_text())
             model = _MemoryModel.model_validate(raw)

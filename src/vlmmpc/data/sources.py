@@ -1,4 +1,5 @@
-"""Scenes as a config names them: synthetic (generated on first use), nuScenes, or the authors'.
+"""Scenes as a config names them: synthetic (generated on first use when no dataroot is set),
+nuScenes, or the authors'.
 
 The one entry point every command uses, so ``vlmmpc scenes``, ``vlmmpc run`` and
 ``vlmmpc build-memory`` see the same scenes for the same config.
@@ -7,11 +8,13 @@ The one entry point every command uses, so ``vlmmpc scenes``, ``vlmmpc run`` and
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 from typing import Callable
 
 from vlmmpc.config import ScenesConfig
 from vlmmpc.data.authors_csv import load_authors_dir as _load_authors_dir
+from vlmmpc.data.errors import DatasetNotFoundError
 from vlmmpc.data.nuscenes import load_scenes
 from vlmmpc.data.synthetic import generate
 from vlmmpc.types import Scene
@@ -22,14 +25,41 @@ Progress = Callable[[int, int, str], None]
 
 
 def ensure_synthetic(cfg: ScenesConfig, progress: Progress | None = None) -> Path:
-    """The synthetic dataroot, generated with ``cfg.synthetic`` if it has no tables yet."""
+    """The synthetic dataroot. Left unset, it is :meth:`ScenesConfig.default_synthetic_root`,
+    generated there on first use (and said so). Set, it must already hold a dataset: a
+    misspelt folder is an error that says how to generate one there, never a new set written
+    somewhere unexpected."""
     root = cfg.resolved_dataroot()
-    if not (root / cfg.version / "scene.json").is_file():
-        syn = cfg.synthetic
-        log.info("generating the synthetic set (%d scenes) into %s", syn.n_scenes, root)
-        generate(root, n_scenes=syn.n_scenes, seed=syn.seed, version=cfg.version, noise=syn.noise,
-                 duration=syn.duration, images=syn.images, progress=progress)
+    if (root / cfg.version / "scene.json").is_file():
+        return root
+    syn = cfg.synthetic
+    if cfg.dataroot is not None:
+        raise DatasetNotFoundError(_no_synthetic_set_message(cfg, root))
+    warnings.warn(f"generating the synthetic set ({syn.n_scenes} scenes, seed {syn.seed}) into {root} — first "
+                  f"use with scenes.dataroot unset; set scenes.dataroot to use a dataset of your own",
+                  stacklevel=2)
+    generate(root, n_scenes=syn.n_scenes, seed=syn.seed, version=cfg.version, noise=syn.noise,
+             duration=syn.duration, images=syn.images, progress=progress)
     return root
+
+
+def _no_synthetic_set_message(cfg: ScenesConfig, root: Path) -> str:
+    syn = cfg.synthetic
+    flags = f" --scenes {syn.n_scenes} --seed {syn.seed}" + (f" --noise {syn.noise:g}" if syn.noise != 1.0 else "") \
+        + ("" if syn.images else " --no-images") + (f" --version {cfg.version}" if cfg.version != "v1.0-mini" else "")
+    what = (f"has no {cfg.version}/scene.json" if (root / cfg.version).is_dir() else
+            f"has no {cfg.version}/ folder" if root.is_dir() else "does not exist")
+    near = ""
+    if root.parent.is_dir():
+        import difflib
+
+        others = [p.name for p in root.parent.iterdir() if (p / cfg.version / "scene.json").is_file()]
+        close = difflib.get_close_matches(root.name, others, n=3, cutoff=0.6)
+        if close:
+            near = f"; did you mean {', '.join(str(root.parent / c) for c in close)}?"
+    return (f"scenes.dataroot {root} {what}, so it holds no synthetic dataset{near} — generate one there "
+            f"with `vlmmpc synth --out {root}{flags}`, or leave scenes.dataroot unset to use the set "
+            f"generated on first use in {cfg.default_synthetic_root()}")
 
 
 def load_authors_dir(root: Path, cfg: ScenesConfig) -> list[Scene]:
