@@ -336,12 +336,13 @@ def test_scalar_metrics_collision_run():
     assert m2["collision"] is True and m2["collision_time"] == 4.2 and m2["min_pet"] == 0.0
     d2["collision_at"] = None
     assert scalar_metrics(d2)["collision"] is False
-    # the simulator's flag alone (e.g. a crossing pedestrian the gap never saw)
+    # a gap <= 0 to a stop line or crossing point is not a contact: with the simulator's
+    # contact test saying "none", the row stays consistent (no collision, no time, PET defined)
     d3 = _follow_run()
-    d3["collided"] = True
+    d3["gap"] = d3["gap"] - 25.0  # the nearest obstacle (a stop line) was passed
+    d3["collision_at"] = None
     m3 = scalar_metrics(d3)
-    assert m3["collision"] is True and m3["min_pet"] == 0.0
-    assert math.isnan(m3["collision_time"])
+    assert m3["collision"] is False and math.isnan(m3["collision_time"]) and m3["min_pet"] > 0
 
 
 def test_scalar_metrics_without_leader():

@@ -58,14 +58,18 @@ def test_mpc_baseline_never_collides_on_the_authors_scenes(authors_scenes):
 
 def test_crossing_traffic_is_yielded_to(synth_scenes):
     """Without the yield rule the MPC only sees a crossing pedestrian once it is in the
-    corridor and runs into it in one synthetic scene; with it (the default) nothing collides."""
-    hits = []
+    corridor: in one synthetic scene it drives past the crosswalk and the pedestrian walks into
+    its side (a contact, not at fault under nuPlan's rules since the ego cannot steer, and a
+    crossing overrun). With yielding on (the default) there is no contact and no overrun."""
+    conflicts, contacts = [], []
     for sc in synth_scenes:
         res = simulate(sc, MEM.lookup(sc.tags), mpc=QP, cfg=SimConfig(crossing_yield=False))
-        hits += [(sc.name, c["object"]) for c in res.collisions]
-        if any(k == "crossing" for k in res.trajectory["obstacle_kind"]):
-            assert "crossing" in res.trajectory["obstacle_kind"].values
-    assert hits, "expected a collision with crossing traffic when yielding is off"
+        conflicts += [(sc.name, o["object"]) for o in res.overruns if o["kind"] == "crossing"]
+        contacts += [(sc.name, c["object"]) for c in res.contacts]
+        on = simulate(sc, MEM.lookup(sc.tags), mpc=QP)
+        assert not on.contacts and not on.overruns, (sc.name, on.contacts, on.overruns)
+    assert conflicts, "expected a crossing overrun when yielding is off"
+    assert set(contacts) <= set(conflicts)
 
 
 def test_followed_obstacle_is_reselected_against_the_simulated_ego(synth_scenes):

@@ -409,6 +409,28 @@ def pet_paper_of_run(scene: Scene, traj: pd.DataFrame, *, logged: bool = False) 
     return M.pet_paper(t, ego, lead)
 
 
+def contact_columns(res: SimResult) -> dict:
+    """The contact and overrun columns of a metrics.csv row (SPEC §2, §7): ``collision`` (an
+    at-fault contact with a vehicle or road user) with its ``collision_object`` and
+    ``collision_class`` (nuPlan class); ``contacts_not_at_fault`` (count: hit from behind, from
+    the side, or while stopped) with the first one's object and class; ``stop_line_overrun`` /
+    ``crossing_overrun`` (bool) and their counts. Object and class columns are empty strings
+    where there is nothing to name, so a row never contradicts itself."""
+    coll = res.collisions
+    other = [c for c in res.contacts if not c["at_fault"]]
+    out = {"collision": bool(coll),
+           "collision_object": coll[0]["object"] if coll else "",
+           "collision_class": coll[0]["cls"] if coll else "",
+           "contacts_not_at_fault": len(other),
+           "contact_not_at_fault_object": other[0]["object"] if other else "",
+           "contact_not_at_fault_class": other[0]["cls"] if other else ""}
+    for kind in ("stop_line", "crossing"):
+        n = sum(o["kind"] == kind for o in res.overruns)
+        out[f"{kind}_overrun"] = bool(n)
+        out[f"{kind}_overruns"] = n
+    return out
+
+
 def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     """One row of metrics.csv for a scene × controller result."""
     tr = res.trajectory
@@ -416,7 +438,8 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     data = {"t": t, "s": tr["s"].to_numpy(), "front_s": tr["front_s"].to_numpy(),
             "v": tr["v"].to_numpy(), "a": tr["a"].to_numpy(), "gap": tr["gap"].to_numpy(),
             "lead_v": tr["obstacle_v"].to_numpy(), "leaders": res.leader_segments,
-            "s_log": scene.ego_s, "collided": bool(res.collisions)}
+            "s_log": scene.ego_s,
+            "collision_at": (res.collisions[0]["t"], res.collisions[0]["speed"]) if res.collisions else None}
     row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}
     row.update(M.scalar_metrics(data))
@@ -424,15 +447,7 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     if logged:
         row["rms_acc"] = M.rms_acc_logged(scene.t, scene.ego_v)
     row["pet_paper"] = pet_paper_of_run(scene, tr, logged=logged)
-    row["collision"] = bool(res.collisions)
-    # a binding stop line (the logged driver stopped there: a red light) crossed by the front bumper
-    row["stop_line_overrun"] = bool(((tr["obstacle_kind"] == "stop_line") & (tr["gap"] < 0)).any())
-    # the front bumper entered the crossing point of a road user still crossing (no yield)
-    row["crossing_overrun"] = bool(((tr["obstacle_kind"] == "crossing") & (tr["gap"] < 0)).any())
-    if res.collisions:
-        row["collision_time"] = res.collisions[0]["t"]
-        row["collision_speed"] = res.collisions[0]["speed"]
-        row["collision_object"] = res.collisions[0]["object"]
+    row.update(contact_columns(res))
     made = [c for c in res.calls if not c.get("skipped")]
     row["n_calls"] = len(made)
     row["calls_skipped_busy"] = len(res.calls) - len(made)

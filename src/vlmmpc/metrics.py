@@ -15,7 +15,7 @@ import numpy as np
 
 __all__ = [
     "METRICS", "comfort", "completion_summary", "drac", "first_collision", "jerk", "jerk_rms",
-    "latency_summary", "max_abs", "min_headway", "min_pet", "pet_paper", "pet_profile",
+    "latency_summary", "line_crossings", "max_abs", "min_headway", "min_pet", "pet_paper", "pet_profile",
     "progress_ratio", "register", "rms", "rms_acc_logged", "scalar_metrics", "time_headway",
     "ttc",
 ]
@@ -376,6 +376,27 @@ def first_collision(t: np.ndarray, gap: np.ndarray, v: np.ndarray) -> tuple[floa
     return float(t[i]), float(v[i])
 
 
+def line_crossings(t: np.ndarray, pos: np.ndarray, line: np.ndarray) -> list[tuple[float, int]]:
+    """Times at which ``pos`` passes ``line`` from behind: every step ``k`` with
+    ``pos[k] − line[k] ≤ 0 < pos[k+1] − line[k+1]``, the crossing time interpolated linearly
+    between the two steps. Because the test is a sign change between consecutive samples, a
+    crossing is found whatever the speed and wherever the grid falls; stopping short of the line
+    (or exactly on it) is not a crossing.
+
+    ``t``: (T,) times, s; ``pos``: (T,) e.g. the ego front bumper along the path, m; ``line``:
+    (T,) the position of the line (a stop line, an object's near edge) at the same times, m.
+    Returns ``[(t_cross, k), ...]`` in time order (s, the step before the crossing).
+    """
+    t = np.asarray(t, dtype=float)
+    r = np.asarray(pos, dtype=float) - np.asarray(line, dtype=float)
+    if not (t.shape == r.shape) or t.ndim != 1:
+        raise ValueError(f"t, pos and line must be 1-D of the same length, got {t.shape}, {r.shape}")
+    if len(t) < 2:
+        return []
+    ks = np.flatnonzero((r[:-1] <= 0.0) & (r[1:] > 0.0))  # NaN compares False
+    return [(float(t[k] + (-r[k]) / (r[k + 1] - r[k]) * (t[k + 1] - t[k])), int(k)) for k in ks]
+
+
 def progress_ratio(s_sim: np.ndarray, s_log: np.ndarray, *, min_log_distance: float = 1.0
                    ) -> float:
     """Distance driven in simulation over distance driven in the log,
@@ -490,17 +511,20 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
       m/s (NaN when none);
     - ``leaders``: list of ``(t_lead, rear_s)`` followed-leader segments (see :func:`min_pet`);
     - ``s_log``: the logged ego rear-axle along-path position over the same span, m;
-    - optional ``collision_at``: ``(time, speed)`` or ``None`` from the simulator's own
-      collision check (all obstacles); when present it replaces the check on ``gap``;
-    - optional ``collided``: bool from the simulator (any obstacle), OR-ed into ``collision``
-      and ``min_pet`` (time/speed then come from ``collision_at`` or the gap, else NaN).
+    - optional ``collision_at``: ``(time, ego speed)`` of the first *at-fault contact* with a
+      vehicle or road user, or ``None`` — the simulator's oriented-box contact test
+      (:mod:`vlmmpc.sim.contacts`) always passes it. Only when it is absent (plain arrays) is a
+      bumper ``gap ≤ 0`` taken as the contact, so ``gap`` must then be to road users only (a
+      stop line or a crossing point passed is an overrun, never a collision).
 
     Returns (in registration order) ``min_pet`` (s, NaN = no car-following, 0 on collision),
     ``min_headway`` (s), ``min_ttc`` (s, NaN = never an obstacle, inf = never closing),
     ``max_drac`` (m/s², NaN = never an obstacle), ``rms_acc`` (m/s²), ``rms_jerk`` (m/s³),
     ``max_abs_acc`` (m/s²), ``max_abs_jerk`` (m/s³), ``comfortable`` (bool, nuPlan bounds),
-    ``collision`` (bool), ``collision_time`` (s, NaN if none), ``collision_speed`` (m/s, NaN
-    if none), ``progress`` (simulated over logged distance).
+    ``collision`` (bool, an at-fault contact), ``collision_time`` (s, NaN exactly when there is
+    no collision), ``collision_speed`` (m/s, likewise), ``progress`` (simulated over logged
+    distance). ``min_pet`` is 0 exactly when there is a collision, or when the ego front bumper
+    reached a followed leader's rear bumper (see :func:`min_pet`).
     """
     return {name: fn(data) for name, fn in METRICS.items()}
 
@@ -513,7 +537,7 @@ def _collision(data: RunMapping) -> tuple[float, float] | None:
 
 
 def _collided(data: RunMapping) -> bool:
-    return _collision(data) is not None or bool(data.get("collided", False))
+    return _collision(data) is not None
 
 
 @register("min_pet")

@@ -6,12 +6,11 @@ latency the policy reports — a cached answer replays its recorded latency; ``f
 constant; ``none``: at once). While an answer is pending the next call is skipped (the upper
 layer is busy); until the first answer arrives the MPC uses the reference-memory θ̄.
 
-Obstacles are re-selected at every control step against the *simulated* ego: every tracked
-object in the corridor ahead (``|d| − w⊥/2`` below the corridor half-width, centre ahead of the
-rear axle) with a constant-speed prediction, binding stop lines (released when the logged
-driver moved off), and crossing traffic (more than 45° off the path heading, in the corridor or
-predicted to enter it within the look-ahead) as a stationary obstacle at its crossing point
-until it has left. The MPC's x⁻¹_k is the minimum over all of them (eq. 14).
+At every step the obstacles are re-selected against the simulated ego
+(:mod:`vlmmpc.sim.obstacles`), contacts are tested on oriented boxes and classified at fault or
+not (:mod:`vlmmpc.sim.contacts`); after the run, overruns of binding stop lines and of crossing
+points are found by the sign change of the front bumper's position relative to them
+(:func:`vlmmpc.metrics.line_crossings`).
 """
 
 from __future__ import annotations
@@ -26,12 +25,18 @@ import pandas as pd
 
 from vlmmpc.control.mpc import ControlOutput, MPCBank, MPCConfig
 from vlmmpc.control.plant import Plant
+from vlmmpc.metrics import line_crossings
+from vlmmpc.sim.contacts import ContactMonitor
+from vlmmpc.sim.obstacles import ObstacleView, SceneTracks, SelectionMemory, prediction_limit, select_obstacles, yield_look_ahead
 from vlmmpc.types import DrivingParams, Scene
 
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Closed-loop settings. Times in s, distances in m, angles in degrees."""
+    """Closed-loop settings. Times in s, distances in m, angles in degrees. ``look_ahead`` is
+    the *minimum* crossing-traffic look-ahead: the one used is never shorter than the ego's
+    stopping time (:func:`~vlmmpc.sim.obstacles.yield_look_ahead`). ``stop_on_collision`` ends
+    the run at the first at-fault contact."""
 
     dt: float = 0.1
     upper_dt: float = 5.0
@@ -91,104 +96,15 @@ class FixedParamsPolicy:
         return UpperLayerAnswer(theta=None)
 
 
-@dataclass(frozen=True)
-class ObstacleView:
-    """An obstacle at one instant: ``rear`` is its near edge along the path (m), ``v`` the speed
-    used for prediction (m/s, 0 for stationary), ``gap`` = rear − ego front (m)."""
-
-    id: str
-    kind: str  # vehicle | pedestrian | crossing | stop_line
-    rear: float
-    v: float
-    gap: float
-
-
-class SceneTracks:
-    """Obstacle tracks resampled on a time grid, for fast per-step selection."""
-
-    def __init__(self, scene: Scene, t: np.ndarray):
-        obs = scene.obstacles
-        n, m = len(obs), len(t)
-        self.ids = [o.instance_token for o in obs]
-        self.kind = np.array(["vehicle" if o.is_vehicle else "pedestrian" if o.is_pedestrian else "other"
-                              for o in obs])
-        self.length = np.array([o.length for o in obs])
-        self.width = np.array([o.width for o in obs])
-        self.s = np.zeros((n, m))
-        self.d = np.zeros((n, m))
-        self.v = np.zeros((n, m))
-        self.yaw = np.zeros((n, m))
-        self.seen = np.zeros((n, m), dtype=bool)
-        for i, o in enumerate(obs):
-            self.seen[i] = (t >= o.t[0] - 1e-9) & (t <= o.t[-1] + 1e-9)
-            self.s[i] = np.interp(t, o.t, o.s)
-            self.d[i] = np.interp(t, o.t, o.d)
-            self.v[i] = np.interp(t, o.t, o.v)
-            self.yaw[i] = np.interp(t, o.t, np.unwrap(o.yaw_rel)) if len(o.t) > 1 else o.yaw_rel[0]
-        c, s_ = np.abs(np.cos(self.yaw)), np.abs(np.sin(self.yaw))
-        self.half_par = 0.5 * (self.length[:, None] * c + self.width[:, None] * s_)
-        self.half_perp = 0.5 * (self.length[:, None] * s_ + self.width[:, None] * c)
-        self.ddot = np.gradient(self.d, t, axis=1) if m > 1 else np.zeros_like(self.d)
-        self.valid = self.kind != "other"
-
-
-def select_obstacles(tracks: SceneTracks, k: int, t: float, s_ego: float, front: float,
-                     scene: Scene, cfg: SimConfig) -> list[ObstacleView]:
-    """Every obstacle the ego must respect at grid index ``k`` (see the module docstring)."""
-    out: list[ObstacleView] = []
-    if len(tracks.ids):
-        seen = tracks.seen[:, k] & tracks.valid
-        s, d, hp, hq = tracks.s[:, k], tracks.d[:, k], tracks.half_par[:, k], tracks.half_perp[:, k]
-        inside = np.abs(d) - hq < cfg.corridor_half_width
-        ahead = s > s_ego
-        crossing = np.abs(np.sin(tracks.yaw[:, k])) > math.sin(math.radians(cfg.crossing_angle_deg))
-        for i in np.flatnonzero(seen & ahead):
-            rear = float(s[i] - hp[i])
-            if crossing[i]:
-                if not cfg.crossing_yield:
-                    if inside[i]:
-                        out.append(ObstacleView(tracks.ids[i], "crossing", rear, 0.0, rear - front))
-                    continue
-                ent = bool(inside[i])
-                if not ent and d[i] * tracks.ddot[i, k] < 0:  # moving towards the path
-                    fut = d[i] + tracks.ddot[i, k] * np.linspace(0.0, cfg.look_ahead, 9)
-                    ent = bool(np.any(np.abs(fut) - hq[i] < cfg.corridor_half_width))
-                if ent:
-                    out.append(ObstacleView(tracks.ids[i], "crossing", rear, 0.0, rear - front))
-            elif inside[i]:
-                out.append(ObstacleView(tracks.ids[i], str(tracks.kind[i]), rear,
-                                        float(max(tracks.v[i, k], 0.0)), rear - front))
-    for sl in scene.stop_lines:
-        if sl.binding_at(t) and sl.s > front - 0.5:
-            out.append(ObstacleView(sl.token, "stop_line", float(sl.s), 0.0, float(sl.s) - front))
-    return out
-
-
-def prediction_limit(obstacles: list[ObstacleView], N: int, dt: float) -> np.ndarray | None:
-    """x⁻¹_k for the predicted states k = 1…N: min over obstacles of rear + v·k·dt (eq. 14)."""
-    if not obstacles:
-        return None
-    k = np.arange(1, N + 1) * dt
-    return np.min(np.array([o.rear + o.v * k for o in obstacles]), axis=0)
-
-
-def physical_collision(tracks: SceneTracks, k: int, s_ego: float, scene: Scene) -> str | None:
-    """Id of an object whose box overlaps the ego box (bumper gap ≤ 0, lateral overlap)."""
-    if not len(tracks.ids):
-        return None
-    front = s_ego + scene.ego.rear_axle_to_front
-    back = front - scene.ego.length
-    s, d = tracks.s[:, k], tracks.d[:, k]
-    hp, hq = tracks.half_par[:, k], tracks.half_perp[:, k]
-    hit = (tracks.seen[:, k] & tracks.valid & (s - hp < front) & (s + hp > back)
-           & (np.abs(d) - hq < scene.ego.width / 2))
-    idx = np.flatnonzero(hit)
-    return tracks.ids[idx[0]] if len(idx) else None
-
-
 @dataclass
 class SimResult:
-    """A closed-loop run: the trajectory table at control rate plus event lists."""
+    """A closed-loop run: the trajectory table at control rate plus event lists.
+
+    ``contacts``: every contact event (dicts of :class:`~vlmmpc.sim.contacts.Contact`: object,
+    kind, category, t, t_end, speed, object_speed, cls, at_fault); ``collisions``: the at-fault
+    ones (the ego's collisions). ``overruns``: ``{"kind": "stop_line" | "crossing", "object",
+    "t", "speed"}`` — a binding stop line or the crossing point of a road user still crossing,
+    passed by the front bumper."""
 
     trajectory: pd.DataFrame
     collisions: list[dict]
@@ -196,6 +112,8 @@ class SimResult:
     calls: list[dict]
     leader_segments: list[tuple[np.ndarray, np.ndarray]]
     wall_time: float
+    contacts: list[dict] = field(default_factory=list)
+    overruns: list[dict] = field(default_factory=list)
 
 
 def _leader_segments(t: np.ndarray, ids: list[str], kinds: list[str],
@@ -256,14 +174,15 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     ok = np.zeros(n, dtype=bool)
     coll = np.zeros(n, dtype=bool)
     rears = np.full(n, np.nan)
-    collisions: list[dict] = []
+    contacts = ContactMonitor(scene, tracks, cfg.dt)
+    seen_before = SelectionMemory.empty(len(tracks))
     next_call = 0
     last = n - 1
     for k, t in enumerate(grid):
         x = plant.x
         s_ego, v = float(x[0]), float(x[1])
         front = s_ego + scene.ego.rear_axle_to_front
-        obstacles = select_obstacles(tracks, k, float(t), s_ego, front, scene, cfg)
+        obstacles = obstacles_at(tracks, k, float(t), front, v, scene, cfg, mpc, seen_before)
         near = min(obstacles, key=lambda o: o.gap) if obstacles else None
         # upper layer: answers that have arrived take effect, then a new call if one is due
         if pending is not None and t + 1e-9 >= pending[0]:
@@ -312,13 +231,9 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
             cols["gap"][k], cols["obstacle_v"][k] = near.gap, near.v
             ob_id[k], ob_kind[k], rears[k] = near.id, near.kind, near.rear
         status[k], fallback[k], ok[k] = out.status, out.fallback, out.success
-        hit = physical_collision(tracks, k, s_ego, scene)
-        if hit is not None:
+        contacts.check(k, float(t), s_ego, v)
+        if contacts.in_at_fault_contact:
             coll[k] = True
-            if not collisions or collisions[-1]["object"] != hit or collisions[-1]["t_end"] < t - 1.5 * cfg.dt:
-                collisions.append({"object": hit, "t": float(t), "speed": v, "t_end": float(t)})
-            else:
-                collisions[-1]["t_end"] = float(t)
             if cfg.stop_on_collision:
                 last = k
                 break
@@ -336,8 +251,64 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
                          "solve_time_ms": cols["solve_time_ms"][:m], "collision": coll[:m]})
     traj["N"] = traj["N"].astype(int)
     segs = _leader_segments(grid[:m], ob_id[:m], ob_kind[:m], rears[:m])
-    return SimResult(trajectory=traj, collisions=collisions, solver_failures=bank.failures, calls=calls,
-                     leader_segments=segs, wall_time=time.perf_counter() - wall0)
+    return SimResult(trajectory=traj, collisions=[e.as_dict() for e in contacts.at_fault],
+                     solver_failures=bank.failures, calls=calls, leader_segments=segs,
+                     wall_time=time.perf_counter() - wall0,
+                     contacts=[e.as_dict() for e in contacts.events],
+                     overruns=find_overruns(scene, tracks, grid[:m], traj["front_s"].to_numpy(),
+                                            traj["v"].to_numpy(), cfg))
+
+
+def obstacles_at(tracks: SceneTracks, k: int, t: float, front: float, v: float, scene: Scene,
+                 cfg: SimConfig, mpc: MPCConfig, memory: SelectionMemory | None = None) -> list[ObstacleView]:
+    """:func:`~vlmmpc.sim.obstacles.select_obstacles` with the settings of ``cfg`` and the yield
+    look-ahead for ego speed ``v`` (m/s) and the braking limit / engine lag of ``mpc``."""
+    return select_obstacles(tracks, k, t, front, scene, corridor_half_width=cfg.corridor_half_width,
+                            crossing_yield=cfg.crossing_yield, crossing_angle_deg=cfg.crossing_angle_deg,
+                            look_ahead=yield_look_ahead(v, cfg.look_ahead, mpc.u_min, mpc.tau),
+                            memory=memory)
+
+
+def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.ndarray,
+                  v: np.ndarray, cfg: SimConfig) -> list[dict]:
+    """Overruns of a run (SPEC §7), with the front bumper at ``front_s`` (T,) m at times ``t``
+    (T,) s and the speed ``v`` (T,) m/s:
+
+    - ``stop_line``: the front bumper crossed a stop line while it bound;
+    - ``crossing``: the front bumper passed the near edge of a crossing road user (more than
+      ``crossing_angle_deg`` off the path heading) that was in the corridor at some moment while
+      the ego box still overlapped its along-path extent — the ego took the crossing point of a
+      road user still crossing, including one that walked into its side because it did not yield.
+
+    Crossings are found by sign change between steps and interpolated, so they do not depend on
+    the speed or on where the grid falls. One entry per stop-line crossing and per crossing object.
+    """
+    out: list[dict] = []
+    m = len(t)
+    for sl in scene.stop_lines:
+        if not sl.binds:
+            continue
+        for tc, k in line_crossings(t, front_s, np.full(m, sl.s)):
+            if sl.binding_at(tc):
+                out.append({"kind": "stop_line", "object": sl.token, "t": tc, "speed": float(v[k])})
+    if len(tracks) and m:
+        sin_min = math.sin(math.radians(cfg.crossing_angle_deg))
+        active = (tracks.seen[:, :m] & tracks.valid[:, None]
+                  & (np.abs(np.sin(tracks.yaw[:, :m])) > sin_min)
+                  & (np.abs(tracks.d[:, :m]) - tracks.half_perp[:, :m] < cfg.corridor_half_width))
+        back_s = front_s - scene.ego.length
+        for i in np.flatnonzero(active.any(axis=1)):
+            near_edge = tracks.s[i, :m] - tracks.half_par[i, :m]
+            far_edge = tracks.s[i, :m] + tracks.half_par[i, :m]
+            alongside = (front_s > near_edge) & (back_s < far_edge)
+            for tc, k in line_crossings(t, front_s, near_edge):
+                j = k + 1
+                while j < m and alongside[j] and not active[i, j]:
+                    j += 1
+                if active[i, k] or (j < m and alongside[j] and active[i, j]):
+                    out.append({"kind": "crossing", "object": tracks.ids[i], "t": tc, "speed": float(v[k])})
+                    break
+    return sorted(out, key=lambda o: o["t"])
 
 
 def _plan_from(plan, t_call: float, s_call: float):
@@ -376,13 +347,16 @@ def _image_at(scene: Scene, t: float) -> str | None:
     return None
 
 
-def replay_log(scene: Scene, cfg: SimConfig | None = None) -> SimResult:
+def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None = None) -> SimResult:
     """The logged trajectory (the ``real_world`` controller) on the same 10 Hz grid, with the
-    same obstacle selection, so its metrics compare with the simulated controllers'."""
+    same obstacle selection, contact test and overrun detection, so its metrics compare with the
+    simulated controllers'. ``mpc`` only supplies the braking limit and engine lag of the yield
+    look-ahead."""
     from scipy.interpolate import PchipInterpolator
 
     wall0 = time.perf_counter()
     cfg = cfg or SimConfig()
+    mpc = mpc or MPCConfig(dt=cfg.dt, front_offset=scene.ego.rear_axle_to_front)
     grid = _grid(scene, cfg.dt)
     tracks = SceneTracks(scene, grid)
     s = PchipInterpolator(scene.t, scene.ego_s)(grid) if len(scene.t) > 2 else np.interp(grid, scene.t, scene.ego_s)
@@ -392,21 +366,21 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None) -> SimResult:
     gap, ov, rears = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
     ids, kinds = [""] * n, [""] * n
     coll = np.zeros(n, dtype=bool)
-    collisions: list[dict] = []
+    contacts = ContactMonitor(scene, tracks, cfg.dt)
+    front_s = s + scene.ego.rear_axle_to_front
+    seen_before = SelectionMemory.empty(len(tracks))
     for k, t in enumerate(grid):
-        front = s[k] + scene.ego.rear_axle_to_front
-        obs = select_obstacles(tracks, k, float(t), float(s[k]), front, scene, cfg)
+        obs = obstacles_at(tracks, k, float(t), float(front_s[k]), float(v[k]), scene, cfg, mpc, seen_before)
         if obs:
             near = min(obs, key=lambda o: o.gap)
             gap[k], ov[k], rears[k], ids[k], kinds[k] = near.gap, near.v, near.rear, near.id, near.kind
-        hit = physical_collision(tracks, k, float(s[k]), scene)
-        if hit is not None:
-            coll[k] = True
-            if not collisions or collisions[-1]["object"] != hit:
-                collisions.append({"object": hit, "t": float(t), "speed": float(v[k]), "t_end": float(t)})
+        contacts.check(k, float(t), float(s[k]), float(v[k]))
+        coll[k] = contacts.in_at_fault_contact
     traj = pd.DataFrame({"t": grid, "s": s, "v": v, "a": a, "u": np.full(n, np.nan),
-                         "front_s": s + scene.ego.rear_axle_to_front, "gap": gap, "obstacle_id": ids,
+                         "front_s": front_s, "gap": gap, "obstacle_id": ids,
                          "obstacle_kind": kinds, "obstacle_v": ov, "collision": coll})
-    return SimResult(trajectory=traj, collisions=collisions, solver_failures=0, calls=[],
-                     leader_segments=_leader_segments(grid, ids, kinds, rears),
-                     wall_time=time.perf_counter() - wall0)
+    return SimResult(trajectory=traj, collisions=[e.as_dict() for e in contacts.at_fault],
+                     solver_failures=0, calls=[], leader_segments=_leader_segments(grid, ids, kinds, rears),
+                     wall_time=time.perf_counter() - wall0,
+                     contacts=[e.as_dict() for e in contacts.events],
+                     overruns=find_overruns(scene, tracks, grid, front_s, v, cfg))

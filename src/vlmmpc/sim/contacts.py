@@ -1,0 +1,180 @@
+"""Contacts between the ego and tracked road users (SPEC §2), on oriented 2-D boxes.
+
+A *contact* is an overlap of the ego's box and an object's box (5-DoF: centre x, y, length,
+width, yaw — as waymax's overlap metric). The ego box is placed on the path: its centre at
+``s + rear_axle_to_front − length/2`` along the path, its heading the path heading there, its
+size from :class:`~vlmmpc.types.EgoGeometry`. The object box is the annotation's (size and
+yaw, interpolated to the control rate). Frenet bands alone are too coarse: they flag a car
+passing 0.35 m to the side.
+
+Each contact *event* (a contiguous stretch of overlap with one object) is classified at its
+first step, following nuPlan's ``no_ego_at_fault_collisions`` metric:
+
+===================  ==========================================================  ========
+class                rule (checked in this order)                                at fault
+===================  ==========================================================  ========
+``stopped_ego``      ego speed < 0.05 m/s                                        no
+``stopped_track``    the object's speed < 0.05 m/s                               yes
+``active_rear``      the object is behind the ego (its centre more than 150° off  no
+                     the ego heading, seen from the rear axle): hit from behind
+``active_front``     the ego's front edge intersects the object's box            yes
+``active_lateral``   anything else: the object came in from the side             no
+===================  ==========================================================  ========
+
+nuPlan counts a lateral contact as at fault only when the ego is in several lanes or off the
+drivable area; the ego here follows its logged path (longitudinal control only), so it never is.
+Only vehicles and pedestrians (road users) are tested: stop lines and crossing points are not
+objects (running them is an overrun, :mod:`vlmmpc.metrics`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from vlmmpc.sim.obstacles import SceneTracks
+from vlmmpc.types import Scene
+
+STOPPED_SPEED = 0.05  # m/s, nuPlan's stopped-speed threshold
+BEHIND_ANGLE_DEG = 150.0  # nuPlan's is_agent_behind tolerance
+AT_FAULT = {"stopped_ego": False, "stopped_track": True, "active_rear": False,
+            "active_front": True, "active_lateral": False}
+
+
+def box_corners(x: float, y: float, yaw: float, length: float, width: float) -> np.ndarray:
+    """Corners of an oriented box, (4, 2) m, counter-clockwise from front-left."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    hl, hw = length / 2, width / 2
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    return np.array([x, y]) + local @ np.array([[c, s], [-s, c]])
+
+
+def boxes_overlap(ego: tuple[float, float, float, float, float], x: np.ndarray, y: np.ndarray,
+                  yaw: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """Whether the ego box overlaps each of M object boxes (separating-axis test).
+
+    ``ego`` = (x, y, yaw, length, width) in m / rad; the others are (M,) arrays of the same
+    quantities. Boxes that only touch (zero-area intersection) do not overlap. Returns (M,) bool.
+    """
+    ex, ey, eyaw, el, ew = ego
+    x, y, yaw = (np.asarray(a, dtype=float) for a in (x, y, yaw))
+    hl, hw = np.asarray(length, dtype=float) / 2, np.asarray(width, dtype=float) / 2
+    dx, dy = x - ex, y - ey
+    eu = np.array([math.cos(eyaw), math.sin(eyaw)])
+    ev = np.array([-eu[1], eu[0]])
+    ou = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)  # (M, 2)
+    ov = np.stack([-ou[:, 1], ou[:, 0]], axis=-1)
+    sep = np.zeros(len(x), dtype=bool)
+    for axis_is_ego, a in ((True, eu), (True, ev), (False, ou), (False, ov)):
+        a = np.broadcast_to(a, ou.shape)
+        dist = np.abs(dx * a[:, 0] + dy * a[:, 1])
+        r_ego = el / 2 * np.abs(a @ eu) + ew / 2 * np.abs(a @ ev)
+        r_obj = hl * np.abs(np.sum(ou * a, axis=1)) + hw * np.abs(np.sum(ov * a, axis=1))
+        sep |= dist >= r_ego + r_obj
+    return ~sep
+
+
+def ego_box(scene: Scene, s_ego: float) -> tuple[float, float, float, float, float]:
+    """(x, y, yaw, length, width) of the ego box with the rear axle at ``s_ego`` on the path."""
+    g = scene.ego
+    sc = s_ego + g.rear_axle_to_front - g.length / 2
+    xy = scene.path.point_at(sc)[0]
+    return float(xy[0]), float(xy[1]), float(scene.path.heading_at(sc)[0]), g.length, g.width
+
+
+def classify(scene: Scene, s_ego: float, v_ego: float, obj_xy: tuple[float, float],
+             obj_yaw: float, obj_size: tuple[float, float], obj_speed: float) -> str:
+    """nuPlan class of a contact at its first step (see the module docstring)."""
+    from shapely.geometry import LineString, Polygon
+
+    if v_ego < STOPPED_SPEED:
+        return "stopped_ego"
+    if obj_speed < STOPPED_SPEED:
+        return "stopped_track"
+    ex, ey, eyaw, el, ew = ego_box(scene, s_ego)
+    rear_axle = scene.path.point_at(s_ego)[0]
+    rel = np.asarray(obj_xy) - rear_axle
+    ang = math.degrees(abs((math.atan2(rel[1], rel[0]) - eyaw + math.pi) % (2 * math.pi) - math.pi))
+    if ang > BEHIND_ANGLE_DEG:
+        return "active_rear"
+    corners = box_corners(ex, ey, eyaw, el, ew)
+    front_edge = LineString([corners[0], corners[3]])
+    obj = Polygon(box_corners(obj_xy[0], obj_xy[1], obj_yaw, *obj_size))
+    return "active_front" if front_edge.intersects(obj) else "active_lateral"
+
+
+@dataclass
+class Contact:
+    """One contact event: ``t``/``t_end`` first and last step of the overlap (s), ``speed`` the
+    ego's and ``object_speed`` the object's at its start (m/s), ``cls`` its nuPlan class."""
+
+    object: str
+    kind: str
+    category: str
+    t: float
+    t_end: float
+    speed: float
+    object_speed: float
+    cls: str
+    at_fault: bool
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class ContactMonitor:
+    """Collects contact events step by step (call :meth:`check` once per control step)."""
+
+    def __init__(self, scene: Scene, tracks: SceneTracks, dt: float):
+        self.scene, self.tracks, self.dt = scene, tracks, dt
+        self.events: list[Contact] = []
+        self._open: dict[str, Contact] = {}
+        g = scene.ego
+        self._reach = 0.5 * math.hypot(g.length, g.width)
+        self._obj_reach = 0.5 * np.hypot(tracks.length, tracks.width) if len(tracks) else np.zeros(0)
+
+    def check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
+        """Contacts at grid step ``k`` (time ``t``); returns the events that *started* here."""
+        tr = self.tracks
+        if not len(tr):
+            return []
+        g = self.scene.ego
+        sc = s_ego + g.rear_axle_to_front - g.length / 2
+        near = (tr.seen[:, k] & tr.valid & (np.abs(tr.s[:, k] - sc) < self._reach + self._obj_reach + 1.0)
+                & (np.abs(tr.d[:, k]) < self._reach + self._obj_reach + 1.0))
+        idx = np.flatnonzero(near)
+        hits: set[str] = set()
+        started: list[Contact] = []
+        if len(idx):
+            box = ego_box(self.scene, s_ego)
+            over = boxes_overlap(box, tr.x[idx, k], tr.y[idx, k], tr.yaw_global[idx, k],
+                                 tr.length[idx], tr.width[idx])
+            for i in idx[over]:
+                oid = tr.ids[i]
+                hits.add(oid)
+                ev = self._open.get(oid)
+                if ev is not None:
+                    ev.t_end = float(t)
+                    continue
+                cls = classify(self.scene, s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],
+                               (tr.length[i], tr.width[i]), tr.speed[i, k])
+                ev = Contact(object=oid, kind=str(tr.kind[i]), category=tr.category[i], t=float(t),
+                             t_end=float(t), speed=float(v_ego), object_speed=float(tr.speed[i, k]),
+                             cls=cls, at_fault=AT_FAULT[cls])
+                self._open[oid] = ev
+                self.events.append(ev)
+                started.append(ev)
+        for oid in [o for o in self._open if o not in hits]:
+            del self._open[oid]
+        return started
+
+    @property
+    def in_at_fault_contact(self) -> bool:
+        """Whether an at-fault contact is going on at the last checked step."""
+        return any(e.at_fault for e in self._open.values())
+
+    @property
+    def at_fault(self) -> list[Contact]:
+        return [e for e in self.events if e.at_fault]

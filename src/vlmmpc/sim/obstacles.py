@@ -1,0 +1,165 @@
+"""What the MPC must respect at one control step (SPEC §2): obstacle selection and yield.
+
+Obstacles are re-selected at every step against the *simulated* ego:
+
+- every tracked vehicle or pedestrian in the corridor (``|d| − w⊥/2`` below the corridor
+  half-width) whose **rear bumper is ahead of the simulated ego's front bumper**, predicted at
+  constant speed. An object coming from behind is never taken for the leader: one that is in
+  the corridor with its rear bumper behind the ego's front bumper without ever having been
+  ahead of it (a replayed follower, which cannot react, drives into or through a slower ego) is
+  never followed in that run. An object that *was* ahead and that the ego has reached (its rear
+  bumper behind the front bumper, its front still ahead: a contact) stays an obstacle with a
+  gap ≤ 0, so the MPC brakes instead of driving on through it (:class:`SelectionMemory`);
+- binding stop lines still ahead of the front bumper (released when the logged driver moved
+  off; once the front bumper is past one it is an overrun, see
+  :func:`vlmmpc.metrics.stop_line_overruns`, not an obstacle any more);
+- crossing traffic (more than 45° off the path heading), in the corridor or predicted to enter
+  it within the yield look-ahead, as a stationary obstacle at its crossing point until it has
+  left. The look-ahead is never shorter than the ego's stopping time
+  ``v/|u_min| + τ + 0.5 s`` (:func:`yield_look_ahead`).
+
+The MPC's x⁻¹_k is the minimum over all of them (eq. 14, :func:`prediction_limit`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vlmmpc.types import Scene
+
+#: margin added to the stopping time in the yield look-ahead, s (SPEC §2)
+LOOK_AHEAD_MARGIN = 0.5
+
+
+@dataclass(frozen=True)
+class ObstacleView:
+    """An obstacle at one instant: ``rear`` is its near edge along the path (m), ``v`` the speed
+    used for prediction (m/s, 0 for stationary), ``gap`` = rear − ego front (m, > 0)."""
+
+    id: str
+    kind: str  # vehicle | pedestrian | crossing | stop_line
+    rear: float
+    v: float
+    gap: float
+
+
+class SceneTracks:
+    """Obstacle tracks resampled on a time grid, for fast per-step selection and contact tests.
+
+    Arrays are (n_objects, n_steps): ``s``/``d`` along-path centre and lateral offset (m),
+    ``v`` along-path speed (m/s), ``yaw`` heading relative to the path (rad), ``x``/``y``
+    global centre (m), ``yaw_global`` global heading (rad), ``speed`` global speed (m/s, from
+    the interpolated positions), ``half_par``/``half_perp`` half extents along / across the path
+    (m), ``seen`` inside the observed interval. Per object (n_objects,): ``length``, ``width``
+    (m), ``kind`` (vehicle | pedestrian | other), ``category``.
+    """
+
+    def __init__(self, scene: Scene, t: np.ndarray):
+        obs = scene.obstacles
+        n, m = len(obs), len(t)
+        self.t = t
+        self.ids = [o.instance_token for o in obs]
+        self.category = [o.category for o in obs]
+        self.kind = np.array(["vehicle" if o.is_vehicle else "pedestrian" if o.is_pedestrian else "other"
+                              for o in obs])
+        self.length = np.array([o.length for o in obs], dtype=float)
+        self.width = np.array([o.width for o in obs], dtype=float)
+        self.s, self.d, self.v, self.yaw = (np.zeros((n, m)) for _ in range(4))
+        self.x, self.y = np.zeros((n, m)), np.zeros((n, m))
+        self.seen = np.zeros((n, m), dtype=bool)
+        for i, o in enumerate(obs):
+            self.seen[i] = (t >= o.t[0] - 1e-9) & (t <= o.t[-1] + 1e-9)
+            self.s[i] = np.interp(t, o.t, o.s)
+            self.d[i] = np.interp(t, o.t, o.d)
+            self.v[i] = np.interp(t, o.t, o.v)
+            self.x[i] = np.interp(t, o.t, o.x)
+            self.y[i] = np.interp(t, o.t, o.y)
+            self.yaw[i] = np.interp(t, o.t, np.unwrap(o.yaw_rel)) if len(o.t) > 1 else o.yaw_rel[0]
+        c, s_ = np.abs(np.cos(self.yaw)), np.abs(np.sin(self.yaw))
+        self.half_par = 0.5 * (self.length[:, None] * c + self.width[:, None] * s_)
+        self.half_perp = 0.5 * (self.length[:, None] * s_ + self.width[:, None] * c)
+        grad = (lambda a: np.gradient(a, t, axis=1)) if m > 1 else np.zeros_like
+        self.ddot = grad(self.d)
+        self.speed = np.hypot(grad(self.x), grad(self.y))
+        if n:
+            head = scene.path.heading_at(self.s.ravel()).reshape(n, m)
+            self.yaw_global = self.yaw + head
+        else:
+            self.yaw_global = np.zeros((0, m))
+        self.valid = self.kind != "other"
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@dataclass
+class SelectionMemory:
+    """Per-run record of the selection (arrays (n_objects,) bool): ``was_ahead`` — the object's
+    rear bumper has been ahead of the ego's front bumper; ``from_behind`` — it has been in the
+    corridor behind the front bumper before ever being ahead (never followed)."""
+
+    was_ahead: np.ndarray
+    from_behind: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> "SelectionMemory":
+        return cls(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
+
+
+def yield_look_ahead(v: float, minimum: float, u_min: float, tau: float) -> float:
+    """Crossing-traffic look-ahead, s: ``max(minimum, v/|u_min| + τ + 0.5)`` — never shorter
+    than the time the ego needs to stop from speed ``v`` (m/s) at the braking limit ``u_min``
+    (m/s²) with the engine lag ``τ`` (s)."""
+    return max(float(minimum), float(v) / max(abs(u_min), 1e-6) + float(tau) + LOOK_AHEAD_MARGIN)
+
+
+def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene: Scene, *,
+                     corridor_half_width: float, crossing_yield: bool, crossing_angle_deg: float,
+                     look_ahead: float, memory: SelectionMemory | None = None) -> list[ObstacleView]:
+    """Every obstacle the ego must respect at grid index ``k`` (time ``t``, s), with the ego front
+    bumper at ``front`` (m along the path); ``look_ahead`` (s) is the crossing-traffic horizon
+    (see :func:`yield_look_ahead`). ``memory``: the run's :class:`SelectionMemory`, updated in
+    place (without it every step is judged alone: objects behind the front bumper are never
+    obstacles). Stop lines and crossing points have ``gap > 0``; a road user the ego has reached
+    may have ``gap ≤ 0``."""
+    out: list[ObstacleView] = []
+    if len(tracks):
+        seen = tracks.seen[:, k] & tracks.valid
+        s, d, hp, hq = tracks.s[:, k], tracks.d[:, k], tracks.half_par[:, k], tracks.half_perp[:, k]
+        rear = s - hp
+        inside = np.abs(d) - hq < corridor_half_width
+        crossing = np.abs(np.sin(tracks.yaw[:, k])) > math.sin(math.radians(crossing_angle_deg))
+        ahead = seen & (rear > front)
+        if memory is not None:
+            behind = seen & inside & ~crossing & (rear <= front)
+            memory.from_behind |= behind & ~memory.was_ahead
+            memory.was_ahead |= ahead
+            reached = behind & memory.was_ahead & ~memory.from_behind & (s + hp > front)
+            ahead = (ahead & ~memory.from_behind) | reached
+        for i in np.flatnonzero(ahead):
+            r = float(rear[i])
+            if crossing[i]:
+                ent = bool(inside[i])
+                if crossing_yield and not ent and d[i] * tracks.ddot[i, k] < 0:  # moving towards the path
+                    fut = d[i] + tracks.ddot[i, k] * np.linspace(0.0, look_ahead, 17)
+                    ent = bool(np.any(np.abs(fut) - hq[i] < corridor_half_width))
+                if ent:
+                    out.append(ObstacleView(tracks.ids[i], "crossing", r, 0.0, r - front))
+            elif inside[i]:
+                out.append(ObstacleView(tracks.ids[i], str(tracks.kind[i]), r,
+                                        float(max(tracks.v[i, k], 0.0)), r - front))
+    for sl in scene.stop_lines:
+        if sl.binding_at(t) and sl.s > front:
+            out.append(ObstacleView(sl.token, "stop_line", float(sl.s), 0.0, float(sl.s) - front))
+    return out
+
+
+def prediction_limit(obstacles: list[ObstacleView], N: int, dt: float) -> np.ndarray | None:
+    """x⁻¹_k for the predicted states k = 1…N: min over obstacles of rear + v·k·dt (eq. 14)."""
+    if not obstacles:
+        return None
+    k = np.arange(1, N + 1) * dt
+    return np.min(np.array([o.rear + o.v * k for o in obstacles]), axis=0)

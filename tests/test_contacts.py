@@ -1,0 +1,257 @@
+"""Contacts, fault, overruns and the yield look-ahead (SPEC §2, §7; issue: trustworthy safety
+numbers). Scenes are built by hand through the loaders' own assembly code so each rule is
+exercised in isolation, over sweeps rather than one example."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import vlmmpc.sim.loop as loop
+from vlmmpc.control.mpc import MPCConfig
+from vlmmpc.data.scene_build import RawTrack, assemble_scene
+from vlmmpc.experiment import metrics_row
+from vlmmpc.sim import (SceneTracks, SimConfig, _grid, boxes_overlap, classify, find_overruns, replay_log,
+                        simulate, yield_look_ahead)
+from vlmmpc.sim.contacts import box_corners
+from vlmmpc.types import DrivingParams, EgoGeometry, SceneTags, StopLine
+
+QP = MPCConfig(backend="qpoases")
+EGO = EgoGeometry()
+
+
+def straight_scene(v_ego: float, tracks: list[RawTrack], *, duration: float = 20.0, stop_lines=(),
+                   name: str = "hand"):
+    """A straight road along +x; the logged ego drives at ``v_ego`` m/s from x = 0 (rear axle)."""
+    t = np.arange(0.0, duration + 1e-9, 0.5)
+    ts = (1_500_000_000_000_000 + t * 1e6).astype(np.int64)
+    sc = assemble_scene(token=name, name=name, location="singapore-onenorth", description=name,
+                        tags=SceneTags(), timestamps_us=ts, ego_x=v_ego * t, ego_y=np.zeros_like(t),
+                        ego_yaw=np.zeros_like(t), tracks=tracks, images=[None] * len(t),
+                        can_speed=(t, np.full_like(t, v_ego)), path_ahead=None)
+    if stop_lines:
+        from dataclasses import replace
+        sc = replace(sc, stop_lines=tuple(stop_lines))
+    return sc
+
+
+def car(token: str, t, x, y, yaw=0.0, length=4.5, width=1.8, category="vehicle.car") -> RawTrack:
+    t = np.asarray(t, dtype=float)
+    return RawTrack(token, category, length, width, t, np.asarray(x, dtype=float) + 0 * t,
+                    np.asarray(y, dtype=float) + 0 * t, np.full_like(t, yaw))
+
+
+SLOW = DrivingParams(N=10, Q=1.0, R=1.0, Q_h=1.0, v_d=4.0, h_d=1.5)
+
+
+# --- geometry ---------------------------------------------------------------------------------
+
+def test_a_car_passing_035_m_to_the_side_is_no_contact():
+    """A slanted car beside the ego: its Frenet band overlaps the ego's (the old test said
+    "collision"), its oriented box is 0.35 m away."""
+    from shapely.geometry import Polygon
+
+    ego = (0.0, 0.0, 0.0, EGO.length, EGO.width)
+    yaw, x = math.radians(-25), 3.0  # turning in, level with the ego's front
+    # place the car so the gap between the boxes is 0.35 m
+    for y in np.linspace(0.5, 5.0, 4501):
+        if Polygon(box_corners(x, y, yaw, 4.5, 1.8)).distance(Polygon(box_corners(*ego))) >= 0.35:
+            break
+    half_par = 0.5 * (4.5 * abs(math.cos(yaw)) + 1.8 * abs(math.sin(yaw)))
+    half_perp = 0.5 * (4.5 * abs(math.sin(yaw)) + 1.8 * abs(math.cos(yaw)))
+    # the old Frenet-band test would have flagged it
+    assert abs(x) - half_par < EGO.length / 2 and abs(y) - half_perp < EGO.width / 2
+    args = (np.array([x]), np.array([yaw]), np.array([4.5]), np.array([1.8]))
+    assert not boxes_overlap(ego, args[0], np.array([y]), *args[1:])[0]
+    assert boxes_overlap(ego, args[0], np.array([y - 0.4]), *args[1:])[0]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_box_overlap_agrees_with_shapely(seed):
+    from shapely.geometry import Polygon
+
+    rng = np.random.default_rng(seed)
+    m = 400
+    x, y = rng.uniform(-6, 6, m), rng.uniform(-4, 4, m)
+    yaw, ln, wd = rng.uniform(-np.pi, np.pi, m), rng.uniform(0.5, 12, m), rng.uniform(0.5, 3, m)
+    ego = (0.3, -0.2, 0.4, 4.8, 1.9)
+    got = boxes_overlap(ego, x, y, yaw, ln, wd)
+    e = Polygon(box_corners(*ego))
+    want = np.array([Polygon(box_corners(x[i], y[i], yaw[i], ln[i], wd[i])).intersection(e).area > 1e-9
+                     for i in range(m)])
+    assert (got == want).all()
+    assert 20 < want.sum() < m - 20  # the sweep has both cases
+
+
+# --- fault classes ----------------------------------------------------------------------------
+
+def test_classes_follow_nuplan():
+    sc = straight_scene(10.0, [])
+    s = 20.0  # rear axle at x = 20: the ego box spans x = 19 .. 23.8
+    assert classify(sc, s, 0.0, (18.0, 0.0), 0.0, (4.5, 1.8), 5.0) == "stopped_ego"
+    assert classify(sc, s, 5.0, (26.0, 0.0), 0.0, (4.5, 1.8), 0.0) == "stopped_track"
+    assert classify(sc, s, 5.0, (17.0, 0.0), 0.0, (4.5, 1.8), 8.0) == "active_rear"
+    assert classify(sc, s, 5.0, (26.0, 0.2), 0.0, (4.5, 1.8), 2.0) == "active_front"
+    assert classify(sc, s, 5.0, (21.0, 1.5), 0.3, (4.5, 1.8), 6.0) == "active_lateral"
+
+
+# --- item 1: a replayed follower -----------------------------------------------------------------
+
+@pytest.mark.parametrize("gap_behind", [5.0, 6.5, 8.0])
+def test_a_follower_that_drives_into_a_slower_ego_is_not_the_egos_collision(gap_behind):
+    """The logged follower keeps 10 m/s; the simulated ego slows to v_d = 4 m/s. The follower
+    drives into it from behind: a not-at-fault contact; it is never followed; no −3.5 m/s²
+    braking on the empty road ahead (the run equals the one without the follower)."""
+    t = np.arange(0.0, 20.01, 0.5)
+    rear_of_ego = -(EGO.length - EGO.rear_axle_to_front)
+    fol = car("follower", t, 10.0 * t + rear_of_ego - gap_behind - 2.25, 0.0)
+    sc = straight_scene(10.0, [fol])
+    res = simulate(sc, SLOW, mpc=QP)
+    tr = res.trajectory
+    assert res.collisions == []
+    assert [c["cls"] for c in res.contacts] == ["active_rear"]
+    assert not res.contacts[0]["at_fault"]
+    assert "follower" not in set(tr["obstacle_id"])
+    # the follower has no influence on the ego: the same run on an empty road
+    alone = simulate(straight_scene(10.0, []), SLOW, mpc=QP).trajectory
+    np.testing.assert_allclose(tr["u"], alone["u"], atol=1e-9)
+    row = metrics_row(sc, "mpc", res)
+    assert row["collision"] is False and math.isnan(row["collision_time"])
+    assert row["contacts_not_at_fault"] == 1 and row["contact_not_at_fault_class"] == "active_rear"
+    assert math.isnan(row["min_pet"])  # nothing was followed
+
+
+def _truck_and_follower():
+    t = np.arange(0.0, 20.01, 0.5)
+    truck = car("truck", t, 60.0, 0.0)  # a stopped truck ahead, 54 m from the ego front
+    fol = car("follower", t, np.minimum(-8.0 + 6.0 * t, 120.0), 0.0)  # drives on regardless
+    return straight_scene(6.0, [truck, fol], duration=20.0)
+
+
+THETA6 = DrivingParams(N=10, Q=1, R=1, Q_h=2, v_d=6.0, h_d=1.5)  # rest point 0 m behind a stopped car
+
+
+def test_a_stopped_ego_hit_from_behind_is_not_at_fault():
+    sc = _truck_and_follower()
+    # rest point d0 − Q v_d / (Q_h h_d) = 1.4 m behind the truck (SPEC §2)
+    theta = DrivingParams(N=10, Q=1, R=1, Q_h=5, v_d=6.0, h_d=2.0)
+    res = simulate(sc, theta, mpc=MPCConfig(backend="qpoases", gap_cost="one_sided"))
+    hits = {c["object"]: c for c in res.contacts}
+    assert "truck" not in hits and res.collisions == []
+    assert res.trajectory["v"].iloc[-1] < 0.05  # stopped behind the truck
+    assert hits["follower"]["cls"] in ("stopped_ego", "active_rear")
+    assert not hits["follower"]["at_fault"]
+
+
+def test_the_two_sided_gap_cost_drives_into_a_far_stopped_truck():
+    """SPEC §3, issue item 8: eq. 15 as written pulls the ego towards a far stationary obstacle
+    (+3 m/s², 12.5 m/s against v_d = 6) until it cannot stop — a real at-fault collision of the
+    paper's formulation, named here; the one-sided variant stops."""
+    sc = _truck_and_follower()
+    two = simulate(sc, THETA6, mpc=QP)
+    assert two.trajectory["v"].max() > 2 * THETA6.v_d
+    assert [c["object"] for c in two.collisions] == ["truck"] and two.collisions[0]["cls"] == "stopped_track"
+    one = simulate(sc, THETA6, mpc=MPCConfig(backend="qpoases", gap_cost="one_sided"))
+    assert one.collisions == [] and one.trajectory["v"].max() <= THETA6.v_d + 0.05
+
+
+def test_driving_into_a_stopped_car_is_an_at_fault_collision_with_pet_zero():
+    t = np.arange(0.0, 20.01, 0.5)
+    sc = straight_scene(10.0, [car("parked", t, 60.0, 0.0)])
+    res = replay_log(sc)  # the log drives through it at 10 m/s
+    assert [c["cls"] for c in res.collisions] == ["stopped_track"]
+    row = metrics_row(sc, "real_world", res)
+    assert row["collision"] is True and row["collision_object"] == "parked"
+    assert row["collision_time"] == pytest.approx((60.0 - 2.25 - EGO.rear_axle_to_front) / 10.0, abs=0.11)
+    assert row["min_pet"] == 0.0
+
+
+# --- item 3 / 4: overruns ------------------------------------------------------------------------
+
+def test_running_a_red_light_is_an_overrun_not_a_collision():
+    """Q_h = 0 makes the MPC blind to the line; the row must not contradict itself."""
+    sl = StopLine("light", 80.0, "TRAFFIC_LIGHT", bind_start=0.0, bind_end=30.0)
+    t = np.arange(0.0, 20.01, 0.5)
+    lead = car("lead", t, 90.0 + 5.0 * t, 0.0)
+    sc = straight_scene(8.0, [lead], stop_lines=[sl])
+    res = simulate(sc, DrivingParams(N=10, Q=1, R=1, Q_h=0.0, v_d=8.0, h_d=1.5), mpc=QP)
+    row = metrics_row(sc, "mpc", res)
+    assert row["stop_line_overrun"] is True and row["stop_line_overruns"] == 1
+    assert row["collision"] is False and math.isnan(row["collision_time"]) and row["collision_object"] == ""
+    assert row["min_pet"] > 0  # the car ahead was followed, never reached
+    assert (res.trajectory["gap"].dropna() > 0).all()  # no negative gap is ever recorded
+    # with the gap term (one-sided: the two-sided one speeds towards the far line) it stops
+    ok = simulate(sc, DrivingParams(N=10, Q=1, R=1, Q_h=5.0, v_d=8.0, h_d=2.0),
+                  mpc=MPCConfig(backend="qpoases", gap_cost="one_sided"))
+    assert metrics_row(sc, "mpc", ok)["stop_line_overrun"] is False
+
+
+def _line_scene(s_line: float):
+    sl = StopLine("sl", s_line, "TRAFFIC_LIGHT", bind_start=0.0, bind_end=100.0)
+    return straight_scene(5.0, [], stop_lines=[sl])
+
+
+@pytest.mark.parametrize("v", [2.0, 3.0, 5.0, 7.0, 10.0, 13.0, 15.0])
+def test_overrun_detection_does_not_depend_on_speed_or_grid_phase(v):
+    sc = _line_scene(50.0)
+    grid = _grid(sc, 0.1)
+    tracks = SceneTracks(sc, grid)
+    cfg = SimConfig()
+    found = 0
+    for phase in np.arange(10) / 10:
+        front = 50.0 - 10.0 + v * (grid + phase * 0.1)  # reaches the line at some t in the run
+        ov = find_overruns(sc, tracks, grid, front, np.full_like(grid, v), cfg)
+        found += len(ov)
+        (o,) = ov
+        assert o["kind"] == "stop_line" and o["t"] == pytest.approx(10.0 / v - phase * 0.1, abs=1e-9)
+        # stopping 0.2 m before the line: no false alarm, whatever the phase
+        stop = np.minimum(front, 50.0 - 0.2)
+        assert find_overruns(sc, tracks, grid, stop, np.full_like(grid, v), cfg) == []
+    assert found == 10
+
+
+def test_a_line_released_before_the_ego_arrives_is_no_overrun():
+    sc = straight_scene(5.0, [], stop_lines=[StopLine("sl", 50.0, "TRAFFIC_LIGHT", 0.0, 4.0)])
+    grid = _grid(sc, 0.1)
+    front = 40.0 + 2.0 * grid  # reaches 50 m at t = 5 s, after the release at 4 s
+    assert find_overruns(sc, SceneTracks(sc, grid), grid, front, np.full_like(grid, 2.0), SimConfig()) == []
+
+
+# --- item 5: yield look-ahead ------------------------------------------------------------------
+
+def test_look_ahead_covers_the_stopping_time():
+    assert yield_look_ahead(7.4, 2.0, -3.5, 0.5) == pytest.approx(7.4 / 3.5 + 1.0)
+    assert yield_look_ahead(1.0, 2.0, -3.5, 0.5) == 2.0
+    for v in np.linspace(0, 20, 41):
+        assert yield_look_ahead(v, 2.0, -3.5, 0.5) >= v / 3.5 + 0.5 + 0.5 - 1e-12
+
+
+def _late_crossing(v: float, lead_time: float):
+    """A car crossing from the right at 5 m/s (yaw 90°) that enters the corridor ``lead_time`` s
+    after the moment the unbraked ego front (at ``v`` m/s) would reach its near edge."""
+    t = np.arange(0.0, 20.01, 0.5)
+    s_cross = 60.0  # crossing point centre, m along the path
+    t_reach = (s_cross - 0.9 - EGO.rear_axle_to_front) / v
+    t_enter = t_reach + lead_time
+    y = -(1.5 + 2.25) + 5.0 * (t - t_enter)
+    return straight_scene(v, [car("crosser", t, s_cross, y, yaw=math.pi / 2)])
+
+
+def test_a_late_crossing_car_is_yielded_to(monkeypatch):
+    """Issue item 5 over a sweep of speeds and arrival phases: with the look-ahead tied to the
+    stopping time there is never a contact or overrun; with the old fixed 2 s it is seen 7–15 m
+    ahead at 7.5–10 m/s and the ego cannot stop in several cases."""
+    failures_old = 0
+    for v in (6.5, 7.5, 8.5, 10.0):
+        for lead_time in (-0.4, 0.0, 0.4, 1.0):
+            sc = _late_crossing(v, lead_time)
+            theta = DrivingParams(N=9, Q=1, R=1.68, Q_h=2.75, v_d=v, h_d=2.6)  # TABLE 2, cell 000
+            res = simulate(sc, theta, mpc=QP)
+            assert res.contacts == [] and res.overruns == [], (v, lead_time, res.contacts, res.overruns)
+            with monkeypatch.context() as m:
+                m.setattr(loop, "yield_look_ahead", lambda v_, minimum, u_min, tau: minimum)
+                old = simulate(sc, theta, mpc=QP, cfg=SimConfig(look_ahead=2.0))
+            failures_old += bool(old.contacts or old.overruns)
+    assert failures_old >= 3
