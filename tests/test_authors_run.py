@@ -54,3 +54,28 @@ def test_the_run_takes_the_tags_from_the_shipped_table(authors_run):
     man = json.loads((out / "manifest.json").read_text())
     assert all(not s.get("notes") for s in man["scenes"])
     assert "untagged" not in (out / "report.md").read_text()
+
+
+def test_untagged_and_single_image_scenes_are_reported_by_the_run(tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from vlmmpc.cli import app
+
+    root = tmp_path / "scenes"
+    folder = root / TRUCK
+    folder.mkdir(parents=True)
+    shutil.copy(AUTHORS_DIR / TRUCK / "vehs_trj2.csv", folder / "vehs_trj2.csv")
+    shutil.copy(AUTHORS_DIR / TRUCK / "cam_front" / "frame_00.jpg", folder / "cam_front_data.png")
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["run", "--config", "configs/mpc.yaml", "--out", str(out),
+                                   "--set", "scenes.source=authors", "--set", f"scenes.dataroot={root}",
+                                   "--set", "controllers=[{name: real_world}]"])
+    assert res.exit_code == 0, res.output
+    assert "untagged" in res.stderr and "cam_front_data.png" in res.stderr  # terminal
+    assert "1 scene(s) with data notes" in res.stderr
+    (sc,) = json.loads((out / "manifest.json").read_text())["scenes"]  # manifest
+    assert any(n.startswith("untagged") for n in sc["notes"]) and any("every keyframe" in n for n in sc["notes"])
+    head = "\n".join((out / "report.md").read_text().splitlines()[:6])  # report's first lines
+    assert f"scene `{TRUCK}`: untagged" in head and "cam_front_data.png" in head
