@@ -160,6 +160,7 @@ def test_time_headway_known_values():
     assert min_headway([20.0, 20.0, np.nan, 5.0, 3.0], [10.0, 0.0, 10.0, 0.05, 1.5]) == 2.0
     assert math.isnan(min_headway([np.nan, np.nan], [1.0, 2.0]))
     assert np.isinf(min_headway([5.0], [0.0]))
+    assert min_headway([5.0, -0.4, 2.0], [5.0, 5.0, 5.0]) == 0.0  # reached: 0, never negative
 
 
 def test_ttc_closed_form():

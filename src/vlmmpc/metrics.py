@@ -228,10 +228,11 @@ def time_headway(gap: np.ndarray, v_ego: np.ndarray, *, v_min: float = 0.1) -> n
 
 
 def min_headway(gap: np.ndarray, v_ego: np.ndarray, *, v_min: float = 0.1) -> float:
-    """Minimum of :func:`time_headway` over the samples, s; NaN when no sample has an obstacle,
-    ``inf`` when the ego stood still whenever it had one."""
+    """Minimum of :func:`time_headway` over the samples, s, never below 0 (a gap ≤ 0 — the ego
+    reached the obstacle — is a headway of 0, not a negative number); NaN when no sample has an
+    obstacle, ``inf`` when the ego stood still whenever it had one."""
     h = time_headway(gap, v_ego, v_min=v_min)
-    return float(np.nanmin(h)) if np.any(~np.isnan(h)) else float("nan")
+    return max(float(np.nanmin(h)), 0.0) if np.any(~np.isnan(h)) else float("nan")
 
 
 def ttc(gap: np.ndarray, v_ego: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
