@@ -292,3 +292,27 @@ def test_ctrl_c_during_real_solves_stops_the_loop(backend):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert "finished" not in p.stdout
     assert p.returncode != 0 and "KeyboardInterrupt" in p.stderr, p.stderr[-2000:]
+
+
+@pytest.mark.parametrize("variant", ["two_sided", "one_sided+headway+min_gap"])
+def test_daqp_follows_theta_and_obstacle_changes(variant):
+    """The upper layer changes θ mid-scene and obstacles come and go: DAQP swaps its cached H and
+    constraint matrix (built once per θ) and still matches qpOASES at every step."""
+    rng = np.random.default_rng(3)
+    thetas = [TABLE2, DrivingParams(N=9, Q=1.0, R=0.3, Q_h=4.0, v_d=12.0, h_d=1.2),
+              DrivingParams(N=9, Q=1.0, R=4.0, Q_h=0.5, v_d=3.0, h_d=3.5)]
+    banks = {b: MPCBank(MPCConfig(backend=b, **VARIANTS[variant])) for b in ("daqp", "qpoases")}
+    p = Plant(x=np.array([0.0, 8.0, 0.0]))
+    lead, lead_v, worst = 40.0, 6.0, 0.0
+    for k in range(400):
+        theta = thetas[(k // 25) % 3]
+        lead += lead_v * 0.1
+        lim = None if (k // 60) % 3 == 2 else lead + lead_v * 0.1 * np.arange(1, 10) + rng.normal(0, 0.05)
+        u = {b: bank.control(p.x, theta, lim).u for b, bank in banks.items()}
+        worst = max(worst, abs(u["daqp"] - u["qpoases"]))
+        p.step(u["qpoases"])
+        if lead - p.x[0] < 8.0:  # keep the scene going: the leader jumps ahead
+            lead += 30.0
+    assert all(b.failures == 0 for b in banks.values())
+    assert len(banks["daqp"].get(9)._direct._cache) == 6  # 3 θ × with/without an obstacle
+    assert worst < 1e-8

@@ -6,4 +6,4 @@ base: gap_cost_mpc.yaml
 name: paper_gap_cost_authors
 scenes:
   source: authors
-  dataroot: ../shared/data/authors-example-scenes
+  dataroot: ../../../shared/data/authors-example-scenes   # relative to this file's folder
