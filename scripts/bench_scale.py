@@ -2,13 +2,14 @@
 (serial, process and Ray, 1 and 2 workers), peak memory per worker, and the projected wall time
 for 303 and 850 scenes.
 
-    .venv/bin/python scripts/bench_scale.py [--config configs/mpc.yaml] [--scenes-repeat 4]
+    .venv/bin/python scripts/bench_scale.py [--config configs/mpc.yaml] [--scenes 64]
                                             [--backend qpoases] [--rows serial:1,process:2,...]
 
-Scenes: those of the config (``configs/mpc.yaml``: the 16 synthetic scenes, generated into
-data/synthetic when missing), the list replicated ``--scenes-repeat`` times under new names and
-tokens so that there is enough work to amortise worker start-up. The MPC backend is the
-config's unless ``--backend`` overrides it.
+Scenes: ``--scenes N`` *distinct* synthetic scenes (the default set, then the default mix:
+``vlmmpc synth --scenes N --no-images``), generated once into ``data/synthetic-scale-N`` when
+missing, so that there is enough work to amortise worker start-up and no scene repeats another
+(no cache or identical-work effect). ``--scenes 0`` runs the config's own scenes instead. The
+MPC backend is the config's unless ``--backend`` overrides it.
 
 Every row runs in a fresh Python process of its own (so one row's memory peak, caches or Ray
 session cannot leak into the next), which loads the scenes and then times exactly one
@@ -32,7 +33,6 @@ object-store pages they touched (shared memory); Ray's own daemons are reported 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib.util
 import json
 import os
@@ -214,14 +214,20 @@ def load_run(args) -> tuple:
     from vlmmpc.experiment import RunConfig
 
     sets = [f"mpc.backend={args.backend}"] if args.backend else []
+    if args.scenes:
+        sets += ["scenes.source=synthetic", f"scenes.dataroot=data/synthetic-scale-{args.scenes}",
+                 "scenes.names=[]", f"scenes.synthetic.n_scenes={args.scenes}", "scenes.synthetic.seed=0",
+                 "scenes.synthetic.images=false"]
     cfg = load_config(args.config, RunConfig, sets)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        base = load_configured_scenes(cfg.scenes)
-    scenes = list(base)
-    for k in range(1, args.scenes_repeat):
-        scenes += [dataclasses.replace(s, name=f"{s.name}-r{k}", token=f"{s.token}-r{k}") for s in base]
-    return cfg, base, scenes
+        scenes = list(load_configured_scenes(cfg.scenes))
+    if args.scenes and len(scenes) != args.scenes:
+        raise SystemExit(f"data/synthetic-scale-{args.scenes} holds {len(scenes)} scenes, not "
+                         f"{args.scenes}: delete it to regenerate")
+    if len({s.token for s in scenes}) != len(scenes):
+        raise SystemExit("scene tokens repeat: the benchmark needs distinct scenes")
+    return cfg, scenes, scenes
 
 
 def run_row(args, kind: str, workers: int) -> dict:
@@ -270,7 +276,8 @@ def _fmt(x, nd=1) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", type=Path, default=Path("configs/mpc.yaml"))
-    ap.add_argument("--scenes-repeat", type=int, default=4, help="replicate the scene list K times")
+    ap.add_argument("--scenes", type=int, default=64,
+                    help="distinct synthetic scenes to run (0 = the config's own scenes)")
     ap.add_argument("--backend", choices=("ipopt", "qpoases", "osqp"), default=None,
                     help="override mpc.backend (default: the config's)")
     ap.add_argument("--rows", default=ROWS, help=f"executor:workers list (default {ROWS})")
@@ -278,8 +285,8 @@ def main() -> None:
     ap.add_argument("--_row", help=argparse.SUPPRESS)
     ap.add_argument("--_json", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.scenes_repeat < 1:
-        ap.error("--scenes-repeat must be >= 1")
+    if args.scenes < 0:
+        ap.error("--scenes must be >= 0")
 
     if args._row:  # child: one row, its numbers as JSON
         kind, workers = args._row.split(":")
@@ -295,8 +302,8 @@ def main() -> None:
     load0 = os.getloadavg()
     print(f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs ({facts['cpus_usable']} usable), "
           f"{_fmt(facts['mem_gb'])} GiB RAM, Python {facts['python']}, {facts['platform']}")
-    print(f"config {args.config}, backend {cfg.mpc.backend}, {len(base)} scenes × {args.scenes_repeat} "
-          f"= {len(scenes)} scenes, {n_ctl} controllers each")
+    print(f"config {args.config}, backend {cfg.mpc.backend}, {len(scenes)} distinct scenes, "
+          f"{n_ctl} controllers each")
     print(f"load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}", flush=True)
 
     rows = []
@@ -305,7 +312,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory(prefix="bench_scale_row_") as tmp:
             out = Path(tmp) / "row.json"
             cmd = [sys.executable, str(Path(__file__).resolve()), "--config", str(args.config),
-                   "--scenes-repeat", str(args.scenes_repeat), "--_row", f"{kind}:{workers}", "--_json", str(out)]
+                   "--scenes", str(args.scenes), "--_row", f"{kind}:{workers}", "--_json", str(out)]
             if args.backend:
                 cmd += ["--backend", args.backend]
             t0 = time.perf_counter()
@@ -327,10 +334,10 @@ def main() -> None:
 
     targets = [int(x) for x in args.project.split(",") if x]
     print()
-    print(f"`.venv/bin/python scripts/bench_scale.py --config {args.config} --scenes-repeat {args.scenes_repeat}"
+    print(f"`.venv/bin/python scripts/bench_scale.py --config {args.config} --scenes {args.scenes}"
           + (f" --backend {args.backend}" if args.backend else "") + "`: "
           + f"{facts['cpu_model']}, {facts['cpus_usable']} cores, Python {facts['python']}; MPC baseline "
-          + f"(backend {cfg.mpc.backend}), {len(scenes)} scenes ({len(base)} × {args.scenes_repeat}) × "
+          + f"(backend {cfg.mpc.backend}), {len(scenes)} distinct scenes × "
           + f"{n_ctl} controllers; load average {load0[0]:.2f} before, {load1[0]:.2f} after.")
     print()
     head = ["executor", "workers", "wall (s)", "results/s", "scenes/s", "start-up (s)", "after last result (s)",

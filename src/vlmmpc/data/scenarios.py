@@ -105,6 +105,36 @@ class SynthMix:
     curved: float = 0.3
     default_prefix: bool = True
 
+    @classmethod
+    def from_dict(cls, data: dict | None) -> "SynthMix":
+        """A mix from a mapping (e.g. YAML): ``cells``/``scenarios`` replace the default weights
+        wholesale; ``parking_lot``, ``curved``, ``default_prefix`` as in the class."""
+        data = dict(data or {})
+        bad = set(data) - {"cells", "scenarios", "parking_lot", "curved", "default_prefix"}
+        if bad:
+            raise ValueError(f"unknown mix key(s) {sorted(bad)}: use cells, scenarios, parking_lot, "
+                             f"curved, default_prefix")
+        base = cls()
+        mix = cls(cells={str(k): float(v) for k, v in (data.get("cells") or base.cells).items()},
+                  scenarios={str(k): float(v) for k, v in (data.get("scenarios") or base.scenarios).items()},
+                  parking_lot=float(data.get("parking_lot", base.parking_lot)),
+                  curved=float(data.get("curved", base.curved)),
+                  default_prefix=bool(data.get("default_prefix", base.default_prefix)))
+        mix.validate()
+        return mix
+
+    @staticmethod
+    def parse_weights(text: str) -> dict:
+        """``"rni=2,---=1"`` → ``{"rni": 2.0, "---": 1.0}`` (the CLI's weight lists)."""
+        out = {}
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            key, sep, val = part.partition("=")
+            try:
+                out[key.strip()] = float(val) if sep else 1.0
+            except ValueError:
+                raise ValueError(f"bad weight {part!r}: write key=number") from None
+        return out
+
     def validate(self) -> None:
         """Raise ValueError on unknown keys, negative weights or a cell nothing can fill."""
         bad = set(self.cells) - set(CELL_KEYS.values())
