@@ -124,3 +124,21 @@ def test_large_set_loads_with_the_devkit_and_matches_ground_truth(big, tmp_path)
     assert len(drives) == N_DISK
     names = [sc.name for sc in scenes]
     assert len(set(names)) == N_DISK and not {int(n[-4:]) for n in names} & _CAN_BLACKLIST
+
+
+def test_synth_command_takes_a_mix(tmp_path):
+    from typer.testing import CliRunner
+
+    from vlmmpc.cli import app
+
+    mix = tmp_path / "mix.yaml"
+    mix.write_text("mix:\n  cells: {'r-i': 1}\n  scenarios: {late_crossing: 1, red_light_queue: 1}\n"
+                   "  default_prefix: false\n")
+    res = CliRunner().invoke(app, ["synth", "--out", str(tmp_path / "d"), "--scenes", "4", "--no-images",
+                                   "--mix", str(mix)])
+    assert res.exit_code == 0, res.output
+    truth = json.loads((tmp_path / "d" / GROUND_TRUTH_FILE).read_text())["scenes"]
+    assert Counter(s["scenario"] for s in truth) == {"late_crossing": 2, "red_light_queue": 2}
+    assert all((s["rain"], s["night"], s["intersection"]) == (True, False, True) for s in truth)
+    bad = CliRunner().invoke(app, ["synth", "--out", str(tmp_path / "e"), "--scenes", "4", "--cells", "x=1"])
+    assert bad.exit_code == 2 and "unknown cell key" in bad.output

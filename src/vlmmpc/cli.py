@@ -75,19 +75,49 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log more.
 
 @app.command()
 def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Dataset root to write."),
-          scenes: int = typer.Option(16, "--scenes", min=1, help="Number of scenes (cycles the 8 cells)."),
+          scenes: int = typer.Option(16, "--scenes", min=1, help="Number of scenes (16 = the default set; up to ~860)."),
           seed: int = typer.Option(0, "--seed", help="Seed: same seed, byte-identical output."),
           version: str = typer.Option("v1.0-mini", "--version", help="Table folder name."),
           noise: float = typer.Option(1.0, "--noise", min=0.0, help="Driver/annotation noise scale (0 = none)."),
-          no_images: bool = typer.Option(False, "--no-images", help="Skip the CAM_FRONT JPEGs.")) -> None:
-    """Write a synthetic dataset in the exact nuScenes on-disk format (loads with the real devkit)."""
+          no_images: bool = typer.Option(False, "--no-images", help="Skip the CAM_FRONT JPEGs."),
+          mix: Optional[Path] = typer.Option(None, "--mix", help="YAML with the cell/scenario mix (see README, Data)."),
+          cells: Optional[str] = typer.Option(None, "--cells", help="Cell weights, e.g. '---=1,r--=1,rni=2' (r rain, n night, i intersection)."),
+          kinds: Optional[str] = typer.Option(None, "--scenarios", help="Scenario weights, e.g. 'leader_brake_accel=3,late_crossing=1'."),
+          parking_lots: Optional[float] = typer.Option(None, "--parking-lots", min=0.0, max=1.0, help="Fraction of road scenes beside a parking lot."),
+          curved: Optional[float] = typer.Option(None, "--curved", min=0.0, max=1.0, help="Fraction of road scenes on an S-bend.")) -> None:
+    """Write a synthetic dataset in the exact nuScenes on-disk format (loads with the real devkit).
+
+    The first 16 scenes are the default set (two per rain x night x intersection cell); more are
+    distinct scenes drawn by the mix (default: every cell equally, mostly car following)."""
+    from vlmmpc.data.scenarios import SynthMix
     from vlmmpc.data.synthetic import SynthError, generate
 
+    try:
+        spec: dict = {}
+        if mix is not None:
+            import yaml
+
+            try:
+                spec = yaml.safe_load(mix.read_text()) or {}
+            except (OSError, yaml.YAMLError) as exc:
+                _fail(f"--mix {mix}: {exc}")
+            spec = spec.get("mix", spec) if isinstance(spec, dict) else {}
+        if cells is not None:
+            spec["cells"] = SynthMix.parse_weights(cells)
+        if kinds is not None:
+            spec["scenarios"] = SynthMix.parse_weights(kinds)
+        if parking_lots is not None:
+            spec["parking_lot"] = parking_lots
+        if curved is not None:
+            spec["curved"] = curved
+        the_mix = SynthMix.from_dict(spec)
+    except ValueError as exc:
+        _fail(f"synthetic mix: {exc}")
     try:
         with _progress() as prog:
             task = prog.add_task("synthesising scenes", total=scenes, item="")
             summary = generate(out, n_scenes=scenes, seed=seed, version=version, noise=noise,
-                               images=not no_images,
+                               images=not no_images, mix=the_mix,
                                progress=lambda i, n, name: prog.update(task, completed=i, item=name))
     except SynthError as exc:
         _fail(str(exc))
