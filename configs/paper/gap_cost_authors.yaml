@@ -7,3 +7,4 @@ name: paper_gap_cost_authors
 scenes:
   source: authors
   dataroot: ../../../shared/data/authors-example-scenes   # relative to this file's folder
+  tags_table: ../authors_scenes_tags.csv                  # their tags (the CSV has none): configs/
