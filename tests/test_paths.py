@@ -34,7 +34,7 @@ def test_relative_paths_resolve_from_each_files_folder(tmp_path, monkeypatch):
     child = _write(tmp_path / "b" / "c" / "child.yaml", {
         "base": "../../a/base.yaml", "prompts": "tpl",
         "controllers": [{"name": "real_world"}, {"name": "vlm_mpc", "label": "v2", "vlm": {"model_path": "~/p.gguf"}}],
-        "environment": {"checkpoint": "package:clip.pt"}})
+        "environment": {"checkpoint": "package:clip.pt"}, "vlm": {"cache": "answers.sqlite"}})
     cfg = load_config(child, RunConfig)
     assert cfg.memory == tmp_path / "a" / "mem" / "m.yaml"
     assert cfg.scenes.dataroot == tmp_path / "data" / "set"
@@ -42,6 +42,8 @@ def test_relative_paths_resolve_from_each_files_folder(tmp_path, monkeypatch):
     assert cfg.prompts == tmp_path / "b" / "c" / "tpl"
     assert cfg.controllers[1].vlm["model_path"] == str(Path("~/p.gguf").expanduser())
     assert str(cfg.environment.checkpoint) == "package:clip.pt"  # shipped files are left alone
+    assert cfg.vlm.cache == str(tmp_path / "b" / "c" / "answers.sqlite")
+    assert load_config(child, RunConfig, ["vlm.cache=none"]).vlm.cache == "none"  # a keyword, not a path
     # --set is a command line: relative to the current directory
     cfg = load_config(child, RunConfig, ["memory=other.yaml"])
     assert cfg.memory == Path("other.yaml")

@@ -5,7 +5,8 @@ key by its dotted path, e.g. ``scenes.build.corridor_half_width: Input should be
 number (got 'wide')``.
 
 Paths: every relative path in a config file (each key the schema types as a path, e.g.
-``memory``, ``prompts``, ``scenes.dataroot``) resolves from the folder of the file that sets it
+``memory``, ``prompts``, ``scenes.dataroot``, or marks with ``json_schema_extra={"path_except":
+[keywords]}``, e.g. ``vlm.cache``) resolves from the folder of the file that sets it
 — a ``base:`` file's paths from the base file's folder — so a config reads the same files
 whatever the current directory. ``~`` expands; ``package:NAME`` names a file shipped inside
 the package and stays as it is. Paths given with ``--set`` are relative to the current
@@ -241,6 +242,9 @@ def resolve_config_paths(data: dict, model: type[BaseModel], folder: Path, *, so
             continue
         dotted = f"{_prefix}{key}"
         is_path, section, item = _path_kind(field.annotation)
+        extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
+        if isinstance(value, str) and "path_except" in extra:  # a str that is a path unless a keyword
+            is_path = value not in extra["path_except"]
         if is_path and isinstance(value, str):
             out[key] = _resolve_one(value, folder, dotted, source or folder)
         elif section is not None and isinstance(value, dict):

@@ -124,7 +124,7 @@ class VLMSection(_Model):
     clamp: bool = False
     reasoning: bool = True
     send_image: bool = True
-    cache: str = "default"
+    cache: str = Field("default", json_schema_extra={"path_except": ["default", "none"]})  # a path otherwise
     n_ctx: int = Field(4096, ge=512)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
