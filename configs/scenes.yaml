@@ -10,6 +10,9 @@ scenes:
   use_can_bus: true            # ego speed from CAN bus vehicle_monitor when present
   cache_dir: null              # default: $VLMMPC_CACHE or ~/.cache/vlmmpc
   strict: false                # true: a bad scene is an error instead of a skip with a warning
+  # n_scenes: 16 = the default set (2 scenes per rain x night x intersection cell, each cell with
+  # a moving leader); larger N adds distinct scenes of the default mix (up to ~900; a custom
+  # mix: `vlmmpc synth --scenes N --mix mix.yaml --out DIR`, then point dataroot at DIR)
   synthetic: {n_scenes: 16, seed: 0, noise: 1.0, duration: 20.0, images: true}
   build:                       # SPEC §1 data-layer knobs
     corridor_half_width: 1.5   # m; an object is in the corridor when |d| - w/2 is below it
