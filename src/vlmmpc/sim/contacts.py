@@ -132,8 +132,13 @@ class ContactMonitor:
         self.events: list[Contact] = []
         self._open: dict[str, Contact] = {}
         g = scene.ego
-        self._reach = 0.5 * math.hypot(g.length, g.width)
-        self._obj_reach = 0.5 * np.hypot(tracks.length, tracks.width) if len(tracks) else np.zeros(0)
+        reach = 0.5 * math.hypot(g.length, g.width)
+        obj_reach = 0.5 * np.hypot(tracks.length, tracks.width) if len(tracks) else np.zeros(0)
+        # bounding-circle prefilter, step-major: lateral part precomputed, longitudinal per step
+        self._band = reach + obj_reach + 0.5
+        self._lat = np.ascontiguousarray((tracks.seen & tracks.valid[:, None]
+                                          & (np.abs(tracks.d) < self._band[:, None])).T)
+        self._s = np.ascontiguousarray(tracks.s.T)
 
     def check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
         """Contacts at grid step ``k`` (time ``t``); returns the events that *started* here."""
@@ -142,9 +147,7 @@ class ContactMonitor:
             return []
         g = self.scene.ego
         sc = s_ego + g.rear_axle_to_front - g.length / 2
-        near = (tr.seen[:, k] & tr.valid & (np.abs(tr.s[:, k] - sc) < self._reach + self._obj_reach + 1.0)
-                & (np.abs(tr.d[:, k]) < self._reach + self._obj_reach + 1.0))
-        idx = np.flatnonzero(near)
+        idx = np.flatnonzero(self._lat[k] & (np.abs(self._s[k] - sc) < self._band))
         hits: set[str] = set()
         started: list[Contact] = []
         if len(idx):

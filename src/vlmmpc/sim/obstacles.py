@@ -116,6 +116,31 @@ def yield_look_ahead(v: float, minimum: float, u_min: float, tau: float) -> floa
     return max(float(minimum), float(v) / max(abs(u_min), 1e-6) + float(tau) + LOOK_AHEAD_MARGIN)
 
 
+class _SelectionView:
+    """The ego-independent part of the selection for one corridor width and crossing angle,
+    step-major (arrays (n_steps, n_objects)) so one step is one contiguous row."""
+
+    def __init__(self, tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: float):
+        seen = (tracks.seen & tracks.valid[:, None]).T
+        self.rear = np.ascontiguousarray((tracks.s - tracks.half_par).T)
+        self.front_end = np.ascontiguousarray((tracks.s + tracks.half_par).T)
+        self.inside = np.ascontiguousarray((np.abs(tracks.d) - tracks.half_perp < corridor_half_width).T)
+        self.crossing = np.ascontiguousarray(
+            (np.abs(np.sin(tracks.yaw)) > math.sin(math.radians(crossing_angle_deg))).T)
+        self.seen = np.ascontiguousarray(seen)
+        # what can ever be an obstacle: in the corridor, or crossing (it may be about to enter)
+        self.relevant = np.ascontiguousarray(seen & (self.inside | self.crossing))
+        self.lane = np.ascontiguousarray(seen & self.inside & ~self.crossing)
+
+
+def _view(tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: float) -> _SelectionView:
+    key = (float(corridor_half_width), float(crossing_angle_deg))
+    cache = tracks.__dict__.setdefault("_views", {})
+    if key not in cache:
+        cache[key] = _SelectionView(tracks, *key)
+    return cache[key]
+
+
 def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene: Scene, *,
                      corridor_half_width: float, crossing_yield: bool, crossing_angle_deg: float,
                      look_ahead: float, memory: SelectionMemory | None = None) -> list[ObstacleView]:
@@ -127,28 +152,27 @@ def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene:
     may have ``gap ≤ 0``."""
     out: list[ObstacleView] = []
     if len(tracks):
-        seen = tracks.seen[:, k] & tracks.valid
-        s, d, hp, hq = tracks.s[:, k], tracks.d[:, k], tracks.half_par[:, k], tracks.half_perp[:, k]
-        rear = s - hp
-        inside = np.abs(d) - hq < corridor_half_width
-        crossing = np.abs(np.sin(tracks.yaw[:, k])) > math.sin(math.radians(crossing_angle_deg))
-        ahead = seen & (rear > front)
+        vw = _view(tracks, corridor_half_width, crossing_angle_deg)
+        rear = vw.rear[k]
+        ahead = vw.seen[k] & (rear > front)
+        cand = ahead & vw.relevant[k]
         if memory is not None:
-            behind = seen & inside & ~crossing & (rear <= front)
+            behind = vw.lane[k] & ~ahead
             memory.from_behind |= behind & ~memory.was_ahead
             memory.was_ahead |= ahead
-            reached = behind & memory.was_ahead & ~memory.from_behind & (s + hp > front)
-            ahead = (ahead & ~memory.from_behind) | reached
-        for i in np.flatnonzero(ahead):
+            reached = behind & memory.was_ahead & ~memory.from_behind & (vw.front_end[k] > front)
+            cand = (cand & ~memory.from_behind) | reached
+        for i in np.flatnonzero(cand):
             r = float(rear[i])
-            if crossing[i]:
-                ent = bool(inside[i])
-                if crossing_yield and not ent and d[i] * tracks.ddot[i, k] < 0:  # moving towards the path
-                    fut = d[i] + tracks.ddot[i, k] * np.linspace(0.0, look_ahead, 17)
-                    ent = bool(np.any(np.abs(fut) - hq[i] < corridor_half_width))
+            if vw.crossing[k, i]:
+                ent = bool(vw.inside[k, i])
+                d, dd = tracks.d[i, k], tracks.ddot[i, k]
+                if crossing_yield and not ent and d * dd < 0:  # moving towards the path
+                    fut = d + dd * np.linspace(0.0, look_ahead, 17)
+                    ent = bool(np.any(np.abs(fut) - tracks.half_perp[i, k] < corridor_half_width))
                 if ent:
                     out.append(ObstacleView(tracks.ids[i], "crossing", r, 0.0, r - front))
-            elif inside[i]:
+            else:
                 out.append(ObstacleView(tracks.ids[i], str(tracks.kind[i]), r,
                                         float(max(tracks.v[i, k], 0.0)), r - front))
     for sl in scene.stop_lines:
