@@ -78,4 +78,12 @@ def test_untagged_and_single_image_scenes_are_reported_by_the_run(tmp_path):
     (sc,) = json.loads((out / "manifest.json").read_text())["scenes"]  # manifest
     assert any(n.startswith("untagged") for n in sc["notes"]) and any("every keyframe" in n for n in sc["notes"])
     head = "\n".join((out / "report.md").read_text().splitlines()[:6])  # report's first lines
-    assert f"scene `{TRUCK}`: untagged" in head and "cam_front_data.png" in head
+    assert f"scene `{TRUCK}`: untagged" in head
+    # no controller of this run looks at the camera: the image note stays in the manifest only
+    assert "cam_front_data.png" not in head
+    from vlmmpc.report import headline_lines
+
+    man = json.loads((out / "manifest.json").read_text())
+    man["config"]["controllers"].append({"name": "vlm_mpc"})
+    lines = "\n".join(headline_lines(pd.read_csv(out / "metrics.csv"), out, man))
+    assert "untagged" in lines and "cam_front_data.png" in lines

@@ -226,7 +226,7 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         table.add_row(str(name), str(int(r.scenes)), f"{r.min_pet:.2f}", f"{r.rms_acc:.3f}", str(int(r.collisions)),
                       str(int(r.solver_failures)))
     Console(width=None if sys.stdout.isatty() else 150).print(table)
-    failed = _end_of_run_warnings(df, out_dir, scenes_)
+    failed = _end_of_run_warnings(df, out_dir, scenes_, cfg)
     console.print(f"report: {out_dir / 'report.md'}")
     if strict and failed:
         console.print(f"[bold red]--strict:[/] every upper-layer call of {', '.join(failed)} failed; exiting with "
@@ -234,11 +234,11 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         raise typer.Exit(code=1)
 
 
-def _end_of_run_warnings(df, out_dir: Path, scenes_) -> list[str]:
+def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
     """Say loudly which controllers' upper layer failed (every call: their results equal the
     fallback's) and which scenes have data problems; returns the controllers whose every call
     failed."""
-    from vlmmpc.report import scene_notes, upper_layer_failures
+    from vlmmpc.report import IMAGE_CONTROLLERS, relevant_notes, scene_notes, upper_layer_failures
 
     all_failed = []
     for f in upper_layer_failures(df, out_dir):
@@ -253,7 +253,8 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_) -> list[str]:
             console.print(f"[yellow]warning:[/] {f['controller']}: {f['n_failed']} of {f['n_calls']} upper-layer "
                           f"calls failed ({f['n_transport']} transport errors); the θ in force was kept.{err}",
                           highlight=False, soft_wrap=True)
-    noted = [s.name for s in scenes_ if scene_notes(s)]
+    uses_images = any(c.name in IMAGE_CONTROLLERS for c in cfg.controllers)
+    noted = [s.name for s in scenes_ if relevant_notes(scene_notes(s), uses_images=uses_images)]
     if noted:
         console.print(f"[yellow]data:[/] {len(noted)} scene(s) with data notes (untagged, no image, ...): "
                       f"{', '.join(noted[:10])}{' ...' if len(noted) > 10 else ''} — see the report's first lines",

@@ -24,6 +24,21 @@ def scene_notes(scene: Scene) -> list[str]:
     return notes
 
 
+#: Controller kinds that look at the camera frame (the image and E_t): for runs without them a
+#: scene's image notes are not news (they stay in the manifest).
+IMAGE_CONTROLLERS = ("vlm_mpc", "vlm_mpc_no_memory", "vlm_mpc_no_env")
+
+
+def _is_image_note(note: str) -> bool:
+    return "camera image" in note or "cam_front" in note
+
+
+def relevant_notes(notes: list[str], *, uses_images: bool) -> list[str]:
+    """The notes worth a line at the end of a run and at the top of its report: all of them
+    when a controller uses the camera frame, else those not about images."""
+    return [n for n in notes if uses_images or not _is_image_note(n)]
+
+
 def scene_summary(scene: Scene) -> dict:
     """One row of ``vlmmpc scenes``: tags, duration, leaders, stop lines, images."""
     return {
@@ -267,7 +282,9 @@ def headline_lines(df, out: Path, manifest: dict) -> list[str]:
         else:
             lines.append(f"> `{f['controller']}`: {f['n_failed']} of {f['n_calls']} upper-layer calls failed "
                          f"({f['n_transport']} transport errors); the θ in force was kept for them.{err}")
-    noted = [(sc.get("name", "?"), n) for sc in manifest.get("scenes") or [] for n in sc.get("notes") or []]
+    uses_images = any(k in IMAGE_CONTROLLERS for k in controller_kinds(manifest).values())
+    noted = [(sc.get("name", "?"), n) for sc in manifest.get("scenes") or []
+             for n in relevant_notes(sc.get("notes") or [], uses_images=uses_images)]
     for name, note in noted:
         lines.append(f"> **Data**: scene `{name}`: {note}")
     return lines + [""] if lines else []
