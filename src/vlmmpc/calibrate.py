@@ -112,7 +112,7 @@ class BuildMemoryConfig(_Model):
         return MPCConfig(dt=self.sim.dt, front_offset=self.scenes.ego.rear_axle_to_front, **self.mpc.model_dump())
 
     def sim_config(self) -> SimConfig:
-        return SimConfig(corridor_half_width=self.scenes.build.corridor_half_width, **self.sim.model_dump())
+        return self.sim.to_config(self.scenes.build.corridor_half_width)
 
     def config_hash(self) -> str:
         import hashlib

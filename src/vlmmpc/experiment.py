@@ -33,6 +33,7 @@ from vlmmpc.data.sources import load_configured_scenes
 from vlmmpc.fileio import atomic_write, atomic_write_text
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
 from vlmmpc.sim import SimConfig, SimResult
+from vlmmpc.sim.agents import IDMParams
 from vlmmpc.types import Scene
 
 
@@ -73,6 +74,29 @@ class SimSection(_Model):
     crossing_yield: bool = True
     look_ahead: float = Field(2.0, ge=0)
     stop_on_collision: bool = False
+    agents: Literal["replay", "idm"] = "replay"
+    idm: "IDMSection" = Field(default_factory=lambda: IDMSection())
+
+    def to_config(self, corridor_half_width: float) -> SimConfig:
+        """The simulator's :class:`~vlmmpc.sim.SimConfig` (the corridor comes from ``scenes.build``)."""
+        d = self.model_dump()
+        return SimConfig(corridor_half_width=corridor_half_width, **{**d, "idm": IDMParams(**d["idm"])})
+
+
+class IDMSection(_Model):
+    """Reactive lane vehicles under ``sim.agents: idm`` (:mod:`vlmmpc.sim.agents`; IDM values of
+    Treiber et al. 2000): accelerations in m/s², ``T`` in s, ``s0`` in m."""
+
+    a: float = Field(1.0, gt=0)
+    b: float = Field(1.5, gt=0)
+    T: float = Field(1.5, ge=0)
+    s0: float = Field(2.0, ge=0)
+    b_max: float = Field(8.0, gt=0)
+    k_s: float = Field(0.25, ge=0)
+    k_v: float = Field(1.0, ge=0)
+
+
+SimSection.model_rebuild()
 
 
 class ExecutorSection(_Model):
@@ -247,8 +271,7 @@ class RunConfig(_Model):
                          **self.mpc_for(spec).model_dump())
 
     def sim_config(self) -> SimConfig:
-        return SimConfig(corridor_half_width=self.scenes.build.corridor_half_width,
-                         **self.sim.model_dump())
+        return self.sim.to_config(self.scenes.build.corridor_half_width)
 
     def config_hash(self) -> str:
         blob = self.model_dump_json(exclude={"out_dir", "executor"})

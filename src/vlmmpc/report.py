@@ -192,9 +192,11 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
         lines += [f"> **Incomplete run**: {incomplete} scene × controller results are missing; "
                   f"re-run the same `vlmmpc run` command to finish it.", ""]
     lines += ["## Summary", "",
-              f"- collisions: **{n_coll}**" + (" — " + ", ".join(
-                  f"{r.scene_name} ({r.controller}, t={r.collision_time:.1f} s)"
+              f"- collisions (at fault, oriented boxes): **{n_coll}**" + (" — " + ", ".join(
+                  f"{r.scene_name} ({r.controller}, t={r.collision_time:.1f} s, "
+                  f"{getattr(r, 'collision_class', '') or 'contact'})"
                   for r in df[df.collision].itertuples()) if n_coll else ""),
+              _contact_line(df, manifest),
               f"- MPC solver failures (fallbacks used): {int(df['solver_failures'].sum())}",
               _overrun_line(df),
               "- PET here is the car-following post-encroachment time (SPEC §7); `pet_paper` in "
@@ -288,6 +290,25 @@ def headline_lines(df, out: Path, manifest: dict) -> list[str]:
     for name, note in noted:
         lines.append(f"> **Data**: scene `{name}`: {note}")
     return lines + [""] if lines else []
+
+
+def _contact_line(df, manifest: dict) -> str:
+    """Summary lines: contacts that were not the ego's fault, and which traffic model ran."""
+    agents = (manifest.get("config") or {}).get("sim", {}).get("agents", "replay")
+    mode = ("- other traffic: **replayed from the log** (`sim.agents: replay`): it cannot react, so a "
+            "follower may drive into a slower ego — such contacts are not the ego's collisions"
+            if agents == "replay" else
+            "- other traffic: vehicles in the ego's lane are **reactive IDM agents** (`sim.agents: idm`); "
+            "the rest is replayed from the log")
+    if "contacts_not_at_fault" not in df:
+        return mode
+    n = df["contacts_not_at_fault"].fillna(0).astype(int)
+    hit = df[n > 0]
+    text = f"- contacts not at fault (hit from behind or the side, or while stopped): **{int(n.sum())}**"
+    if len(hit):
+        text += " — " + ", ".join(f"{r.scene_name} ({r.controller}, {r.contact_not_at_fault_class})"
+                                  for r in hit.itertuples())
+    return mode + "\n" + text
 
 
 def _overrun_line(df) -> str:

@@ -138,7 +138,7 @@ class ContactMonitor:
         self._band = reach + obj_reach + 0.5
         self._lat = np.ascontiguousarray((tracks.seen & tracks.valid[:, None]
                                           & (np.abs(tracks.d) < self._band[:, None])).T)
-        self._s = np.ascontiguousarray(tracks.s.T)
+        self._s = tracks.s_major  # shared: reactive agents move objects during a run
 
     def check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
         """Contacts at grid step ``k`` (time ``t``); returns the events that *started* here."""

@@ -26,6 +26,7 @@ import pandas as pd
 from vlmmpc.control.mpc import ControlOutput, MPCBank, MPCConfig
 from vlmmpc.control.plant import Plant
 from vlmmpc.metrics import line_crossings
+from vlmmpc.sim.agents import IDMAgents, IDMParams
 from vlmmpc.sim.contacts import ContactMonitor
 from vlmmpc.sim.obstacles import ObstacleView, SceneTracks, SelectionMemory, prediction_limit, select_obstacles, yield_look_ahead
 from vlmmpc.types import DrivingParams, Scene
@@ -36,7 +37,8 @@ class SimConfig:
     """Closed-loop settings. Times in s, distances in m, angles in degrees. ``look_ahead`` is
     the *minimum* crossing-traffic look-ahead: the one used is never shorter than the ego's
     stopping time (:func:`~vlmmpc.sim.obstacles.yield_look_ahead`). ``stop_on_collision`` ends
-    the run at the first at-fault contact."""
+    the run at the first at-fault contact. ``agents``: ``replay`` (other road users from the
+    log) or ``idm`` (the vehicles in the ego's lane react, :mod:`vlmmpc.sim.agents`)."""
 
     dt: float = 0.1
     upper_dt: float = 5.0
@@ -47,6 +49,8 @@ class SimConfig:
     crossing_angle_deg: float = 45.0
     look_ahead: float = 2.0
     stop_on_collision: bool = False
+    agents: Literal["replay", "idm"] = "replay"
+    idm: IDMParams = field(default_factory=IDMParams)
 
 
 @dataclass
@@ -114,6 +118,7 @@ class SimResult:
     wall_time: float
     contacts: list[dict] = field(default_factory=list)
     overruns: list[dict] = field(default_factory=list)
+    agents: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
 def _leader_segments(t: np.ndarray, ids: list[str], kinds: list[str],
@@ -151,8 +156,10 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     bank.reset()
     policy = policy or FixedParamsPolicy()
     grid = _grid(scene, cfg.dt)
-    if tracks is None or tracks.s.shape[1:] != (len(grid),):
-        tracks = SceneTracks(scene, grid)
+    if tracks is None or tracks.s.shape[1:] != (len(grid),) or cfg.agents == "idm":
+        tracks = SceneTracks(scene, grid)  # reactive agents write into the run's own tracks
+    agents = (IDMAgents(scene, tracks, cfg.idm, corridor_half_width=cfg.corridor_half_width,
+                        crossing_angle_deg=cfg.crossing_angle_deg) if cfg.agents == "idm" else None)
     plant = Plant(tau=mpc.tau, dt=cfg.dt, x=np.array([scene.ego_s[0], scene.ego_v[0], scene.ego_a[0]]))
     theta = memory_theta.validated(mpc.v_max)
     if policy.update_interval is None:
@@ -240,6 +247,8 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         if on_step is not None:
             on_step(k, n)
         if k < n - 1:
+            if agents is not None:
+                agents.step(k, front, v, cfg.dt)
             plant.step(out.u)
     m = last + 1
     traj = pd.DataFrame({"t": grid[:m], **{c: cols[c][:m] for c in ("s", "v", "a", "u")},
@@ -256,7 +265,8 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
                      wall_time=time.perf_counter() - wall0,
                      contacts=[e.as_dict() for e in contacts.events],
                      overruns=find_overruns(scene, tracks, grid[:m], traj["front_s"].to_numpy(),
-                                            traj["v"].to_numpy(), cfg))
+                                            traj["v"].to_numpy(), cfg),
+                     agents=agents.trajectories() if agents is not None else {})
 
 
 def obstacles_at(tracks: SceneTracks, k: int, t: float, front: float, v: float, scene: Scene,

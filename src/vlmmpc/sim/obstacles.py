@@ -90,9 +90,24 @@ class SceneTracks:
         else:
             self.yaw_global = np.zeros((0, m))
         self.valid = self.kind != "other"
+        self._path = scene.path
+        #: ``s`` step-major (n_steps, n_objects), kept equal to ``s`` by :meth:`set_state`
+        self.s_major = np.ascontiguousarray(self.s.T)
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def set_state(self, i: int, k: int, s: float, v: float) -> None:
+        """Move object ``i`` at step ``k`` to along-path position ``s`` (m) with speed ``v`` (m/s),
+        keeping its logged lateral offset and relative heading (reactive agents)."""
+        self.s[i, k] = self.s_major[k, i] = s
+        self.v[i, k] = v
+        head = float(self._path.heading_at(s)[0])
+        xy = self._path.point_at(s)[0]
+        d = self.d[i, k]
+        self.x[i, k] = xy[0] - d * math.sin(head)
+        self.y[i, k] = xy[1] + d * math.cos(head)
+        self.yaw_global[i, k] = self.yaw[i, k] + head
 
 
 @dataclass
@@ -122,8 +137,8 @@ class _SelectionView:
 
     def __init__(self, tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: float):
         seen = (tracks.seen & tracks.valid[:, None]).T
-        self.rear = np.ascontiguousarray((tracks.s - tracks.half_par).T)
-        self.front_end = np.ascontiguousarray((tracks.s + tracks.half_par).T)
+        self.s = tracks.s_major  # shared: reactive agents move objects during a run
+        self.half_par = np.ascontiguousarray(tracks.half_par.T)
         self.inside = np.ascontiguousarray((np.abs(tracks.d) - tracks.half_perp < corridor_half_width).T)
         self.crossing = np.ascontiguousarray(
             (np.abs(np.sin(tracks.yaw)) > math.sin(math.radians(crossing_angle_deg))).T)
@@ -153,14 +168,14 @@ def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene:
     out: list[ObstacleView] = []
     if len(tracks):
         vw = _view(tracks, corridor_half_width, crossing_angle_deg)
-        rear = vw.rear[k]
+        rear = vw.s[k] - vw.half_par[k]
         ahead = vw.seen[k] & (rear > front)
         cand = ahead & vw.relevant[k]
         if memory is not None:
             behind = vw.lane[k] & ~ahead
             memory.from_behind |= behind & ~memory.was_ahead
             memory.was_ahead |= ahead
-            reached = behind & memory.was_ahead & ~memory.from_behind & (vw.front_end[k] > front)
+            reached = behind & memory.was_ahead & ~memory.from_behind & (vw.s[k] + vw.half_par[k] > front)
             cand = (cand & ~memory.from_behind) | reached
         for i in np.flatnonzero(cand):
             r = float(rear[i])
