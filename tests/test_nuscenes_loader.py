@@ -60,7 +60,7 @@ def test_truncated_json_names_the_file(copy3, cache_dir):
 def test_empty_map_table_and_missing_map_png(copy3, cache_dir):
     maps = _table(copy3, "map")
     _write_table(copy3, "map", [])
-    with pytest.raises(TableError, match="inconsistent"):
+    with pytest.raises(TableError, match=r"log\.json record .* is in no map's log_tokens in .*map\.json"):
         load_scenes(copy3, cache_dir=cache_dir)
     _write_table(copy3, "map", maps)
     (copy3 / maps[0]["filename"]).unlink()

@@ -107,7 +107,69 @@ def _bad_structure(table: str, rows, path: Path) -> str | None:
     return None
 
 
+# What the devkit's indexing and this loader read of each table: field → a type, or the table a
+# token refers to ("[log]": a list of such tokens). Checked only when the devkit fails, to name
+# the table, the record and the field instead of its bare KeyError/TypeError.
+_STR, _INT, _BOOL = str, int, bool
+SCHEMA: dict[str, dict[str, object]] = {
+    "category": {"name": _STR},
+    "attribute": {"name": _STR},
+    "visibility": {},
+    "instance": {"category_token": "category"},
+    "sensor": {"channel": _STR, "modality": _STR},
+    "calibrated_sensor": {"sensor_token": "sensor"},
+    "ego_pose": {"translation": 3, "rotation": 4, "timestamp": _INT},
+    "log": {"location": _STR},
+    "scene": {"name": _STR, "description": _STR, "log_token": "log", "first_sample_token": "sample"},
+    "sample": {"timestamp": _INT, "scene_token": "scene", "prev": _STR, "next": _STR},
+    "sample_data": {"sample_token": "sample", "ego_pose_token": "ego_pose",
+                    "calibrated_sensor_token": "calibrated_sensor", "filename": _STR, "is_key_frame": _BOOL},
+    "sample_annotation": {"sample_token": "sample", "instance_token": "instance", "category_name": None,
+                          "translation": 3, "size": 3, "rotation": 4},
+    "map": {"log_tokens": "[log]", "filename": _STR},
+}
+
+
+def _schema_problem(vdir: Path, tables: dict[str, list]) -> str | None:
+    """The first record of ``tables`` (name → rows) that breaks :data:`SCHEMA`, described."""
+    tokens = {t: {r["token"] for r in rows} for t, rows in tables.items()}
+    for t, rows in tables.items():
+        for rec in rows:
+            where = f"{vdir / (t + '.json')} record {rec['token']!r}"
+            for field, kind in SCHEMA.get(t, {}).items():
+                if kind is None:  # optional (the devkit adds it)
+                    continue
+                if field not in rec:
+                    return f"{where} has no field {field!r}"
+                v = rec[field]
+                if isinstance(kind, int) and not isinstance(kind, bool) and kind in (3, 4):
+                    ok = isinstance(v, list) and len(v) >= kind and all(
+                        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v[:kind])
+                    if not ok:
+                        return f"{where}: field {field!r} is {v!r}, expected a list of {kind} numbers"
+                elif isinstance(kind, type):
+                    if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
+                        return f"{where}: field {field!r} is {v!r}, expected {_kind_name(kind)}"
+                elif isinstance(kind, str):
+                    ref = kind.strip("[]")
+                    vals = v if kind.startswith("[") and isinstance(v, list) else [v]
+                    if kind.startswith("[") and not isinstance(v, list):
+                        return f"{where}: field {field!r} is {v!r}, expected a list of {ref} tokens"
+                    for x in vals:
+                        if not isinstance(x, str) or (ref in tokens and x not in tokens[ref]):
+                            return (f"{where}: field {field!r} refers to {x!r}, which is not a record of "
+                                    f"{vdir / (ref + '.json')}")
+    if "map" in tables and "log" in tables:  # the devkit gives every log the map that lists it
+        mapped = {x for m in tables["map"] for x in m.get("log_tokens") or []}
+        unmapped = [r["token"] for r in tables["log"] if r["token"] not in mapped]
+        if unmapped:
+            return (f"{vdir / 'log.json'} record {unmapped[0]!r} is in no map's log_tokens in "
+                    f"{vdir / 'map.json'}")
+    return None
+
+
 def _find_bad_table(vdir: Path) -> str:
+    tables = {}
     for t in TABLES:
         p = vdir / f"{t}.json"
         try:
@@ -118,7 +180,8 @@ def _find_bad_table(vdir: Path) -> str:
         why = _bad_structure(t, rows, p)
         if why:
             return why
-    return f"a table under {vdir} is inconsistent"
+        tables[t] = rows
+    return _schema_problem(vdir, tables) or f"a table under {vdir} is inconsistent"
 
 
 def open_devkit(dataroot: Path, version: str, *, verbose: bool = False):
@@ -142,11 +205,11 @@ def open_devkit(dataroot: Path, version: str, *, verbose: bool = False):
     except AssertionError as exc:
         raise TableError(f"nuScenes devkit rejected {dataroot}: {exc} — a file listed in "
                          f"map.json or a lidarseg/panoptic folder is missing") from exc
-    except (KeyError, IndexError, TypeError, AttributeError, ValueError) as exc:
+    except Exception as exc:  # KeyError, TypeError... and the devkit's bare Exception
         why = _find_bad_table(vdir)
         if why.startswith("a table under"):
-            why = (f"tables under {vdir} are inconsistent (a record refers to a missing "
-                   f"token or field {exc}) — check that all 13 tables come from the same release")
+            why = (f"tables under {vdir} are inconsistent (the devkit failed with {type(exc).__name__}: "
+                   f"{exc}) — check that all 13 tables come from the same release")
         else:
             why += f" — {_table_fix(dataroot)}"
         raise TableError(why) from exc
@@ -154,6 +217,9 @@ def open_devkit(dataroot: Path, version: str, *, verbose: bool = False):
         why = _bad_structure(t, getattr(nusc, t, None), vdir / f"{t}.json")
         if why:
             raise TableError(f"{why} — {_table_fix(dataroot)}")
+    why = _schema_problem(vdir, {"scene": nusc.scene, "log": nusc.log})  # small; read for every scene
+    if why:
+        raise TableError(f"{why} — {_table_fix(dataroot)}")
     return nusc
 
 
@@ -177,6 +243,10 @@ class _Records:
             raise TableError(f"{self.vdir / (table + '.json')} has no record {token!r} (referred to by "
                              f"{referrer}) — the tables do not come from one release; "
                              f"{self.fix}") from None
+
+    def ref(self, table: str, rec: dict, key: str) -> str:
+        """``sample_data.json record 'tok', field ego_pose_token``: who refers to a record."""
+        return f"{table}.json record {rec.get('token', '?')!r}, field {key}"
 
     def field(self, table: str, rec: dict, key: str, kind: type | tuple = object):
         if key not in rec:
@@ -317,8 +387,11 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
              extend_with_lanes: bool = True) -> Scene:
     db = _Records(nusc, dataroot)
     name = db.field("scene", scene_rec, "name", str)
-    log_rec = db.get("log", db.field("scene", scene_rec, "log_token", str), f"scene {name}")
+    log_rec = db.get("log", db.field("scene", scene_rec, "log_token", str), db.ref("scene", scene_rec, "log_token"))
     location = db.field("log", log_rec, "location", str)
+    if location not in MAP_LOCATIONS:
+        raise TableError(f"{db.vdir / 'log.json'} record {log_rec['token']!r}: location {location!r} is not a "
+                         f"nuScenes map ({', '.join(MAP_LOCATIONS)}) — {db.fix}")
     db.field("scene", scene_rec, "description", str)
     samples = []
     tok = db.field("scene", scene_rec, "first_sample_token", str)
@@ -328,7 +401,8 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
             raise TableError(f"{db.vdir / 'sample.json'}: the samples of {name} form a loop at "
                              f"{tok!r} — {db.fix}")
         seen.add(tok)
-        s = db.get("sample", tok, f"scene {name}" if not samples else f"sample {samples[-1]['token']!r}.next")
+        s = db.get("sample", tok, db.ref("scene", scene_rec, "first_sample_token") if not samples
+                   else db.ref("sample", samples[-1], "next"))
         samples.append(s)
         tok = db.field("sample", s, "next", str)
     if not samples:
@@ -341,9 +415,9 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         if "LIDAR_TOP" not in data:
             raise SceneDataError(f"{name}: sample {s['token']} has no LIDAR_TOP keyframe "
                                  f"(ego poses come from it; sample_data.json is incomplete)")
-        sd = db.get("sample_data", data["LIDAR_TOP"], f"sample {s['token']!r}.data.LIDAR_TOP")
+        sd = db.get("sample_data", data["LIDAR_TOP"], db.ref("sample", s, "data.LIDAR_TOP"))
         pose = db.get("ego_pose", db.field("sample_data", sd, "ego_pose_token", str),
-                      f"sample_data {sd['token']!r}.ego_pose_token")
+                      db.ref("sample_data", sd, "ego_pose_token"))
         ts.append(db.field("sample", s, "timestamp", int))
         px, py, _ = db.numbers("ego_pose", pose, "translation", 3)
         ex.append(px)
@@ -352,13 +426,13 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         cam = data.get("CAM_FRONT")
         if cam is not None:
             n_cam += 1
-            cam_sd = db.get("sample_data", cam, f"sample {s['token']!r}.data.CAM_FRONT")
+            cam_sd = db.get("sample_data", cam, db.ref("sample", s, "data.CAM_FRONT"))
             path = Path(dataroot) / db.field("sample_data", cam_sd, "filename", str)
             images.append(str(path) if path.is_file() else None)
         else:
             images.append(None)
         for ann_tok in db.field("sample", s, "anns", list):
-            ann = db.get("sample_annotation", ann_tok, f"sample {s['token']!r}.anns")
+            ann = db.get("sample_annotation", ann_tok, db.ref("sample", s, "anns"))
             cat = db.field("sample_annotation", ann, "category_name", str)
             if not cat.startswith(OBJECT_PREFIXES):
                 continue
