@@ -92,13 +92,15 @@ def prompt_and_env_costs(cfg, scenes) -> tuple[list, dict]:
     return prompts, results
 
 
-def embedded_latency(cfg, prompts, n_warm: int) -> dict:
+def embedded_latency(cfg, prompts, n_warm: int, threads: int | None = None, prefix_reuse: bool | None = None) -> dict:
     from vlmmpc.vlm.base import VLMRequest, theta_schema
     from vlmmpc.vlm.llamacpp import LlamaCppClient
 
     v = cfg.vlm
     schema = theta_schema(cfg.mpc.v_max, reasoning=v.reasoning)
-    client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed)
+    client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed, n_threads=threads or v.threads,
+                            prefix_reuse=v.prefix_reuse if prefix_reuse is None else prefix_reuse, slots=v.slots,
+                            mmproj=v.mmproj, timeout_s=v.timeout_s)
     reqs = [VLMRequest(system=s, user=u, json_schema=schema, temperature=v.temperature, seed=v.seed,
                        max_tokens=v.max_tokens) for s, u in prompts]
     t0 = time.perf_counter()
@@ -111,7 +113,8 @@ def embedded_latency(cfg, prompts, n_warm: int) -> dict:
         toks.append(resp.completion_tokens or 0)
         ptoks.append(resp.prompt_tokens or 0)
     return {"model": client.model, "first_call_s": first_wall, "first_call_tokens": first.completion_tokens,
-            "warm_s": warm, "completion_tokens": toks, "prompt_tokens": ptoks}
+            "warm_s": warm, "completion_tokens": toks, "prompt_tokens": ptoks, "threads": client.n_threads,
+            "prefix_reuse": client.prefix_reuse}
 
 
 def cached_rerun(cfg, scenes, out: Path) -> dict:

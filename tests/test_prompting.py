@@ -174,9 +174,10 @@ def test_reasoning_switch_drops_the_field_from_format_and_schemas():
     with_r = PromptGenerator().initial(MEM, Env(), State())
     without = PromptGenerator(reasoning=False).initial(MEM, Env(), State())
     assert '"reasoning"' in with_r.user and '"reasoning"' not in without.user
-    fmt = without.user.strip().splitlines()[-1]
+    fmt = next(line for line in without.user.splitlines() if line.startswith("{"))
     assert fmt.startswith('{"N": <integer 5-30>') and fmt.endswith("}")
-    act = PromptGenerator(reasoning=False).action(MEM, Env(), State()).user.strip().splitlines()[-1]
+    act = next(line for line in PromptGenerator(reasoning=False).action(MEM, Env(), State()).user.splitlines()
+               if line.startswith("{"))
     assert act.startswith('{"s": [') and '"reasoning"' not in act
     assert "reasoning" in theta_schema()["properties"] and "reasoning" not in theta_schema(reasoning=False)["properties"]
     assert "reasoning" not in plan_schema(reasoning=False)["properties"]
@@ -185,3 +186,20 @@ def test_reasoning_switch_drops_the_field_from_format_and_schemas():
     assert parse_theta(json.dumps(MEM.as_dict())) == MEM
     import pickle
     assert pickle.loads(pickle.dumps(PromptGenerator(reasoning=False))).reasoning is False
+
+
+def test_fixed_text_comes_first_for_prefix_reuse():
+    """The instructions and answer format (the same for every call) open the user message and
+    the per-call part (time, E_t, S_t, θ_prev) closes it, so llama.cpp re-evaluates only the end."""
+    gen = PromptGenerator()
+    a = gen.initial(MEM, Env(), State())
+    b = gen.update(Env(), State(), MEM)
+    cot = gen._render("cot.j2", gen._common(State(), Env(), None)).strip()
+    assert a.user.startswith(cot) and b.user.startswith(cot) and a.system == b.system
+    for p in (a, b):
+        assert p.user.index("Scene state at t") > p.user.index("Answer format")
+        assert p.user.rstrip().endswith("Reply with the JSON object for this situation.")
+    assert a.user.index("first decision") < a.user.index("Reference memory") < a.user.index("Scene state at t")
+    assert b.user.index("Environment description") < b.user.index("Parameters in force") < b.user.index("Scene state at t")
+    act = gen.action(MEM, Env(), State()).user
+    assert act.index("Answer format") < act.index("Reference memory") < act.index("Scene state at t")

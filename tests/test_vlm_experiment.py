@@ -79,7 +79,7 @@ def test_a_red_light_overrun_is_counted_and_reported(synth_root, tmp_path, monke
 
 
 def test_embedded_llamacpp_backend_answers_json():
-    pytest.importorskip("llama_cpp")
+    pytest.importorskip("xllamacpp")
     from vlmmpc.vlm.base import THETA_SCHEMA, VLMRequest
     from vlmmpc.vlm.llamacpp import LlamaCppClient
 

@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Literal
@@ -132,7 +132,11 @@ class VLMSection(_Model):
     seed by default. ``clamp``: move out-of-range values to the nearest bound instead of
     re-asking. ``reasoning``: ask for a short ``"reasoning"`` string before the numbers (off for
     small models, which ramble in it to ``max_tokens``). ``cache``: SQLite response cache (``default`` = under $VLMMPC_CACHE or
-    ~/.cache/vlmmpc; ``none`` to disable)."""
+    ~/.cache/vlmmpc; ``none`` to disable). llamacpp only: ``mmproj`` (a vision GGUF's projector:
+    the image is sent only then), ``threads`` (default: the cores divided among the executor's
+    workers), ``prefix_reuse`` (llama.cpp's ``cache_prompt``) over ``slots`` slots.
+    ``fixed_latency_s``: this model's response time under ``sim.latency: fixed`` (default
+    ``sim.fixed_latency``)."""
 
     backend: Literal["llamacpp", "openai", "ollama", "hf"] = "llamacpp"
     model: str = ""
@@ -150,6 +154,11 @@ class VLMSection(_Model):
     send_image: bool = True
     cache: str = Field("default", json_schema_extra={"path_except": ["default", "none"]})  # a path otherwise
     n_ctx: int = Field(4096, ge=512)
+    mmproj: Path | None = None
+    threads: int | None = Field(None, ge=1)
+    prefix_reuse: bool = True
+    slots: int = Field(2, ge=1)
+    fixed_latency_s: float | None = Field(None, ge=0)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
 
@@ -305,8 +314,10 @@ def build_controllers(cfg: RunConfig, *, memory: ReferenceMemory | None = None,
         else:
             if upper is None:
                 upper = UpperLayerFactory(cfg)
-            policy = upper.policy(spec.name, spec.key, memory, cfg.vlm_for(spec))
-            out[spec.key] = UpperLayerMPC(memory=memory, policy=policy, mpc=mpc, sim=sim, name=spec.key)
+            v = cfg.vlm_for(spec)
+            policy = upper.policy(spec.name, spec.key, memory, v)
+            sim_c = sim if v.fixed_latency_s is None else replace(sim, fixed_latency=v.fixed_latency_s)
+            out[spec.key] = UpperLayerMPC(memory=memory, policy=policy, mpc=mpc, sim=sim_c, name=spec.key)
     return out
 
 
@@ -330,8 +341,12 @@ class UpperLayerFactory:
 
     def client_for(self, v: VLMSection):
         """The client of a ``vlm`` section, built on first use and then shared."""
-        key = v.model_dump_json()
+        key = v.model_dump_json(exclude={"fixed_latency_s"})  # one model, whatever its fixed latency
         if key not in self._clients:
+            if v.backend == "llamacpp" and v.threads is None:  # the cores the executor gives a worker
+                from vlmmpc.vlm.llamacpp import default_threads
+
+                v = v.model_copy(update={"threads": default_threads(executor_slots(self.cfg))})
             self._clients[key] = make_client(v)
         return self._clients[key]
 
@@ -342,7 +357,7 @@ class UpperLayerFactory:
 
     @client.setter
     def client(self, value) -> None:
-        self._clients[self.cfg.vlm.model_dump_json()] = value
+        self._clients[self.cfg.vlm.model_dump_json(exclude={"fixed_latency_s"})] = value
 
     def new_scene(self) -> None:
         """Forget what the clients carry from one scene to the next (``reset_state()``, e.g.
@@ -383,7 +398,9 @@ def make_client(v: VLMSection):
     if v.backend == "llamacpp":
         from vlmmpc.vlm.llamacpp import LlamaCppClient
 
-        client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed)
+        client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed, mmproj=v.mmproj,
+                                n_threads=v.threads, prefix_reuse=v.prefix_reuse,
+                                slots=v.slots, timeout_s=v.timeout_s)
     elif v.backend == "openai":
         from vlmmpc.vlm.openai_compat import OpenAICompatClient
 

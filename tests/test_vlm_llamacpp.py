@@ -1,0 +1,208 @@
+"""The embedded ``llamacpp`` backend on xllamacpp: options, errors, and the packaged SmolLM2.
+
+The option and error tests need neither xllamacpp nor the model; the others skip without them.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pickle
+
+import pytest
+
+from vlmmpc.experiment import RunConfig, UpperLayerFactory, VLMSection, build_controllers
+from vlmmpc.vlm import llamacpp as L
+from vlmmpc.vlm.base import THETA_SCHEMA, VLMConfigError, VLMRequest, VLMTimeout
+
+
+def _smollm2():
+    if importlib.util.find_spec("xllamacpp") is None:
+        pytest.skip("xllamacpp is not installed (pip install 'vlmmpc[llm]')")
+    try:
+        return L.packaged_smollm2()
+    except VLMConfigError as exc:
+        pytest.skip(str(exc))
+
+
+@pytest.fixture()
+def gguf(tmp_path):
+    f = tmp_path / "model.gguf"
+    f.write_bytes(b"GGUF")  # not loaded by these tests
+    return f
+
+
+def test_threads_default_to_the_cores_of_one_worker(monkeypatch, gguf):
+    monkeypatch.setattr(L, "available_cpus", lambda: 8)
+    assert L.default_threads(1) == 8 and L.default_threads(2) == 4 and L.default_threads(3) == 2
+    assert L.default_threads(16) == 1 and L.default_threads(None) == 8
+    assert L.LlamaCppClient(gguf).n_threads == 8
+    assert L.LlamaCppClient(gguf, n_threads=3).n_threads == 3
+    with pytest.raises(VLMConfigError, match="threads"):
+        L.LlamaCppClient(gguf, n_threads=0)
+
+
+def test_factory_gives_each_worker_its_share_of_the_cores(monkeypatch, gguf):
+    monkeypatch.setattr(L, "available_cpus", lambda: 8)
+    base = {"controllers": [{"name": "llm_mpc"}], "environment": {"kind": "scene_tags"},
+            "vlm": {"backend": "llamacpp", "model_path": str(gguf), "cache": "none"}}
+    for executor, want in [({"kind": "process", "workers": 2}, 4), ({"kind": "serial"}, 8),
+                           ({"kind": "process", "workers": 3}, 2)]:
+        cfg = RunConfig.model_validate({**base, "executor": executor})
+        assert UpperLayerFactory(cfg).client.n_threads == want
+    cfg = RunConfig.model_validate({**base, "executor": {"kind": "process", "workers": 2},
+                                    "vlm": {**base["vlm"], "threads": 1}})
+    assert UpperLayerFactory(cfg).client.n_threads == 1
+
+
+def test_mmproj_turns_images_on_and_missing_files_are_clear_errors(tmp_path, gguf):
+    assert L.LlamaCppClient(gguf).supports_images is False
+    proj = tmp_path / "mmproj.gguf"
+    proj.write_bytes(b"GGUF")
+    c = L.LlamaCppClient(gguf, mmproj=proj)
+    assert c.supports_images is True
+    with pytest.raises(VLMConfigError, match=r"vlm\.mmproj: vision projector .*nope\.gguf does not exist"):
+        L.LlamaCppClient(gguf, mmproj=tmp_path / "nope.gguf")
+    with pytest.raises(VLMConfigError, match=r"vlm\.model_path: GGUF model .*missing\.gguf does not exist"):
+        L.LlamaCppClient(tmp_path / "missing.gguf")
+    # the image goes out as a data URL only with the projector
+    img = tmp_path / "f.jpg"
+    img.write_bytes(b"\xff\xd8\xff")
+    req = VLMRequest(system="s", user="u", image=str(img), json_schema=THETA_SCHEMA)
+    body = c.body(req, 5.0)
+    content = body["messages"][1]["content"]
+    assert content[0] == {"type": "text", "text": "u"}
+    assert content[1]["image_url"]["url"].startswith("data:image/jpeg;base64,")
+    assert body["response_format"]["type"] == "json_schema"
+    assert body["response_format"]["json_schema"]["schema"] == THETA_SCHEMA
+    assert body["temperature"] == 0.0 and body["seed"] == 0 and body["cache_prompt"] is True
+    assert L.LlamaCppClient(gguf).body(req, 5.0)["messages"][1]["content"] == "u"
+    assert L.LlamaCppClient(gguf, prefix_reuse=False).body(req, 5.0)["cache_prompt"] is False
+
+
+@pytest.fixture(scope="module")
+def synth1(tmp_path_factory):
+    from vlmmpc.data.synthetic import generate
+
+    root = tmp_path_factory.mktemp("synth1")
+    generate(root, n_scenes=1, seed=0)  # with camera frames
+    return root
+
+
+@pytest.mark.parametrize("with_mmproj", [True, False])
+def test_mmproj_config_reaches_the_client_and_the_call_log(synth1, tmp_path, gguf, monkeypatch, with_mmproj):
+    """``vlm.mmproj`` → the embedded client sends the frame and calls.csv says ``image_sent``;
+    without it nothing is sent. (llama.cpp itself is faked: no vision GGUF exists here.)"""
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from vlmmpc.cli import app
+    from vlmmpc.vlm.base import VLMResponse
+
+    proj = tmp_path / "mmproj.gguf"
+    proj.write_bytes(b"GGUF")
+    seen = []
+
+    def fake_complete(self, request):
+        body = self.body(request, 5.0)
+        seen.append((self.supports_images, request.image, isinstance(body["messages"][1]["content"], list)))
+        return VLMResponse(text=json.dumps({"N": 10, "Q": 1, "R": 1, "Q_h": 1, "v_d": 5, "h_d": 2}), latency_s=0.1,
+                           model=self.model, image_sent=request.image is not None and self.supports_images)
+
+    monkeypatch.setattr(L.LlamaCppClient, "complete", fake_complete)
+    out = tmp_path / "run"
+    args = ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(out), "--set", f"scenes.dataroot={synth1}",
+            "--set", "controllers=[{name: llm_mpc}, {name: vlm_mpc}]", "--set", "environment.kind=scene_tags",
+            "--set", "executor.kind=serial", "--set", "vlm.cache=none", "--set", f"vlm.model_path={gguf}"]
+    if with_mmproj:
+        args += ["--set", f"vlm.mmproj={proj}"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    calls = pd.read_csv(out / "calls.csv", keep_default_na=False)
+    made = calls[calls.get("skipped", pd.Series([""] * len(calls), index=calls.index)) == ""]
+    vlm, llm = made[made.controller == "vlm_mpc"], made[made.controller == "llm_mpc"]
+    assert len(vlm) >= 2 and len(llm) == 1
+    assert llm.image_sent.astype(str).eq("False").all()  # LLM-MPC is text only
+    assert vlm.image_sent.astype(str).eq(str(with_mmproj)).all()
+    assert (vlm.image_sha256 != "").all() == with_mmproj
+    assert any(img is not None for _, img, _ in seen) == with_mmproj
+    assert all(as_list == (img is not None) for _, img, as_list in seen)
+
+
+def test_missing_mmproj_stops_the_run_with_one_message(synth1, tmp_path, gguf):
+    from typer.testing import CliRunner
+
+    from vlmmpc.cli import app
+
+    res = CliRunner().invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path / "run"),
+                                   "--set", f"scenes.dataroot={synth1}", "--set", "controllers=[{name: vlm_mpc}]",
+                                   "--set", "environment.kind=scene_tags", "--set", "executor.kind=serial",
+                                   "--set", f"vlm.model_path={gguf}", "--set", f"vlm.mmproj={tmp_path / 'none.gguf'}"])
+    assert res.exit_code != 0
+    assert "vlm.mmproj: vision projector" in res.output and "none.gguf does not exist" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_client_pickles_without_its_model(gguf):
+    c = L.LlamaCppClient(gguf, n_threads=2, slots=3)
+    c2 = pickle.loads(pickle.dumps(c))
+    assert c2.n_threads == 2 and c2.slots == 3 and c2._server is None
+
+
+def test_params_of_the_embedded_server(gguf):
+    pytest.importorskip("xllamacpp")
+    c = L.LlamaCppClient(gguf, n_threads=3, n_ctx=2048, slots=2, prefix_reuse=False, seed=7)
+    p = c.params()
+    assert p.model.path == str(gguf) and p.n_parallel == 2 and p.n_ctx == 4096  # per slot: 2048
+    assert p.cpuparams.n_threads == 3 and p.cpuparams_batch.n_threads == 3
+    assert p.cache_prompt is False and p.n_cache_reuse == 0 and p.cache_ram_mib == 0
+    assert p.hostnames == ["127.0.0.1"] and p.sampling.seed == 7 and p.slot_save_path
+
+
+def test_bad_gguf_is_a_config_error(gguf):
+    pytest.importorskip("xllamacpp")
+    with pytest.raises(VLMConfigError, match="could not load"):
+        L.LlamaCppClient(gguf, n_threads=1).complete(VLMRequest(system="s", user="u", max_tokens=16))
+
+
+# ---------------------------------------------------------------------------------------------
+# The packaged SmolLM2
+# ---------------------------------------------------------------------------------------------
+
+REQ = VLMRequest(system="Answer with JSON only.", user="Give N, Q, R, Q_h, v_d and h_d for an MPC.",
+                 json_schema=THETA_SCHEMA, max_tokens=64)
+
+
+@pytest.fixture(scope="module")
+def smollm2():
+    _smollm2()
+    return L.LlamaCppClient(n_threads=1, n_ctx=2048)
+
+
+def test_embedded_smollm2_answers_the_schema_deterministically(smollm2):
+    r1, r2 = smollm2.complete(REQ), smollm2.complete(REQ)
+    assert r1.text == r2.text  # temperature 0 and a seed
+    assert r1.latency_s > 0 and 0 < r1.completion_tokens <= 64 and r1.prompt_tokens > 10 and not r1.image_sent
+    assert r1.text.lstrip().startswith("{")  # the JSON-schema grammar constrains the output
+    if r1.finish_reason == "stop":
+        assert set(json.loads(r1.text)) >= {"N", "Q", "R", "Q_h", "v_d", "h_d"}
+    smollm2.reset_state()  # erases the slots (needs the loopback listener)
+    assert smollm2.complete(REQ).text == r1.text
+
+
+def test_embedded_timeout_and_errors(smollm2):
+    with pytest.raises(VLMTimeout) as ei:
+        smollm2.complete(VLMRequest(system="s " * 200, user="Write a long story.", max_tokens=512, timeout_s=0.05))
+    assert ei.value.latency_s < 1.0
+    # the abandoned call finishes before the next one starts; the next one answers
+    assert smollm2.complete(REQ).text
+    from vlmmpc.vlm.base import VLMProtocolError
+
+    with pytest.raises(VLMProtocolError, match="context"):
+        smollm2.complete(VLMRequest(system="s", user="word " * 5000, max_tokens=16))
+    with pytest.raises(VLMConfigError, match="image"):  # no projector: never sent, and refused if forced
+        smollm2.supports_images = True
+        try:
+            smollm2.complete(VLMRequest(system="s", user="u", image=__file__, max_tokens=8))
+        finally:
+            smollm2.supports_images = False
