@@ -329,3 +329,28 @@ def test_a_skipped_scene_is_in_the_manifest_and_the_report(ds, tmp_path):
         rep = (out / "report.md").read_text()
         assert "Skipped for bad data" in rep and names[0] in rep and "NaN" in rep
         assert runner.invoke(app, ["report", str(out)]).exit_code == 0
+
+
+# --- file system errors during a run ------------------------------------------------------------
+
+def test_a_full_disk_during_a_run_is_a_message_and_marks_the_manifest(small_synth, tmp_path, monkeypatch):
+    import errno
+
+    import vlmmpc.experiment as E
+
+    real = E.atomic_write
+
+    def full(path, write):
+        if str(path).endswith(".parquet"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, write)
+
+    monkeypatch.setattr(E, "atomic_write", full)
+    out = tmp_path / "run"
+    res = _run(["--out", str(out)], small_synth)
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    msg = " ".join(res.stderr.split())
+    assert "no space left on device" in msg and ".parquet" in msg and "choose another --out" in msg
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["status"] == "failed" and "No space left" in man["error"]
+    assert not list((out / "results").glob("*.json")) if (out / "results").is_dir() else True

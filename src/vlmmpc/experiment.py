@@ -709,8 +709,26 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     token = uuid.uuid4().hex
     try:
         return _run(cfg, out, h, plan, token, scenes, started, t0, progress, force)
+    except BaseException as exc:  # a manifest never stays "running" after the run ended
+        _mark_ended(out, exc)
+        raise
     finally:
         _release_worker_parts(token)
+
+
+def _mark_ended(out: Path, exc: BaseException) -> None:
+    """Set a manifest still "running" to "interrupted" (Ctrl-C, SIGTERM) or "failed", with the
+    error; a write that fails too (a full disk) leaves it as it is."""
+    try:
+        man = json.loads((out / "manifest.json").read_text())
+        if not isinstance(man, dict) or man.get("status") != "running":
+            return
+        interrupted = isinstance(exc, (KeyboardInterrupt, SystemExit))
+        man.update(status="interrupted" if interrupted else "failed", error=f"{type(exc).__name__}: {exc}"[:500],
+                   finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+        _write_manifest(out, man)
+    except (OSError, ValueError):
+        pass
 
 
 def _worker_config(cfg: RunConfig, upper: "UpperLayerFactory | None") -> RunConfig:
