@@ -229,3 +229,111 @@ def test_config_builds_the_hf_backend(tiny_dir, tmp_path):
     assert isinstance(c, HFVisionClient) and c.supports_images and c.name == "hf"
     cached = make_client(VLMSection(backend="hf", model_path=tiny_dir, cache=str(tmp_path / "r.sqlite")))
     assert isinstance(cached, CachedClient)
+
+
+# ---------------------------------------------------------------------------------------------
+# Attention to the image (vlm.attention; vlmmpc.explain)
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def att_client(tiny_dir, tmp_path_factory) -> HFVisionClient:
+    return HFVisionClient(tiny_dir, device="cpu", dtype="float32", attention=True, attention_relative=True,
+                          attention_dir=tmp_path_factory.mktemp("attention"))
+
+
+def test_attention_record_on_tiny_model(att_client, frame):
+    import numpy as np
+    from PIL import Image
+
+    from vlmmpc import explain as X
+
+    req = _req(image=str(frame), max_tokens=6)
+    r = att_client.complete(req)
+    model = att_client._model
+    assert model.config._attn_implementation == "eager"
+    assert r.completion_tokens == 6 and r.image_sent
+    rec = att_client.last_attention
+    assert rec["share_image"].shape == (6,) and rec["image_attn"].shape[0] == 6
+    for k in ("share_image", "share_prompt_text", "share_generated"):
+        assert ((rec[k] >= 0) & (rec[k] <= 1)).all()
+    assert np.allclose(rec["share_image"] + rec["share_prompt_text"] + rec["share_generated"], 1.0, atol=1e-5)
+    # the span located independently: one token per character (after BOS when the tokenizer adds
+    # one), then the text before <image>
+    prompt = att_client.prompt(req, True)
+    tok = att_client._processor.tokenizer
+    bos = int(tok(prompt)["input_ids"][0] == tok.bos_token_id)
+    start = bos + len(prompt.split("<image>")[0])
+    with Image.open(frame) as im:
+        w, h = im.size
+    assert w / h > 1.5  # a 16:9 camera frame: best pinpoint 32 × 64 → 1 × 2 tiles of 4 × 4 patches
+    n_img = 16 + 4 * (8 + 1)  # base 4 × 4, high-res 4 × 8 (no un-padding at 16:9) + one newline per row
+    assert rec["image_span"] == (start, start + n_img)
+    assert rec["layout"] == X.llava_next_layout(4, 4, 8)
+    assert rec["image_attn"].shape == (6, n_img)
+    assert rec["meta"]["image_size_hw"] == [h, w]
+    assert rec["generic_image"].shape == (n_img,)
+    assert "".join(rec["token_text"]).strip() == r.text
+    # the rows equal a teacher-forced forward pass over prompt + answer (the rows' semantics)
+    import torch
+
+    processor = att_client._processor
+    with Image.open(frame) as im:
+        inputs = processor(text=prompt, images=im.convert("RGB"), return_tensors="pt", add_special_tokens=True)
+    ids = torch.tensor([rec["token_ids"][:-1].tolist()])
+    full = {**inputs, "input_ids": torch.cat([inputs["input_ids"], ids], 1),
+            "attention_mask": torch.ones(1, inputs["input_ids"].shape[1] + ids.shape[1], dtype=torch.long)}
+    with torch.inference_mode():
+        att = model(**full, output_attentions=True).attentions
+    n_prompt = inputs["input_ids"].shape[1]
+    ref = torch.stack([a[0].mean(0) for a in att]).mean(0)[n_prompt - 1:, :].numpy()
+    share = ref[:, start:start + n_img].sum(1)
+    assert np.allclose(share, rec["share_image"], atol=1e-4)
+    # the record is on disk under the calls.csv hashes
+    import hashlib
+
+    from vlmmpc.vlm.base import file_sha256
+
+    sha = hashlib.sha256((req.system + "\x00" + req.user).encode()).hexdigest()
+    assert (att_client.attention_dir / f"{X.record_key(sha, file_sha256(frame))}.npz").is_file()
+
+
+def test_attention_text_only_call(att_client):
+    r = att_client.complete(_req(max_tokens=3))
+    rec = att_client.last_attention
+    assert rec["image_span"] is None and rec["layout"] == {"kind": "none"}
+    assert (rec["share_image"] == 0).all() and r.completion_tokens == 3
+
+
+def test_explain_cli_on_a_recorded_call(att_client, frame, tmp_path):
+    import hashlib
+    import json
+
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from vlmmpc.cli import app
+    from vlmmpc.vlm.base import file_sha256
+
+    req = _req(image=str(frame), max_tokens=8)
+    r = att_client.complete(req)
+    run = tmp_path / "run"
+    run.mkdir()
+    sha = hashlib.sha256((req.system + "\x00" + req.user).encode()).hexdigest()
+    pd.DataFrame([{"scene_name": "s", "controller": "vlm_mpc", "call_index": 0, "prompt_sha256": sha,
+                   "image_sha256": file_sha256(frame), "raw_text": r.text, "skipped": ""},
+                  {"scene_name": "s", "controller": "vlm_mpc", "call_index": 1, "prompt_sha256": "0" * 64,
+                   "image_sha256": "", "raw_text": "", "skipped": ""}]).to_csv(run / "calls.csv", index=False)
+    (run / "manifest.json").write_text(json.dumps({"config": {"vlm": {"attention_dir": str(att_client.attention_dir)}}}))
+    phrase = "".join(att_client.last_attention["token_text"])[1:4]
+    res = CliRunner().invoke(app, ["explain", str(run), "--call", "0", "--phrase", phrase, "--phrase", "zzzzzz"])
+    assert res.exit_code == 0, res.output
+    out = run / "attention"
+    assert (out / "call0_shares.csv").is_file() and (out / "call0_fig10.png").is_file()
+    assert len(list(out.glob("call0_*.png"))) == 2 and "does not occur" in res.output
+    res = CliRunner().invoke(app, ["explain", str(run), "--call", "0", "--phrase", phrase, "--relative"])
+    assert res.exit_code == 0 and list(out.glob("call0_*_relative.png")), res.output
+    res = CliRunner().invoke(app, ["explain", str(run), "--call", "1"])
+    assert res.exit_code == 2 and "no attention record" in res.output
+    res = CliRunner().invoke(app, ["explain", str(run)])
+    assert res.exit_code == 0 and "1 of 2 calls" in res.output

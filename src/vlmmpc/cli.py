@@ -280,6 +280,44 @@ def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmm
     console.print(f"{len(df)} results → {run_dir / 'report.md'} and {run_dir / 'report.html'}")
 
 
+@app.command()
+def explain(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmmpc run` (hf backend, vlm.attention: true)."),
+            call: Optional[int] = typer.Option(None, "--call", help="Call K: its row (0-based) among the calls made in "
+                                               "calls.csv; default every call that has a record."),
+            phrase: list[str] = typer.Option([], "--phrase", help="Overlay the attention of this phrase of the answer "
+                                             "on the frame (repeatable)."),
+            relative: bool = typer.Option(False, "--relative", help="Relative attention: ÷ the generic prompt's "
+                                          "(needs vlm.attention_relative: true at run time)."),
+            records: list[Path] = typer.Option([], "--records", help="Another folder with attention records."),
+            out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default RUN_DIR/attention).")) -> None:
+    """Attention to the image (paper Fig. 10): per-token image-attention share (CSV + line plot)
+    and, with --phrase, its map over the camera frame. See docs/explain.md."""
+    from vlmmpc import explain as X
+
+    try:
+        if call is None:
+            if phrase:
+                _fail("--phrase needs --call K")
+            res = X.explain_all(run_dir, out_dir=out, extra=records)
+            ok = [r for r in res if "error" not in r]
+            for r in ok:
+                console.print(f"call {r['call']}: mean image share {r['mean_image_share']:.3f} → {r['fig10']}")
+            if not ok:
+                _fail(res[0]["error"] if res else "no upper-layer calls")
+            console.print(f"{len(ok)} of {len(res)} calls have an attention record")
+            return
+        r = X.explain_call(run_dir, call, phrase, relative=relative, out_dir=out, extra=records)
+    except (FileNotFoundError, IndexError, ValueError, DataError) as exc:
+        _fail(str(exc))
+    console.print(f"call {call}: mean image share {r['mean_image_share']:.3f}; {r['shares_csv']}; {r['fig10']}")
+    for ph, info in r["phrases"].items():
+        if "error" in info:
+            console.print(f"[yellow]{ph!r}:[/] {info['error']}", highlight=False)
+        else:
+            console.print(f"{ph!r}: tokens {info['tokens']}, image share {info['image_share']:.3f} → {info['overlay']}",
+                          highlight=False)
+
+
 @app.command("build-memory")
 def build_memory_cmd(
         config: Path = typer.Option(Path("configs/build_memory.yaml"), "--config", help="Calibration YAML."),

@@ -161,6 +161,10 @@ class VLMSection(_Model):
     fixed_latency_s: float | None = Field(None, ge=0)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
+    # hf only (vlmmpc.explain, docs/explain.md): record the attention to the image per call
+    attention: bool = False
+    attention_relative: bool = False  # also the generic prompt's attention ("relative attention")
+    attention_dir: str = Field("default", json_schema_extra={"path_except": ["default"]})  # default: next to the cache
 
 
 class EnvironmentSection(_Model):
@@ -409,7 +413,9 @@ def make_client(v: VLMSection):
     elif v.backend == "hf":
         from vlmmpc.vlm.hf import HFVisionClient
 
-        client = HFVisionClient(v.model_path or v.model, device=v.device, dtype=v.dtype, timeout_s=v.timeout_s)
+        client = HFVisionClient(v.model_path or v.model, device=v.device, dtype=v.dtype, timeout_s=v.timeout_s,
+                                attention=v.attention, attention_relative=v.attention_relative,
+                                attention_dir=v.attention_dir)
     else:
         from vlmmpc.vlm.ollama import OllamaClient
 

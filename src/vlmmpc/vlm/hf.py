@@ -33,6 +33,21 @@ so a call cannot hang: generation stops at the deadline and the call raises
 :class:`VLMTimeout` (the prompt's prefill itself cannot be interrupted; it is bounded by the
 prompt length). The answer is the decoded new tokens only, special tokens skipped.
 
+Attention (``attention=True``, ``vlm.attention: true``; paper §3.3.3, Fig. 10): the model is
+loaded with ``attn_implementation="eager"`` (SDPA returns no weights) and generation runs with
+``output_attentions=True, return_dict_in_generate=True``. Each generated token's attention row
+(heads and layers averaged), its image / prompt-text / generated shares, the image part of the
+rows, the tokens with their character offsets and the image layout (LLaVA-NeXT tiles with the
+base image and newline tokens, or a square LLaVA-1.5 grid; see :mod:`vlmmpc.explain`) are
+written to ``attention_dir/<prompt sha256>-<image sha256>.npz`` — the hashes are those of
+calls.csv, so ``vlmmpc explain RUN_DIR --call K`` finds the record of a call. Only the first
+attempt of a call matches its calls.csv row (a re-ask has another user text). Memory: the
+prefill keeps ``layers × heads × P²`` weights (P the prompt length, image tokens included), about
+18 GB in bfloat16 for LLaVA-1.6-7B on a 1600 × 900 frame — use it on a GPU with room for that, or
+shorten the prompt. ``attention_relative``: also one forward pass of a generic prompt on the
+same image (:data:`vlmmpc.explain.GENERIC_PROMPT`), stored for the "relative attention"
+normalisation. A failure to extract attention is logged and never fails the call.
+
 No grammar or structured output exists here: ``request.json_schema`` is not enforced. The
 answer is parsed and validated in :mod:`vlmmpc.vlm.base` (:func:`~vlmmpc.vlm.base.ask_theta`)
 like every other backend's, and re-asked when invalid.
@@ -40,6 +55,8 @@ like every other backend's, and re-asked when invalid.
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import os
 import re
 import threading
@@ -55,6 +72,7 @@ DTYPES = ("auto", "float32", "bfloat16", "float16")
 PLAIN_PROMPT = "{system}\n\nUSER: {image}{user}\nASSISTANT:"
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*(/[\w.-]+)?$")
 _INSTALL = "pip install 'vlmmpc[hf]'"
+log = logging.getLogger(__name__)
 
 
 def _env_true(name: str) -> bool:
@@ -114,14 +132,18 @@ class HFVisionClient:
     float32 on the CPU) or an explicit one. ``local_files_only``: ``None`` follows
     ``HF_HUB_OFFLINE``/``TRANSFORMERS_OFFLINE``; ``True`` never downloads. ``cache_dir``: the
     hub cache (default: transformers' own, under ``HF_HOME``). ``timeout_s``: generation limit
-    of a request without its own ``timeout_s``. The model loads on the first call."""
+    of a request without its own ``timeout_s``. The model loads on the first call.
+    ``attention``: record the attention to the image per call into ``attention_dir`` (default
+    :func:`vlmmpc.explain.default_attention_dir`); ``attention_relative``: also the generic
+    prompt's (see the module docstring). ``last_attention``: the last record written (a dict)."""
 
     name = "hf"
     supports_images = True
 
     def __init__(self, model: str | Path, *, device: str = "auto", dtype: str = "auto",
                  local_files_only: bool | None = None, cache_dir: str | Path | None = None,
-                 timeout_s: float = 120.0):
+                 timeout_s: float = 120.0, attention: bool = False, attention_dir: str | Path | None = None,
+                 attention_relative: bool = False):
         if model is None or not str(model).strip():
             raise VLMConfigError("the hf backend needs a model: a hub id such as "
                                  "llava-hf/llava-v1.6-mistral-7b-hf (vlm.model) or a local directory (vlm.model_path)")
@@ -152,6 +174,10 @@ class HFVisionClient:
         self._torch_device = None
         self._torch_dtype = None
         self._lock = threading.Lock()
+        self.attention = bool(attention or attention_relative)
+        self.attention_relative = bool(attention_relative)
+        self.attention_dir = Path(attention_dir).expanduser() if attention_dir not in (None, "", "default") else None
+        self.last_attention: dict | None = None
 
     # -----------------------------------------------------------------------------------------
     # Loading
@@ -180,6 +206,8 @@ class HFVisionClient:
             mkw["device_map"] = str(self._torch_device)  # straight onto the device
         except ImportError:
             pass
+        if self.attention:
+            mkw["attn_implementation"] = "eager"  # SDPA / flash attention return no weights
         model = AutoModelForImageTextToText.from_pretrained(source, **mkw)
         if "device_map" not in mkw:
             model = model.to(self._torch_device)
@@ -343,6 +371,8 @@ class HFVisionClient:
             kwargs.update(do_sample=True, temperature=float(request.temperature))
         else:
             kwargs["do_sample"] = False
+        if self.attention:
+            kwargs.update(output_attentions=True, return_dict_in_generate=True)
         t_gen = time.perf_counter()
         try:
             with torch.inference_mode():
@@ -357,7 +387,9 @@ class HFVisionClient:
             raise err from exc
         gen_s = time.perf_counter() - t_gen
         latency = time.perf_counter() - t0
-        new_ids = out[0, n_prompt:].tolist()
+        steps = getattr(out, "attentions", None) if self.attention else None
+        seq = out.sequences if hasattr(out, "sequences") else out
+        new_ids = seq[0, n_prompt:].tolist()
         reason = finish_reason(new_ids, eos_ids, max_new, gen_s, max_time)
         if reason == "timeout":
             err = VLMTimeout(f"{self.model}: generation stopped at max_time={max_time:g} s after {len(new_ids)} of "
@@ -365,5 +397,103 @@ class HFVisionClient:
             err.latency_s = latency
             raise err
         answer = tok.decode(new_ids, skip_special_tokens=True).strip()
+        if self.attention:
+            try:
+                self._record_attention(request, text, inputs, steps, new_ids, image, answer)
+            except Exception as exc:  # noqa: BLE001  (attention is a diagnostic: never fail the call)
+                log.warning("%s: attention not recorded: %s: %s", self.model, type(exc).__name__, exc)
         return VLMResponse(text=answer, latency_s=latency, prompt_tokens=n_prompt, completion_tokens=len(new_ids),
                            model=self.model, image_sent=image is not None, finish_reason=reason)
+
+    # -----------------------------------------------------------------------------------------
+    # Attention to the image
+    # -----------------------------------------------------------------------------------------
+
+    def _image_token_id(self) -> int | None:
+        cfg = self._model.config
+        for name in ("image_token_index", "image_token_id"):
+            v = getattr(cfg, name, None)
+            if v is not None:
+                return int(v)
+        tok = getattr(self._processor, "tokenizer", self._processor)
+        tid = tok.convert_tokens_to_ids(self._image_token(self._processor))
+        return None if tid is None or tid == getattr(tok, "unk_token_id", None) else int(tid)
+
+    def _layout(self, n_image: int, image) -> dict:
+        """The image-token layout of this processor and image (see :mod:`vlmmpc.explain`);
+        ``{"kind": "unknown"}`` when its token count does not match the span."""
+        from vlmmpc import explain as X
+
+        processor, cfg = self._processor, self._model.config
+        vc = getattr(cfg, "vision_config", None)
+        lay: dict = {"kind": "unknown", "n_tokens": n_image}
+        try:
+            if hasattr(processor, "_get_unpadded_features") and getattr(cfg, "image_grid_pinpoints", None):
+                cand = X.llava_next_layout_of(processor, cfg, (image.height, image.width))
+            elif vc is not None:
+                cand = X.square_layout(int(vc.image_size) // int(vc.patch_size))
+            else:
+                return lay
+        except Exception as exc:  # noqa: BLE001
+            log.info("image layout unknown: %s", exc)
+            return lay
+        return cand if cand["n_tokens"] == n_image else {**lay, "expected": cand}
+
+    def _generic_image_attention(self, request: VLMRequest, image, span) -> "Any":
+        """Mean (heads, layers) attention of the last position of the generic prompt on the
+        same image over its image tokens."""
+        import numpy as np
+        import torch
+
+        from vlmmpc.explain import GENERIC_PROMPT
+
+        processor, model = self._processor, self._model
+        text = self.prompt(VLMRequest(system=request.system, user=GENERIC_PROMPT), True)
+        tok = getattr(processor, "tokenizer", processor)
+        bos = getattr(tok, "bos_token", None)
+        inputs = processor(text=text, images=image, return_tensors="pt",
+                           add_special_tokens=not (bos and text.startswith(bos)))
+        inputs = inputs.to(self._torch_device, dtype=self._torch_dtype)
+        with torch.inference_mode():
+            res = model(**inputs, output_attentions=True)
+        from vlmmpc.explain import image_span
+
+        g_span = image_span(inputs["input_ids"][0].tolist(), self._image_token_id())
+        if g_span is None or g_span[1] - g_span[0] != span[1] - span[0]:
+            raise ValueError("the generic prompt's image span differs from the call's")
+        row = np.mean([a[0, :, -1, :].float().mean(0).cpu().numpy() for a in res.attentions], axis=0)
+        return row[g_span[0]:g_span[1]]
+
+    def _record_attention(self, request: VLMRequest, text: str, inputs, steps, new_ids, image, answer: str) -> None:
+        from vlmmpc import explain as X
+        from vlmmpc.vlm.base import file_sha256
+
+        if not steps:
+            raise ValueError("generate returned no attentions (is the model loaded with attn_implementation='eager'?)")
+        tok = getattr(self._processor, "tokenizer", self._processor)
+        n_prompt = int(inputs["input_ids"].shape[1])
+        steps = list(steps)[:len(new_ids)]
+        rows = X.reduce_rows(steps, n_prompt)
+        ids = new_ids[:len(steps)]
+        tid = self._image_token_id()
+        span = X.image_span(inputs["input_ids"][0].tolist(), tid) if (image is not None and tid is not None) else None
+        layout = self._layout(span[1] - span[0], image) if span is not None else {"kind": "none"}
+        pieces, prev = [], ""
+        for i in range(len(ids)):
+            cur = tok.decode(ids[:i + 1], skip_special_tokens=True)
+            pieces.append(cur[len(prev):])  # offsets approximate where decoding is not prefix-stable
+            prev = cur
+        generic = None
+        if self.attention_relative and span is not None:
+            generic = self._generic_image_attention(request, image, span)
+        prompt_sha = hashlib.sha256((request.system + "\x00" + request.user).encode("utf-8")).hexdigest()
+        image_sha = file_sha256(request.image) if request.image else ""
+        meta = {"model": self.model, "image": str(request.image) if request.image else None,
+                "image_size_hw": [image.height, image.width] if image is not None else None,
+                "prompt_sha256": prompt_sha, "image_sha256": image_sha, "answer": answer,
+                "temperature": request.temperature, "seed": request.seed, "prompt_tokens": n_prompt}
+        rec = X.attention_record(rows, n_prompt, span, token_ids=ids, token_text=pieces, layout=layout,
+                                 generic_image=generic, **meta)
+        folder = self.attention_dir or X.default_attention_dir()
+        X.save_record(folder / f"{X.record_key(prompt_sha, image_sha)}.npz", rec)
+        self.last_attention = {**rec, "layout": layout, "meta": meta, "token_text": pieces, "image_span": span}
