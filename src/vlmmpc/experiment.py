@@ -83,6 +83,9 @@ class SimSection(_Model):
         return SimConfig(corridor_half_width=corridor_half_width, **{**d, "idm": IDMParams(**d["idm"])})
 
 
+SIM_OVERRIDES = {"upper_dt", "latency", "fixed_latency"}
+
+
 class IDMSection(_Model):
     """Reactive lane vehicles under ``sim.agents: idm`` (:mod:`vlmmpc.sim.agents`; IDM values of
     Treiber et al. 2000): accelerations in m/s², ``T`` in s, ``s0`` in m."""
@@ -186,12 +189,16 @@ class ControllerSpec(_Model):
     controller (merged over it), e.g. another model for TABLE 6 —
     ``{name: vlm_mpc, label: vlm_mpc_gpt4o, vlm: {backend: openai, model: gpt-4o}}``; ``mpc``:
     the same for the ``mpc`` section (the lower layer this controller drives), e.g.
-    ``{name: mpc, label: mpc_one_sided, mpc: {gap_cost: one_sided}}`` beside a plain ``mpc``."""
+    ``{name: mpc, label: mpc_one_sided, mpc: {gap_cost: one_sided}}`` beside a plain ``mpc``;
+    ``sim``: the upper layer's timing for this controller (keys ``upper_dt``, ``latency``,
+    ``fixed_latency``), e.g. ``{name: vlm_mpc, label: vlm_mpc_dt1, sim: {upper_dt: 1}}`` for the
+    update-rate sweep (``configs/paper/update_interval.yaml``)."""
 
     name: str
     label: str | None = None
     vlm: dict[str, Any] | None = None
     mpc: dict[str, Any] | None = None
+    sim: dict[str, Any] | None = None
 
     @field_validator("name")
     @classmethod
@@ -269,6 +276,29 @@ class RunConfig(_Model):
                              for e in exc.errors())
             raise ValueError(errs) from None
 
+    def _check_sim_override(self, i: int, spec: "ControllerSpec") -> None:
+        if spec.sim is None:
+            return
+        where = f"controllers[{i}] ({spec.key})"
+        if spec.name in BASELINES:
+            raise ValueError(f"{where}: `sim:` is set, but {spec.name} has no upper layer to time")
+        extra = sorted(set(spec.sim) - SIM_OVERRIDES)
+        if extra:
+            raise ValueError(f"{where}: sim.{extra[0]} cannot be set per controller; allowed: "
+                             f"{', '.join(sorted(SIM_OVERRIDES))} (set the others for the whole run)")
+        try:
+            self.sim_for(spec)
+        except ValidationError as exc:
+            errs = "; ".join(f"{where}: sim{''.join('.' + str(x) for x in e['loc'])}: {e['msg']}"
+                             for e in exc.errors())
+            raise ValueError(errs) from None
+
+    def sim_for(self, spec: "ControllerSpec | None" = None) -> SimSection:
+        """The ``sim`` section a controller uses: the run's, with its ``sim:`` keys merged over it."""
+        if spec is None or not spec.sim:
+            return self.sim
+        return SimSection.model_validate({**self.sim.model_dump(), **spec.sim})
+
     def mpc_for(self, spec: "ControllerSpec | None" = None) -> MPCSection:
         """The ``mpc`` section a controller uses: the run's, with the controller's ``mpc:`` keys
         merged over it."""
@@ -283,8 +313,9 @@ class RunConfig(_Model):
         return MPCConfig(dt=self.sim.dt, front_offset=self.scenes.ego.rear_axle_to_front,
                          **self.mpc_for(spec).model_dump())
 
-    def sim_config(self) -> SimConfig:
-        return self.sim.to_config(self.scenes.build.corridor_half_width)
+    def sim_config(self, spec: "ControllerSpec | None" = None) -> SimConfig:
+        """The closed loop of controller ``spec`` (the run's ``sim`` section when None)."""
+        return self.sim_for(spec).to_config(self.scenes.build.corridor_half_width)
 
     def config_hash(self) -> str:
         blob = self.model_dump_json(exclude={"out_dir", "executor"})
@@ -304,13 +335,13 @@ def build_controllers(cfg: RunConfig, *, memory: ReferenceMemory | None = None,
     table has the logged trajectory to compare with. ``memory`` and ``upper`` (the VLM client and
     E_t encoder): reuse ones already built (loaded from the config when None)."""
     memory = memory if memory is not None else _load_memory(cfg)
-    sim = cfg.sim_config()
     specs = list(cfg.controllers)
     if not any(s.name == "real_world" for s in specs):
         specs.insert(0, ControllerSpec(name="real_world"))
     out = {}
     for spec in specs:
         mpc = cfg.mpc_config(spec)  # this controller's lower layer (its `mpc:` keys over the run's)
+        sim = cfg.sim_config(spec)  # and its loop timing (`sim:` keys)
         if spec.name == "real_world":
             out[spec.key] = RealWorld(sim=sim, name=spec.key)
         elif spec.name == "mpc":
@@ -319,8 +350,9 @@ def build_controllers(cfg: RunConfig, *, memory: ReferenceMemory | None = None,
             if upper is None:
                 upper = UpperLayerFactory(cfg)
             v = cfg.vlm_for(spec)
-            policy = upper.policy(spec.name, spec.key, memory, v)
-            sim_c = sim if v.fixed_latency_s is None else replace(sim, fixed_latency=v.fixed_latency_s)
+            policy = upper.policy(spec.name, spec.key, memory, v, cfg.sim_for(spec))
+            own = bool(spec.sim and "fixed_latency" in spec.sim)  # the controller's own value wins
+            sim_c = sim if v.fixed_latency_s is None or own else replace(sim, fixed_latency=v.fixed_latency_s)
             out[spec.key] = UpperLayerMPC(memory=memory, policy=policy, mpc=mpc, sim=sim_c, name=spec.key)
     return out
 
@@ -372,12 +404,13 @@ class UpperLayerFactory:
             if callable(reset):
                 reset()
 
-    def policy(self, kind: str, label: str, memory: ReferenceMemory, vlm: VLMSection | None = None):
-        """The policy of one controller; ``vlm``: its own section (default the run's)."""
+    def policy(self, kind: str, label: str, memory: ReferenceMemory, vlm: VLMSection | None = None,
+               sim: SimSection | None = None):
+        """The policy of one controller; ``vlm``, ``sim``: its own sections (default the run's)."""
         from vlmmpc.policies import LLMMPCPolicy, VLMMPCPolicy
         from vlmmpc.prompting.generator import PromptGenerator
 
-        v, sim = (vlm or self.cfg.vlm), self.cfg.sim
+        v, sim = (vlm or self.cfg.vlm), (sim or self.cfg.sim)
         client = self.client_for(v)
         common = dict(retries=v.retries, v_max=self.cfg.mpc.v_max, clamp=v.clamp,
                       structured=v.structured != "none", temperature=v.temperature, seed=v.seed,

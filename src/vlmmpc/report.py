@@ -217,6 +217,14 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     if fig7 is not None:
         lines += ["## Fig. 7", "", f"![v–a distributions]({fig7.relative_to(out)})", ""]
     lines += upper_layer_section(out, main, ablation, manifest=manifest, paper=paper)
+    from vlmmpc.sweep import update_interval_section
+
+    lines += update_interval_section(out, df, manifest)
+    from vlmmpc.cards import DEFAULT_CARD_SCENES, write_cards  # scene cards (issue #13)
+
+    cards = write_cards(out, df, order, scenes, manifest,
+                        max_scenes=DEFAULT_CARD_SCENES if card_scenes == "default" else card_scenes)
+    lines += cards.markdown_lines()
     lines += ["## Files", "", "- `metrics.csv` — one row per scene × controller",
               "- `results/*.json` — each scene × controller result, written atomically as it finished",
               "- `trajectories/*.parquet` — control-rate trajectories (t, s, v, a, u, θ, gap, "
