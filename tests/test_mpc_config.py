@@ -86,7 +86,9 @@ def test_invalid_per_controller_mpc_sections_name_the_controller(tmp_path, spec,
 
 def test_build_memory_fits_with_either_gap_cost(scenes, tmp_path):
     cfgs = {g: BuildMemoryConfig(mpc={"backend": "daqp", "gap_cost": g},
-                                 calibration={"popsize": 2, "maxiter": 1}) for g in ("two_sided", "one_sided")}
+                                 calibration={"popsize": 4, "maxiter": 3, "max_rmse": 100.0, "ident_tol": 0.0,
+                                              "min_excitation_s": 0.0})  # a small budget
+            for g in ("two_sided", "one_sided")}
     for g, c in cfgs.items():
         assert c.mpc_config().gap_cost == g
     # the objective replays the scene with the configured cost: somewhere the losses differ
