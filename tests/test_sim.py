@@ -148,3 +148,28 @@ def test_invalid_answers_are_rejected(synth_scenes):
     sc = synth_scenes[5]
     with pytest.raises(InvalidParamsError):
         simulate(sc, MEM.lookup(sc.tags), ScriptedPolicy(DrivingParams(3, 1, 1, 1, 5, 2), 0.0), mpc=QP)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_no_at_fault_collision_over_synthetic_seeds(seed, tmp_path):
+    """Under the at-fault definition (oriented boxes, nuPlan classes), on other seeds of the
+    synthetic set: the logged drive has no contact at all; the MPC with the one-sided gap cost
+    has no at-fault collision and no overrun; the paper's two-sided cost (eq. 15) collides only
+    in the named scenario of SPEC §3 — it speeds far above v_d behind a far leader, so a car
+    cutting in from the side cannot be avoided — and never runs a red light or a crossing."""
+    from vlmmpc.data.synthetic import generate
+
+    generate(tmp_path / "ds", n_scenes=16, seed=seed, images=False)
+    scenes = load_scenes(tmp_path / "ds", cache_dir=tmp_path / "c")
+    daqp = {g: MPCConfig(backend="daqp", gap_cost=g) for g in ("one_sided", "two_sided")}
+    for sc in scenes:
+        log = replay_log(sc)
+        assert not log.contacts and not log.overruns, (sc.name, log.contacts, log.overruns)
+        one = simulate(sc, MEM.lookup(sc.tags), mpc=daqp["one_sided"])
+        assert not one.collisions and not one.overruns, (sc.name, one.collisions, one.overruns)
+        assert one.solver_failures == 0
+        two = simulate(sc, MEM.lookup(sc.tags), mpc=daqp["two_sided"])
+        assert not two.overruns, (sc.name, two.overruns)
+        if two.collisions:
+            assert "cuts in" in sc.description, (sc.name, sc.description, two.collisions)
+            assert two.trajectory["v"].max() > 2 * MEM.lookup(sc.tags).v_d
