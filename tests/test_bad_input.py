@@ -354,3 +354,11 @@ def test_a_full_disk_during_a_run_is_a_message_and_marks_the_manifest(small_synt
     man = json.loads((out / "manifest.json").read_text())
     assert man["status"] == "failed" and "No space left" in man["error"]
     assert not list((out / "results").glob("*.json")) if (out / "results").is_dir() else True
+
+
+def test_scenes_plot_into_a_file(small_synth, tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    res = runner.invoke(app, ["scenes", "--dataroot", str(small_synth), "--plot", str(f)])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert f"--plot {f} is a file, not a folder" in " ".join(res.stderr.split())

@@ -133,3 +133,16 @@ def test_config_errors_name_the_file(tmp_path):
     bad = _write(tmp_path / "c.yaml", {"base": "nope.yaml"})
     with pytest.raises(ConfigError, match=r"base nope.yaml does not exist \(looked for .*nope.yaml\)"):
         load_config(bad, RunConfig)
+
+
+def test_prompt_templates_can_be_copied_out_to_edit(tmp_path):
+    from vlmmpc.prompting.generator import DEFAULT_TEMPLATE_DIR, PromptGenerator
+
+    res = runner.invoke(app, ["prompts", "--out", str(tmp_path / "tpl")])
+    assert res.exit_code == 0, res.output
+    names = sorted(p.name for p in (tmp_path / "tpl").iterdir())
+    assert names == sorted(p.name for p in DEFAULT_TEMPLATE_DIR.glob("*.j2")) and "system.j2" in names
+    assert PromptGenerator(tmp_path / "tpl").template_dir == tmp_path / "tpl"
+    res = runner.invoke(app, ["prompts", "--out", str(tmp_path / "tpl")])
+    assert res.exit_code == 2 and "--force" in res.stderr
+    assert runner.invoke(app, ["prompts", "--out", str(tmp_path / "tpl"), "--force"]).exit_code == 0

@@ -150,12 +150,14 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
         overrides.append(f"scenes.names={json.dumps(list(name))}")
     try:
         cfg = load_config(config, ScenesFileConfig, overrides).scenes
+        if plot is not None:
+            ensure_writable_dir(plot, what="--plot")
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             with _progress() as prog:
                 loaded = _load_scenes(prog, cfg)
         _print_warnings(caught)
-    except (ConfigError, DataError) as exc:
+    except (ConfigError, DataError, OutputError) as exc:
         _fail(str(exc))
     rows = [scene_summary(s) for s in loaded]
     if plot is not None:
@@ -316,6 +318,29 @@ def explain(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlm
         else:
             console.print(f"{ph!r}: tokens {info['tokens']}, image share {info['image_share']:.3f} → {info['overlay']}",
                           highlight=False)
+
+
+@app.command()
+def prompts(out: Path = typer.Option(..., "--out", help="Folder to copy the shipped templates into."),
+            force: bool = typer.Option(False, "--force", help="Overwrite templates already there.")) -> None:
+    """Copy the shipped prompt templates (*.j2) into a folder to edit them; then set
+    `prompts: <that folder>` in a run config."""
+    import shutil
+
+    from vlmmpc.prompting.generator import DEFAULT_TEMPLATE_DIR
+
+    try:
+        ensure_writable_dir(out, what="--out")
+        names = sorted(p.name for p in DEFAULT_TEMPLATE_DIR.glob("*.j2"))
+        there = [n for n in names if (out / n).exists()]
+        if there and not force:
+            _fail(f"{out} already holds {', '.join(there)} — pass --force to overwrite them, or another --out")
+        for n in names:
+            shutil.copyfile(DEFAULT_TEMPLATE_DIR / n, out / n)
+    except OutputError as exc:
+        _fail(str(exc))
+    console.print(f"copied {len(names)} templates to {out}; use them with `prompts: {out.resolve()}` in a run "
+                  f"config (or --set prompts={out})")
 
 
 @app.command("build-memory")
