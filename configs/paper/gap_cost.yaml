@@ -11,6 +11,10 @@
 # eq. 15; `vlmmpc build-memory --set mpc.gap_cost=one_sided` fits one for the one-sided cost.
 base: ../vlm_mpc.yaml
 name: paper_gap_cost
+scenes:
+  source: synthetic
+  dataroot: null               # the default synthetic set, generated into the cache (as configs/mpc.yaml)
+memory: ../memory/paper_table2.yaml   # TABLE 2 (relative to this file's folder)
 controllers:
   - {name: real_world}
   - {name: mpc}                                                        # two_sided (eq. 15)
