@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from vlmmpc.data.errors import DataError
+from vlmmpc.data.errors import DataError, DatasetNotFoundError
 from vlmmpc.data.frenet import build_path
 from vlmmpc.data.scene_build import RawStopLine, RawTrack, SceneBuildParams, assemble_scene
 from vlmmpc.metrics import pet_paper
@@ -272,8 +272,6 @@ def load_authors_dir(root: str | Path, *, tags_table: str | Path | None = None,
     the run's manifest and report. ``names``: folder names to keep (all if empty).
     Raises :class:`~vlmmpc.data.errors.DatasetNotFoundError` when ``root`` holds no scene folder.
     """
-    from vlmmpc.data.errors import DatasetNotFoundError
-
     root = Path(root)
     folders = find_authors_folders(root)
     if not folders:
