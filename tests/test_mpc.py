@@ -316,3 +316,19 @@ def test_daqp_follows_theta_and_obstacle_changes(variant):
     assert all(b.failures == 0 for b in banks.values())
     assert len(banks["daqp"].get(9)._direct._cache) == 6  # 3 θ × with/without an obstacle
     assert worst < 1e-8
+
+
+@pytest.mark.parametrize("N", [5, 12, 15])
+def test_daqp_matches_qpoases_at_other_horizons(N):
+    """Calibration fits N ∈ [5, 15]: the condensed matrices are right for every horizon."""
+    rng = np.random.default_rng(N)
+    for variant in ("two_sided", "one_sided+headway+min_gap"):
+        mpcs = {b: LongitudinalMPC(N, MPCConfig(backend=b, **VARIANTS[variant])) for b in ("daqp", "qpoases")}
+        for _ in range(40):
+            theta = DrivingParams(N=N, Q=1.0, R=float(rng.uniform(0.1, 5)), Q_h=float(rng.uniform(0.1, 5)),
+                                  v_d=float(rng.uniform(0.5, 15)), h_d=float(rng.uniform(0.5, 4)))
+            x0 = np.array([0.0, rng.uniform(0, 18), rng.uniform(-3, 2)])
+            lim = None if rng.random() < 0.25 else rng.uniform(3, 60) + rng.uniform(0, 1.5) * np.arange(1, N + 1)
+            r = {b: m.solve(x0, theta, lim) for b, m in mpcs.items()}
+            assert r["daqp"].success and r["qpoases"].success
+            assert np.max(np.abs(r["daqp"].plan - r["qpoases"].plan)) < 1e-7, (variant, theta, x0)
