@@ -227,6 +227,11 @@ def test_cache_key_covers_backend_model_and_sampling(tmp_path):
             request_key("b", "m", VLMRequest(system="s2", user="u"))}
     assert len(keys) == 6
     assert request_key("b", "m", base) == request_key("b", "m", VLMRequest(system="s", user="u", timeout_s=3))
+    # two servers reporting the same model name do not share answers (issue #12 item 2)
+    a = request_key("openai", "m", base, server="http://host-a:8000/v1")
+    assert a != request_key("openai", "m", base, server="http://host-b:8000/v1")
+    assert a == request_key("openai", "m", base, server="http://host-a:8000/v1/")
+    assert request_key("openai", "m", base) != a
 
 
 def test_transport_errors_are_not_cached(tmp_path):
@@ -245,3 +250,13 @@ def test_cached_replay_makes_ask_theta_deterministic(tmp_path):
     assert replay.total_latency_s == first.total_latency_s == pytest.approx(3.25)
     assert replay.theta == first.theta and replay.attempts == 2
     assert json.dumps(replay.turns[0]["error"]) == json.dumps(first.turns[0]["error"])
+
+
+def test_cached_clients_of_two_servers_do_not_share_answers(tmp_path):
+    db = tmp_path / "r.sqlite"
+    req = VLMRequest(system="s", user="u")
+    a, b = ScriptedClient(["from a"]), ScriptedClient(["from b"])
+    a.base_url, b.base_url = "http://127.0.0.1:8001/v1", "http://127.0.0.1:8002/v1"
+    assert CachedClient(a, ResponseCache(db)).complete(req).text == "from a"
+    hit_b = CachedClient(b, ResponseCache(db)).complete(req)
+    assert hit_b.text == "from b" and not hit_b.cached

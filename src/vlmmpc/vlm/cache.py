@@ -43,8 +43,11 @@ CREATE TABLE IF NOT EXISTS responses (
 )"""
 
 
-def request_key(backend: str, model: str, request: VLMRequest, *, send_image: bool = True) -> str:
-    """sha256 over the canonical JSON of the answer-determining fields of ``request``."""
+def request_key(backend: str, model: str, request: VLMRequest, *, send_image: bool = True,
+                server: str = "") -> str:
+    """sha256 over the canonical JSON of the answer-determining fields of ``request``.
+    ``server``: where the model is served (a client's ``base_url``): two servers that report the
+    same model name do not share answers."""
     material = {
         "v": SCHEMA_VERSION,
         "backend": backend,
@@ -57,6 +60,8 @@ def request_key(backend: str, model: str, request: VLMRequest, *, send_image: bo
         "max_tokens": int(request.max_tokens),
         "schema": request.json_schema,
     }
+    if server:
+        material["server"] = server.rstrip("/")
     blob = json.dumps(material, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
     return hashlib.sha256(blob.encode("utf-8")).hexdigest()
 
@@ -165,7 +170,8 @@ class CachedClient:
             reset()
 
     def key(self, request: VLMRequest) -> str:
-        return request_key(self.name, self.model, request, send_image=self.supports_images)
+        return request_key(self.name, self.model, request, send_image=self.supports_images,
+                           server=str(getattr(self.client, "base_url", "") or ""))
 
     def complete(self, request: VLMRequest) -> VLMResponse:
         key = self.key(request)
