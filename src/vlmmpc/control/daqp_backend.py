@@ -18,8 +18,10 @@ by hand instead of through CasADi:
   H is kept), and DAQP starts from the previous working set (warm start). A change of θ updates
   H and A as well.
 
-DAQP is an exact dual active-set method, so the solution does not depend on the warm start; its
-primal tolerance is set to 1e-10 so u₀ matches IPOPT (tol 1e-9) to better than 1e-6.
+DAQP is an exact dual active-set method, so the solution does not depend on the warm start (one
+iteration per step on average in the closed loop); its primal tolerance is 1e-10. In the
+closed-loop tests u₀ matches qpOASES to 1e-12 and IPOPT to 3e-7 (IPOPT at tol 1e-12: at its
+default 1e-9 IPOPT is itself up to 5e-6 off the optimum where the soft minimum gap binds).
 """
 
 from __future__ import annotations
