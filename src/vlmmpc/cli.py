@@ -321,6 +321,32 @@ def explain(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlm
 
 
 @app.command()
+def influence(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmmpc run`.")) -> None:
+    """Did the model change anything? Per upper-layer controller: answers whose θ differs from the
+    memory θ̄, answers that took effect, trajectories equal to mpc's (max |Δv|, ΔPET, ΔRMS^a).
+    Writes tables/influence.csv and influence_scenes.csv. See docs/explain.md."""
+    from vlmmpc.influence import influence_headline, influence_table
+
+    if not (Path(run_dir) / "metrics.csv").is_file():
+        _fail(f"{run_dir} has no metrics.csv: pass the --out folder of a `vlmmpc run`")
+    lines = influence_headline(run_dir)
+    tab = influence_table(run_dir)
+    table = Table(title=f"influence of the upper layer — {run_dir}")
+    for col in ("controller", "model", "answers", "θ ≠ θ̄", "took effect", "scenes = mpc", "max |Δv|", "ΔPET",
+                "ΔRMS a"):
+        table.add_column(col)
+    for r in tab.itertuples(index=False):
+        pct = (lambda x: "n/a" if x != x else f"{100 * x:.0f} %")
+        num = (lambda x: "n/a" if x != x else f"{x:.3g}")
+        table.add_row(r.controller, r.model, f"{r.answers}/{r.calls}", pct(r.share_differs), pct(r.share_took_effect),
+                      f"{r.scenes_equal} of {r.scenes}", num(r.max_abs_dv), num(r.mean_d_min_pet), num(r.mean_d_rms_acc))
+    Console(width=None if sys.stdout.isatty() else 150).print(table)
+    for line in lines:
+        if line:
+            console.print(line.lstrip("> ").replace("**", ""), highlight=False, soft_wrap=True)
+
+
+@app.command()
 def prompts(out: Path = typer.Option(..., "--out", help="Folder to copy the shipped templates into."),
             force: bool = typer.Option(False, "--force", help="Overwrite templates already there.")) -> None:
     """Copy the shipped prompt templates (*.j2) into a folder to edit them; then set

@@ -182,6 +182,9 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     lines += [f"> **Skipped for bad data**: scene `{s.get('name', '?')}` — {s.get('reason', '')}" for s in skipped]
     lines += [""] if skipped else []
     lines += headline_lines(df, out, manifest)
+    from vlmmpc.influence import influence_headline  # did the model change anything? (issue #14)
+
+    lines += influence_headline(out, df, manifest)
     if manifest:
         lines += [f"- config hash `{manifest.get('config_hash')}`, git `{manifest.get('git_sha')}`, "
                   f"started {manifest.get('started')}, {manifest.get('wall_s')} s",
