@@ -87,3 +87,32 @@ def test_untagged_and_single_image_scenes_are_reported_by_the_run(tmp_path):
     man["config"]["controllers"].append({"name": "vlm_mpc"})
     lines = "\n".join(headline_lines(pd.read_csv(out / "metrics.csv"), out, man))
     assert "untagged" in lines and "cam_front_data.png" in lines
+
+
+def test_editing_the_tags_table_reruns_the_results_it_changes(tmp_path):
+    """The table is user-editable: a resumed run must not keep results computed under the old
+    tags (the tags choose the memory cell, so the MPC's θ̄)."""
+    import shutil
+
+    root = tmp_path / "scenes"
+    for tok in (NIGHT, TRUCK):
+        (root / tok).mkdir(parents=True)
+        shutil.copy(AUTHORS_DIR / tok / "vehs_trj2.csv", root / tok / "vehs_trj2.csv")
+        shutil.copytree(AUTHORS_DIR / tok / "cam_front", root / tok / "cam_front")
+    table = root / "scenes.csv"
+    header = "token,rain,night,intersection,parking_lot\n"
+    table.write_text(header + f"{NIGHT},0,1,0,0\n{TRUCK},0,0,1,0\n")
+    cfg = _cfg(dataroot=root, tags_table=None)
+    out = tmp_path / "run"
+    run_experiment(cfg, out)
+    first = pd.read_csv(out / "metrics.csv").set_index(["scene_name", "controller"])
+    table.write_text(header + f"{NIGHT},0,1,0,0\n{TRUCK},1,0,1,0\n")  # the truck scene: rain after all
+    run_experiment(cfg, out)
+    m = pd.read_csv(out / "metrics.csv").set_index(["scene_name", "controller"])
+    assert bool(m.loc[(TRUCK, "mpc"), "rain"]) and bool(m.loc[(TRUCK, "real_world"), "rain"])
+    tr = pd.read_parquet(out / "trajectories" / f"{TRUCK}__mpc.parquet")
+    from vlmmpc.memory import ReferenceMemory
+
+    assert tr["v_d"].iloc[0] == ReferenceMemory.load(cfg.memory).lookup((True, False, True)).v_d
+    # the untouched scene is resumed, not recomputed
+    assert m.loc[(NIGHT, "mpc"), "wall_s"] == first.loc[(NIGHT, "mpc"), "wall_s"]

@@ -42,3 +42,18 @@ def test_cli_build_memory_with_every_scene_dropped_exits_non_zero(tmp_path):
     assert res.exit_code != 0, res.output
     assert "every scene was dropped" in res.output and "no memory was written" in res.output
     assert not out.exists()
+
+
+def test_a_resumed_calibration_takes_todays_tags(tmp_path):
+    import dataclasses
+
+    from vlmmpc.calibrate import calibrate
+    from vlmmpc.types import SceneTags
+
+    (scene,) = load_authors_dir(AUTHORS_DIR, tags_table="configs/authors_scenes_tags.csv", names=[TRUCK])
+    cfg = BuildMemoryConfig(calibration={"popsize": 2, "maxiter": 1}, executor={"kind": "serial"})
+    first = calibrate(cfg, [scene], tmp_path)
+    assert not first.rain.iloc[0]
+    wet = dataclasses.replace(scene, tags=SceneTags(rain=True, intersection=True))  # the table was edited
+    again = calibrate(cfg, [wet], tmp_path)
+    assert again.rain.iloc[0] and again.fit_seconds.iloc[0] == first.fit_seconds.iloc[0]  # resumed, retagged

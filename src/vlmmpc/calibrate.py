@@ -227,7 +227,9 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
             except json.JSONDecodeError:
                 rec = {}
             if rec.get("config_hash") == h and rec.get("scene_token") == sc.token:
-                rows[sc.token] = rec
+                # the fit does not depend on the tags, the statistics do: take today's (the
+                # authors' tags table is user-editable)
+                rows[sc.token] = {**rec, **{k: bool(v) for k, v in sc.tags.as_dict().items()}}
                 continue
         todo.append(sc)
     done = len(rows)

@@ -810,6 +810,8 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
         for key in controllers:
             traj_path, row_path = result_paths(out, scene, key)
             row = None if force else _read_result(row_path, traj_path, h)
+            if row is not None and any(bool(row.get(t)) != v for t, v in scene.tags.as_dict().items()):
+                row = None  # the scene's tags changed since (an edited tags table): its memory cell may too
             if row is None:
                 missing.append(key)
             else:
