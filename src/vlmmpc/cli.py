@@ -18,6 +18,7 @@ from vlmmpc.config import ConfigError, ScenesFileConfig, load_config
 from vlmmpc.data.errors import DataError
 from vlmmpc.fileio import OutputError, ensure_writable_dir, is_file_system_error, os_error_message
 from vlmmpc.types import InvalidParamsError
+from vlmmpc.units import metrics_help
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="VLM-MPC: a vision-language model tunes a longitudinal MPC, replayed in "
@@ -264,14 +265,21 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
     return all_failed
 
 
-@app.command()
-def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmmpc run`.")) -> None:
-    """Rebuild metrics.csv, tables, figures, report.md and report.html from stored results
-    (no re-simulation)."""
+@app.command(epilog=metrics_help())
+def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmmpc run`."),
+           card_scenes: str = typer.Option("12", "--scenes", metavar="K|all",
+                                           help="Scene cards for the worst K scenes plus every flagged one "
+                                                "(contact or overrun); `all`: every scene; 0: flagged only.")
+           ) -> None:
+    """Rebuild metrics.csv, tables, figures, report.md and report.html (with the scene cards,
+    docs/reporting.md) from stored results (no re-simulation)."""
     from vlmmpc.experiment import rebuild_report
 
+    k = None if card_scenes.strip().lower() == "all" else card_scenes.strip()
+    if k is not None and not k.isdigit():
+        _fail(f"--scenes {card_scenes}: give a number of scenes K (0 or more) or `all`")
     try:
-        df = rebuild_report(run_dir)
+        df = rebuild_report(run_dir, card_scenes=None if k is None else int(k))
     except (DataError, OutputError) as exc:
         _fail(str(exc))
     except OSError as exc:

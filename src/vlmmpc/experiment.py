@@ -841,6 +841,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
             row = metrics_row(scene, key, res)
             row["config_hash"] = h
             row["calls"] = res.calls
+            row["events"] = {"contacts": res.contacts, "overruns": res.overruns}  # for the scene cards
             atomic_write_text(row_path, json.dumps(row, default=_json_default))
             results[(k, key)] = row
             done += 1
@@ -866,7 +867,7 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
     """metrics.csv and calls.csv (one row per upper-layer call) from stored result rows."""
     calls = [{"scene_name": r["scene_name"], "controller": r["controller"], **c}
              for r in rows for c in r.get("calls", [])]
-    df = pd.DataFrame([{k: v for k, v in r.items() if k != "calls"} for r in rows])
+    df = pd.DataFrame([{k: v for k, v in r.items() if k not in ("calls", "events")} for r in rows])
     df = df.drop(columns=["config_hash"], errors="ignore")
     df.to_csv(out / "metrics.csv", index=False)
     calls_path = out / "calls.csv"
@@ -877,9 +878,10 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
     return df
 
 
-def rebuild_report(out: Path) -> pd.DataFrame:
+def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> pd.DataFrame:
     """``vlmmpc report``: metrics.csv, tables, figures and report.md/.html from stored results,
-    without re-simulating."""
+    without re-simulating. ``card_scenes``: scene cards for the worst K scenes plus every
+    flagged one (None: all; see :func:`vlmmpc.report.write_report`)."""
     from vlmmpc.fileio import ensure_writable_dir, read_json
     from vlmmpc.report import write_report
 
@@ -909,7 +911,7 @@ def rebuild_report(out: Path) -> pd.DataFrame:
         raise DataError(f"{out}/results holds no finished result yet")
     missing = len(man["scenes"]) * len(man["controllers"]) - len(rows)
     df = _write_tables_of_rows(out, rows)
-    write_report(out, df, man["controllers"], None, incomplete=missing)
+    write_report(out, df, man["controllers"], None, incomplete=missing, card_scenes=card_scenes)
     return df
 
 

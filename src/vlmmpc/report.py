@@ -140,9 +140,11 @@ def load_trajectories(out: Path, controllers: list[str]) -> dict[str, "pd.DataFr
 
 
 def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | None = None,
-                 *, incomplete: int = 0) -> Path:
+                 *, incomplete: int = 0, card_scenes: int | None | str = "default") -> Path:
     """TABLE 4 (min PET), TABLE 5 (RMS^a) and the minimum headway as CSV + Markdown, Fig. 7,
-    ``report.md`` and ``report.html`` (figures inline). ``incomplete``: results still missing."""
+    ``report.md`` and ``report.html`` (figures inline). ``incomplete``: results still missing.
+    ``card_scenes``: scene cards for the worst K scenes plus every flagged one (None: every
+    scene; "default": :data:`vlmmpc.cards.DEFAULT_CARD_SCENES`)."""
     import json
 
     from vlmmpc import tables as T
@@ -237,8 +239,8 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
               "- `manifest.json` — config, versions, git SHA, seed; `report.html` — this page with figures inline", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
-    (out / "report.html").write_text(markdown_to_html("\n".join(lines), out,
-                                                      title=f"Run report: {manifest.get('name', out.name)}"))
+    (out / "report.html").write_text(cards.html(markdown_to_html("\n".join(lines), out,
+                                                                 title=f"Run report: {manifest.get('name', out.name)}")))
     return path
 
 
