@@ -547,8 +547,8 @@ def attach_follower(sc: Scenario, sim: dict[str, np.ndarray], rng: np.random.Gen
                     ego: EgoGeometry | None = None) -> ObjectScript | None:
     """Add the same-lane follower of ``sc`` (if it has one) behind the logged ego ``sim``.
 
-    Its front bumper keeps 5–8 m to the ego's rear bumper: ``5.2 + 0.3 v`` plus a slow
-    wander, clipped to [5.2, 7.8] m, so it brakes and accelerates with the ego like the
+    Its front bumper keeps 5–8 m to the ego's rear bumper: ``5.4 + 0.15 v`` (about 0.7 s of
+    time headway at 8 m/s) plus a slow wander, clipped to [5.2, 7.8] m, so it brakes and accelerates with the ego like the
     same-lane followers of real logs — and, replayed, drives into a simulated ego slower than
     the logged one. Returns the object (also appended to ``sc.objects``)."""
     if not sc.follower:
@@ -557,8 +557,8 @@ def attach_follower(sc: Scenario, sim: dict[str, np.ndarray], rng: np.random.Gen
     t = sc.t
     size = (4.5, 1.85, 1.5)
     ph, per = float(rng.uniform(0, 2 * np.pi)), float(rng.uniform(8.0, 14.0))
-    wander = 0.35 * np.sin(2 * np.pi * t / per + ph)
-    raw = 5.2 + 0.3 * sim["v"] + wander
+    wander = 0.3 * np.sin(2 * np.pi * t / per + ph)
+    raw = 5.4 + 0.15 * sim["v"] + wander
     # smooth (2 s moving average) so the follower's speed has no kinks, then clip to the band
     k = int(round(2.0 / DT))
     pad = np.pad(raw, (k, k), mode="edge")
