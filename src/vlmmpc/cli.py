@@ -249,12 +249,12 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
         if f["all_failed"]:
             all_failed.append(f["controller"])
             console.print(f"[bold red]EVERY UPPER-LAYER CALL OF {f['controller']} FAILED[/] ({f['n_calls']} of "
-                          f"{f['n_calls']}, {f['n_transport']} transport errors): its results equal the fallback's "
+                          f"{f['n_calls']}, {f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}): its results equal the fallback's "
                           f"(the memory θ̄ with the MPC) and say nothing about the model.{err}",
                           highlight=False, soft_wrap=True)
         else:
             console.print(f"[yellow]warning:[/] {f['controller']}: {f['n_failed']} of {f['n_calls']} upper-layer "
-                          f"calls failed ({f['n_transport']} transport errors); the θ in force was kept.{err}",
+                          f"calls failed ({f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}); the θ in force was kept.{err}",
                           highlight=False, soft_wrap=True)
     uses_images = any(c.name in IMAGE_CONTROLLERS for c in cfg.controllers)
     noted = [s.name for s in scenes_ if relevant_notes(scene_notes(s), uses_images=uses_images)]

@@ -292,11 +292,11 @@ def headline_lines(df, out: Path, manifest: dict) -> list[str]:
         err = f" First error: `{_short(f['error'])}`." if f["error"] else ""
         if f["all_failed"]:
             lines.append(f"> **Every upper-layer call of `{f['controller']}` failed ({f['n_calls']} of "
-                         f"{f['n_calls']}, {f['n_transport']} transport errors): its results equal the "
+                         f"{f['n_calls']}, {f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}): its results equal the "
                          f"fallback's (the memory θ̄ with the MPC) and say nothing about the model.**{err}")
         else:
             lines.append(f"> `{f['controller']}`: {f['n_failed']} of {f['n_calls']} upper-layer calls failed "
-                         f"({f['n_transport']} transport errors); the θ in force was kept for them.{err}")
+                         f"({f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}); the θ in force was kept for them.{err}")
     uses_images = any(k in IMAGE_CONTROLLERS for k in controller_kinds(manifest).values())
     noted = [(sc.get("name", "?"), n) for sc in manifest.get("scenes") or []
              for n in relevant_notes(sc.get("notes") or [], uses_images=uses_images)]
