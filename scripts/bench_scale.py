@@ -215,7 +215,13 @@ def load_run(args) -> tuple:
 
     sets = [f"mpc.backend={args.backend}"] if args.backend else []
     if args.scenes:
-        sets += ["scenes.source=synthetic", f"scenes.dataroot=data/synthetic-scale-{args.scenes}",
+        root = Path(f"data/synthetic-scale-{args.scenes}").resolve()
+        if not (root / "v1.0-mini" / "scene.json").is_file():
+            from vlmmpc.data.synthetic import generate
+
+            print(f"generating {args.scenes} distinct synthetic scenes (no images) into {root}", flush=True)
+            generate(root, n_scenes=args.scenes, seed=0, images=False)
+        sets += ["scenes.source=synthetic", f"scenes.dataroot={root}", "scenes.version=v1.0-mini",
                  "scenes.names=[]", f"scenes.synthetic.n_scenes={args.scenes}", "scenes.synthetic.seed=0",
                  "scenes.synthetic.images=false"]
     cfg = load_config(args.config, RunConfig, sets)
