@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from vlmmpc.data.nuscenes import load_scenes
-from vlmmpc.data.scenarios import (CELL_SCENARIOS, CELLS, FOLLOWER_GAP, INTERSECTION_KINDS, KINDS,
+from vlmmpc.data.scenarios import (CELLS, FOLLOWER_GAP, INTERSECTION_KINDS, KINDS,
                                    cell_law, drive, make_scenario, simulate_ego)
 from vlmmpc.data.synthetic import (MAP_TOKENS, SynthError, _CAN_BLACKLIST,
                                    generate)

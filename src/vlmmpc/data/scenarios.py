@@ -340,7 +340,14 @@ def drive(kind: str, curved: bool, law: LawParams, rng: np.random.Generator,
 
 def make_scenario(kind: str, curved: bool, law: LawParams, rng: np.random.Generator,
                   duration: float = 20.0) -> Scenario:
-    """The scripted world of one scene (see the module docstring for the kinds)."""
+    """The scripted world of one scene. Kinds (KINDS): on a road — ``leader_brake_accel`` (the
+    leader brakes to ~0.5 m/s and accelerates again), ``cut_in``, ``cut_out`` (the leader leaves,
+    a slow truck ahead), ``follower`` (a leader ahead and a car close behind, see
+    :func:`attach_follower`), ``stopped_vehicle`` (a stopped truck in the lane), ``free_road``;
+    at an intersection — ``leader_green_light``, ``red_light_queue`` (the leader stops at the red
+    light, the ego queues behind it), ``red_light`` (the ego first at the line),
+    ``crossing_vehicle`` (a car crossing ahead in good time), ``late_crossing`` (one entering the
+    path late: see the branch), ``pedestrian_crossing``. Use :func:`drive` to also drive the ego."""
     t = np.arange(-1.0, duration + 1.0 + DT / 2, DT)
     j = lambda lo, hi: float(rng.uniform(lo, hi))  # noqa: E731  small random jitter
     sc = Scenario(name=kind, curved=curved, t=t, ego_v0=law.v_d * j(0.85, 1.0))
