@@ -11,6 +11,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from typer.core import TyperGroup
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -20,7 +21,50 @@ from vlmmpc.fileio import OutputError, ensure_writable_dir, is_file_system_error
 from vlmmpc.types import InvalidParamsError
 from vlmmpc.units import metrics_help
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+class _Group(TyperGroup):
+    """The ``vlmmpc`` group: ``-v``/``--verbose`` anywhere on the line (moved before the
+    subcommand, up to a ``--``), ``--set`` shown as ``KEY=VALUE`` and flags without a type
+    (``<bool>``) in ``--help``."""
+
+    def parse_args(self, ctx, args):
+        cut = args.index("--") if "--" in args else len(args)
+        verbose = [a for a in args[:cut] if a in ("-v", "--verbose")]
+        rest = [a for a in args[:cut] if a not in ("-v", "--verbose")] + list(args[cut:])
+        return super().parse_args(ctx, verbose + rest)
+
+    def get_command(self, ctx, name):
+        cmd = super().get_command(ctx, name)
+        if cmd is not None:
+            _tidy_help(cmd)
+        return cmd
+
+    def get_help_option(self, ctx):
+        for p in self.params:  # --verbose
+            _no_metavar(p)
+        return _no_metavar(super().get_help_option(ctx))
+
+
+def _no_metavar(opt):
+    if opt is not None and getattr(opt, "is_flag", False):
+        opt.metavar = ""
+    return opt
+
+
+def _tidy_help(cmd) -> None:
+    for p in cmd.params:
+        if getattr(p, "is_flag", False) and p.metavar is None:
+            p.metavar = ""
+        elif "--set" in getattr(p, "opts", ()) and p.metavar is None:
+            p.metavar = "KEY=VALUE"
+        elif getattr(p, "multiple", False) and p.metavar is None and getattr(p, "opts", None):
+            p.metavar = max(p.opts, key=len).lstrip("-").upper().replace("-", "_")  # not <list[str]>
+    if not getattr(cmd, "_tidy", False):
+        orig = cmd.get_help_option
+        cmd.get_help_option = lambda ctx: _no_metavar(orig(ctx))
+        cmd._tidy = True
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_Group,
                   help="VLM-MPC: a vision-language model tunes a longitudinal MPC, replayed in "
                        "closed loop on nuScenes scenes.")
 console = Console(stderr=True)
@@ -126,7 +170,7 @@ def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Datase
                   f"to {summary.root} ({version}); ground truth in {summary.root}/synthetic_ground_truth.json")
 
 
-@app.command()
+@app.command(epilog="Units: duration s, path length m, speed m/s; s along the ego path in m in --plot figures.")
 def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML with a `scenes:` section."),
            dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (overrides the config)."),
            version: Optional[str] = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-mini."),
@@ -183,9 +227,11 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
     out.print("tags: R rain, N night, I intersection, P parking lot")
 
 
-@app.command()
+@app.command(epilog=metrics_help())
 def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g. configs/mpc.yaml."),
         out: Optional[Path] = typer.Option(None, "--out", help="Output directory (default runs/<name>)."),
+        dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (overrides scenes.dataroot; "
+                                                "an authors' CSV folder sets scenes.source=authors)."),
         set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value."),
         force: bool = typer.Option(False, "--force", help="Redo finished results (default: resume)."),
         strict: bool = typer.Option(False, "--strict", help="Exit with status 1 when every upper-layer call of "
@@ -197,6 +243,11 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
     lines); ``--strict`` makes that an exit status of 1."""
     from vlmmpc.experiment import RunConfig, RunStoreError, run_experiment
 
+    set_ = list(set_)
+    if dataroot is not None:
+        set_.append(f"scenes.dataroot={dataroot}")
+        if _looks_like_authors(dataroot):
+            set_.append("scenes.source=authors")
     try:
         cfg = load_config(config, RunConfig, list(set_))
         out_dir = out or cfg.out_dir or Path("runs") / cfg.name
@@ -377,7 +428,7 @@ def prompts(out: Path = typer.Option(..., "--out", help="Folder to copy the ship
                   f"config (or --set prompts={out})")
 
 
-@app.command("build-memory")
+@app.command("build-memory", epilog="Units: v_d m/s, h_d s, N steps of 0.1 s; R, Q_h weights. " + metrics_help())
 def build_memory_cmd(
         config: Path = typer.Option(Path("configs/build_memory.yaml"), "--config", help="Calibration YAML."),
         out: Optional[Path] = typer.Option(None, "--out", help="Memory YAML to write (default <out_dir>/memory.yaml)."),
@@ -422,6 +473,25 @@ def build_memory_cmd(
     if res["authors"] is not None:
         Console(width=None if sys.stdout.isatty() else 150).print(res["authors"].to_string(index=False))
     console.print(f"calibration: {folder / 'calibration.csv'}; figures: {folder / 'figures'}")
+
+
+@app.command()
+def doctor(as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+           deep: bool = typer.Option(False, "--deep", help="Also import torch to ask CUDA (slower).")) -> None:
+    """Which optional parts work on this machine (CLIP weights, the embedded model, image input,
+    Ray, GPU, Chromium), and how to enable each. Downloads nothing."""
+    from vlmmpc.doctor import run_checks, summary_line
+
+    checks = run_checks(deep=deep)
+    if as_json:
+        sys.stdout.write(json.dumps([c.as_dict() for c in checks], indent=1) + "\n")
+        return
+    table = Table(title=summary_line())
+    for col in ("part", "works", "found", "to enable", "used by"):
+        table.add_column(col, overflow="fold")
+    for c in checks:
+        table.add_row(c.part, "[green]yes[/]" if c.ok else "[yellow]no[/]", c.detail, c.howto, c.needed_for)
+    Console(width=None if sys.stdout.isatty() else 160).print(table)
 
 
 def _looks_like_authors(root: Path) -> bool:

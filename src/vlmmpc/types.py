@@ -273,22 +273,43 @@ class InvalidParamsError(ValueError):
     """Driving parameters outside their bounds (SPEC §4); never passed to the solver."""
 
 
+class _Required:
+    """The default of a :class:`DrivingParams` field that must be given (after ``Q``, which
+    has one); a missing one is a TypeError naming it."""
+
+    def __repr__(self) -> str:
+        return "<required>"
+
+
+_REQUIRED: float = _Required()  # type: ignore[assignment]
+
+
 @dataclass(frozen=True)
 class DrivingParams:
     """The six MPC parameters θ = [N, Q, R, Q_h, v_d, h_d] (paper eq. 6).
 
     ``N``: horizon, steps of Δt^l (integer). ``Q``: speed-tracking weight (the paper fixes it
-    at 1). ``R``: input weight. ``Q_h``: headway weight. ``v_d``: desired speed, m/s.
-    ``h_d``: desired time headway, s. Bounds (SPEC §4): N ∈ [5, 30], Q > 0, R ∈ (0, 10],
+    at 1, the default). ``R``: input weight. ``Q_h``: headway weight. ``v_d``: desired speed,
+    m/s. ``h_d``: desired time headway, s. Bounds (SPEC §4): N ∈ [5, 30], Q > 0, R ∈ (0, 10],
     Q_h ∈ [0, 10], v_d ∈ [0, v_max], h_d ∈ [0.5, 5].
+
+    Positional order is the paper's, ``DrivingParams(9, 1.0, 1.68, 2.75, 6.44, 2.6)``; by
+    keyword Q may be left out: ``DrivingParams(N=9, R=1.68, Q_h=2.75, v_d=6.44, h_d=2.6)``.
+    Every other field is required (a TypeError names the missing ones).
     """
 
     N: int
-    Q: float
-    R: float
-    Q_h: float
-    v_d: float
-    h_d: float
+    Q: float = 1.0
+    R: float = _REQUIRED
+    Q_h: float = _REQUIRED
+    v_d: float = _REQUIRED
+    h_d: float = _REQUIRED
+
+    def __post_init__(self) -> None:
+        missing = [k for k in ("R", "Q_h", "v_d", "h_d") if isinstance(getattr(self, k), _Required)]
+        if missing:
+            raise TypeError(f"DrivingParams: missing required argument(s) {', '.join(missing)} "
+                            f"(only Q has a default, 1)")
 
     FIELDS = ("N", "Q", "R", "Q_h", "v_d", "h_d")
 

@@ -1,0 +1,58 @@
+"""CLI usability (issue #13 item 5): --set KEY=VALUE, flags without <bool>, -v anywhere,
+`run --dataroot`, units in the --help of the metric commands."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+from typer.testing import CliRunner
+
+from vlmmpc.cli import app
+
+runner = CliRunner()
+
+
+def _help(*cmd: str) -> str:
+    res = runner.invoke(app, [*cmd, "--help"], env={"COLUMNS": "200", "TERM": "dumb"})
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
+def test_help_shows_key_value_and_no_bool():
+    for cmd in (("run",), ("scenes",), ("build-memory",)):
+        text = _help(*cmd)
+        assert "KEY=VALUE" in text and "list[str]" not in text, cmd
+        assert "<bool>" not in text, cmd
+    assert "<bool>" not in _help()
+
+
+def test_units_in_the_help_of_metric_commands():
+    for cmd in (("run",), ("report",), ("build-memory",)):
+        text = " ".join(_help(*cmd).split())
+        assert "min_pet (s)" in text and "rms_acc (m/s²)" in text, cmd
+    assert "m/s" in _help("scenes") and "--scenes" in _help("report")
+
+
+def test_verbose_anywhere(small_synth, monkeypatch):
+    levels = []
+    monkeypatch.setattr(logging, "basicConfig", lambda **kw: levels.append(kw.get("level")))
+    for args in (["-v", "scenes", "--dataroot", str(small_synth), "--json"],
+                 ["scenes", "--dataroot", str(small_synth), "--json", "-v"],
+                 ["scenes", "-v", "--dataroot", str(small_synth), "--json"],
+                 ["scenes", "--dataroot", str(small_synth), "--json", "--verbose"],
+                 ["scenes", "--dataroot", str(small_synth), "--json"]):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, (args, res.output)
+        assert len(json.loads(res.stdout)) == 3
+    assert levels == [logging.INFO] * 4 + [logging.WARNING]
+
+
+def test_run_dataroot(small_synth, tmp_path):
+    name = "scene-0061"
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--dataroot", str(small_synth), "--out",
+                              str(tmp_path), "--set", f"scenes.names=[{name}]", "--set", "mpc.backend=daqp"])
+    assert res.exit_code == 0, res.output
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    assert man["config"]["scenes"]["dataroot"] == str(small_synth) and man["config"]["scenes"]["source"] == "synthetic"
+    assert [s["name"] for s in man["scenes"]] == [name]
