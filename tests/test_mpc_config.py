@@ -98,3 +98,19 @@ def test_build_memory_fits_with_either_gap_cost(scenes, tmp_path):
     res = build_memory(cfgs["one_sided"], tmp_path / "m", scenes=scenes)
     assert res["memory"].meta["fitted_with_mpc"]["gap_cost"] == "one_sided"
     assert ReferenceMemory.load(res["memory_path"]).meta["fitted_with_mpc"]["gap_cost"] == "one_sided"
+
+
+def test_upper_layer_controllers_get_their_own_mpc_section():
+    """configs/paper/gap_cost.yaml: vlm_mpc and vlm_mpc_one_sided share the upper layer but each
+    drives its own lower layer."""
+    from vlmmpc.config import load_config
+
+    class _Upper:  # stands in for UpperLayerFactory: no model is loaded
+        def policy(self, *args, **kwargs):
+            return object()
+
+    cfg = load_config("configs/paper/gap_cost.yaml", RunConfig)
+    ctls = build_controllers(cfg, memory=ReferenceMemory.load(), upper=_Upper())
+    assert {k: c.mpc.gap_cost for k, c in ctls.items() if k != "real_world"} == {
+        "mpc": "two_sided", "mpc_one_sided": "one_sided", "vlm_mpc": "two_sided", "vlm_mpc_one_sided": "one_sided"}
+    assert ctls["vlm_mpc_one_sided"]._bank.cfg.gap_cost == "one_sided"
