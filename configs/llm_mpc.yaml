@@ -5,4 +5,4 @@ base: vlm_mpc.yaml
 name: llm_mpc
 controllers:
   - {name: real_world}
-  - {name: llm_mpc}
+  - {name: llm_mpc, vlm: {fixed_latency_s: 1.5}}    # Llama 3.1's response time (paper Fig. 9)

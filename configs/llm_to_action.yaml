@@ -6,4 +6,4 @@ base: vlm_mpc.yaml
 name: llm_to_action
 controllers:
   - {name: real_world}
-  - {name: llm_to_action}
+  - {name: llm_to_action, vlm: {fixed_latency_s: 1.5}}    # the text model's response time (paper Fig. 9)

@@ -20,8 +20,13 @@ name: paper
 controllers:
   - {name: real_world}
   - {name: mpc}
-  - {name: llm_to_action}
-  - {name: llm_mpc}
+  - {name: llm_to_action, vlm: {fixed_latency_s: 1.5}}
+  - {name: llm_mpc, vlm: {fixed_latency_s: 1.5}}
   - {name: vlm_mpc}
-  - {name: vlm_mpc_no_memory}
+  - {name: vlm_mpc_no_memory, vlm: {fixed_latency_s: 1.5}}
   - {name: vlm_mpc_no_env}
+# Reproducibility first: llama.cpp's prefix reuse gave answers that differ from a fresh evaluation
+# of the same prompt (README, "Upper layer"), so the paper run evaluates every prompt whole.
+# Answers take effect after the paper's response times (sim.latency: fixed, from vlm_mpc.yaml).
+vlm:
+  prefix_reuse: false

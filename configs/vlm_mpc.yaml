@@ -16,11 +16,15 @@ scenes:
 controllers:
   - {name: real_world}
   - {name: mpc}
-  - {name: llm_to_action}        # the LLM plans s at +0.5…+3 s every upper_dt, followed without MPC
-  - {name: llm_mpc}              # text only, memory, one call at t = 0
-  - {name: vlm_mpc}              # image + E_t + memory, every sim.upper_dt
-  - {name: vlm_mpc_no_memory}    # ablation: without M
-  - {name: vlm_mpc_no_env}       # ablation: without E_t
+  # fixed_latency_s: the paper's mean response time of the model behind each controller (§3.2.4,
+  # §3.3.1): Llava 3.42 s (VLM-MPC, Fig. 8), Llama 3.1 1.5 s (LLM-MPC, Fig. 9; LLM-to-Action has
+  # no reported time and gets the same text model's), VLM-MPC without M "around 1.5 s"; without E
+  # no mean is reported (some calls > 200 s), so it keeps VLM-MPC's 3.42 s (sim.fixed_latency).
+  - {name: llm_to_action, vlm: {fixed_latency_s: 1.5}}   # the LLM plans s at +0.5…+3 s every upper_dt, followed without MPC
+  - {name: llm_mpc, vlm: {fixed_latency_s: 1.5}}         # text only, memory, one call at t = 0
+  - {name: vlm_mpc}                                      # image + E_t + memory, every sim.upper_dt
+  - {name: vlm_mpc_no_memory, vlm: {fixed_latency_s: 1.5}}  # ablation: without M
+  - {name: vlm_mpc_no_env}                               # ablation: without E_t
 memory: configs/memory/paper_table2.yaml
 memory_key: ground_truth         # ground_truth | perceived (rain/night from E_t)
 vlm:
@@ -34,6 +38,11 @@ vlm:
   clamp: true                    # out-of-range values move to the nearest bound (logged in calls.csv)
   reasoning: false               # no "reasoning" string: a 135M model fills it up to max_tokens
   cache: default                 # SQLite response cache; a re-run replays answers and latencies
+  threads: null                  # llama.cpp threads per worker; null = cores // executor workers
+  prefix_reuse: true             # reuse the evaluated fixed prefix (system, instructions); see the README:
+                                 # answers can differ from a fresh evaluation, configs/paper.yaml turns it off
+  slots: 2                       # llama.cpp slots: the θ prompts and the LLM-to-Action prompts keep their own prefix
+  mmproj: null                   # a vision GGUF's projector file: then the camera frame is sent (not verified with real weights)
 environment:
   kind: clip
   model: ViT-B-32
@@ -43,7 +52,10 @@ mpc:
   backend: qpoases
 sim:
   upper_dt: 5.0
-  latency: measured              # the measured (or cached, recorded) latency of each answer
+  latency: fixed                 # answers take effect after the paper's response time of the model
+  fixed_latency: 3.42            # (per controller: vlm.fixed_latency_s above), not this machine's; the
+                                 # measured latency is still recorded (calls.csv, TABLE 6, Figs. 8-9).
+                                 # `latency: measured` makes them take effect after the measured one.
 executor:
-  kind: process                  # one embedded model per worker (one llama.cpp thread each)
+  kind: process                  # one embedded model per worker (cores // workers llama.cpp threads each)
   workers: 2

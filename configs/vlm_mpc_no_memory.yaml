@@ -6,4 +6,4 @@ name: vlm_mpc_no_memory
 controllers:
   - {name: real_world}
   - {name: vlm_mpc}              # beside its ablation, as in TABLE 8
-  - {name: vlm_mpc_no_memory}
+  - {name: vlm_mpc_no_memory, vlm: {fixed_latency_s: 1.5}}

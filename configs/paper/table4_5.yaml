@@ -6,6 +6,8 @@ name: paper_table4_5
 controllers:
   - {name: real_world}
   - {name: mpc}
-  - {name: llm_to_action}
-  - {name: llm_mpc}
+  - {name: llm_to_action, vlm: {fixed_latency_s: 1.5}}
+  - {name: llm_mpc, vlm: {fixed_latency_s: 1.5}}
   - {name: vlm_mpc}
+vlm:
+  prefix_reuse: false           # as configs/paper.yaml: every prompt evaluated whole

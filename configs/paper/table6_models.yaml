@@ -8,6 +8,8 @@ base: ../vlm_mpc.yaml
 name: paper_table6_models
 controllers:
   - {name: real_world}
-  - {name: llm_to_action}
-  - {name: llm_mpc}
+  - {name: llm_to_action, vlm: {fixed_latency_s: 1.5}}
+  - {name: llm_mpc, vlm: {fixed_latency_s: 1.5}}
   - {name: vlm_mpc}
+vlm:
+  prefix_reuse: false           # as configs/paper.yaml: every prompt evaluated whole

@@ -7,5 +7,7 @@ name: paper_table7_8_ablations
 controllers:
   - {name: real_world}
   - {name: vlm_mpc}
-  - {name: vlm_mpc_no_memory}
+  - {name: vlm_mpc_no_memory, vlm: {fixed_latency_s: 1.5}}
   - {name: vlm_mpc_no_env}
+vlm:
+  prefix_reuse: false           # as configs/paper.yaml: every prompt evaluated whole
