@@ -164,7 +164,7 @@ def test_report_rebuilds_without_resimulating_and_refuses_mixed_configs(mpc_run,
     assert "<table>" in html and "data:image/png;base64," in html
     pd.testing.assert_frame_equal(_metrics(copy / "metrics.csv"), _metrics(out / "metrics.csv"))
     res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--out", str(copy),
-                              "--set", "mpc.backend=osqp"])
-    assert res.exit_code == 2 and "holds results of another config" in res.output
+                              "--set", "name=another_experiment"])
+    assert res.exit_code == 2 and "holds results of another experiment" in res.output
     res = runner.invoke(app, ["report", str(tmp_path / "nothing")])
     assert res.exit_code == 2 and "not a run directory" in res.output

@@ -16,6 +16,8 @@ reported as such (not given fake precision) and left out of that parameter's sta
 
 from __future__ import annotations
 
+from contextlib import closing
+
 import json
 import math
 import time
@@ -236,18 +238,19 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
     if progress is not None:
         progress(done, len(scenes), "resumed" if done else "")
     errors = []
-    for i, result in run_tasks(_fit_task, [(sc, cfg) for sc in todo], kind=cfg.executor.kind,
-                               workers=cfg.executor.workers, address=cfg.executor.address):
-        sc = todo[i]
-        if isinstance(result, TaskError):
-            errors.append(f"{sc.name}: {result.message}")
-        else:
-            result["config_hash"] = h
-            atomic_write_text(cdir / f"{sc.name}.json", json.dumps(result, default=_json_default))
-            rows[sc.token] = result
-        done += 1
-        if progress is not None:
-            progress(done, len(scenes), sc.name)
+    with closing(run_tasks(_fit_task, [(sc, cfg) for sc in todo], kind=cfg.executor.kind,
+                           workers=cfg.executor.workers, address=cfg.executor.address)) as stream:
+        for i, result in stream:
+            sc = todo[i]
+            if isinstance(result, TaskError):
+                errors.append(f"{sc.name}: {result.message}")
+            else:
+                result["config_hash"] = h
+                atomic_write_text(cdir / f"{sc.name}.json", json.dumps(result, default=_json_default))
+                rows[sc.token] = result
+            done += 1
+            if progress is not None:
+                progress(done, len(scenes), sc.name)
     if errors:
         raise RuntimeError("calibration failed for: " + "; ".join(errors))
     df = pd.DataFrame([rows[sc.token] for sc in scenes])

@@ -18,6 +18,7 @@ from rich.table import Table
 from vlmmpc.config import ConfigError, ScenesFileConfig, load_config
 from vlmmpc.data.errors import DataError
 from vlmmpc.fileio import OutputError, ensure_writable_dir, is_file_system_error, os_error_message
+from vlmmpc.interrupts import stop_on_signals
 from vlmmpc.types import InvalidParamsError
 from vlmmpc.units import metrics_help
 
@@ -256,7 +257,7 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
             from vlmmpc.memory import ReferenceMemory
 
             ReferenceMemory.load(cfg.memory).check(v_max=cfg.mpc.v_max)
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings(record=True) as caught, stop_on_signals():
             warnings.simplefilter("always")
             with _progress() as prog:
                 scenes_ = _load_scenes(prog, cfg.scenes)
@@ -264,6 +265,8 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
                 df = run_experiment(cfg, out_dir, scenes=scenes_, force=force,
                                     progress=_bar_updater(prog, task2))
         _print_warnings(caught, skip="CAM_FRONT files are missing")
+    except KeyboardInterrupt as exc:
+        _interrupted(exc, "the finished results are kept; re-run the same command to resume")
     except (ConfigError, DataError, KeyError, InvalidParamsError, RuntimeError, RunStoreError, OutputError) as exc:
         _fail(str(exc).strip('"'))
     except OSError as exc:
@@ -286,6 +289,15 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         console.print(f"[bold red]--strict:[/] every upper-layer call of {', '.join(failed)} failed; exiting with "
                       f"status 1", highlight=False, soft_wrap=True)
         raise typer.Exit(code=1)
+
+
+def _interrupted(exc: KeyboardInterrupt, what: str) -> None:
+    """Ctrl-C or SIGTERM: one line, no traceback, the shell's status (130 / 143)."""
+    from vlmmpc.interrupts import Terminated, exit_status
+
+    how = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted (Ctrl-C)"
+    console.print(f"[bold yellow]{how}[/]: nothing half-done was stored; {what}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code=exit_status(exc))
 
 
 def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
@@ -447,7 +459,7 @@ def build_memory_cmd(
     try:
         cfg = load_config(config, BuildMemoryConfig, overrides)
         folder = out_dir or cfg.out_dir or Path("runs") / cfg.name
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings(record=True) as caught, stop_on_signals():
             warnings.simplefilter("always")
             with _progress() as prog:
                 scenes_ = _load_scenes(prog, cfg.scenes)
@@ -455,6 +467,8 @@ def build_memory_cmd(
                 res = build_memory(cfg, folder, memory_path=out, force=force, scenes=scenes_,
                                    progress=lambda i, n, nm: prog.update(task2, completed=i, item=nm))
         _print_warnings(caught, skip="CAM_FRONT files are missing")
+    except KeyboardInterrupt as exc:
+        _interrupted(exc, "the scenes already fitted are kept; re-run the same command to resume")
     except (ConfigError, DataError, InvalidParamsError, RuntimeError) as exc:
         _fail(str(exc))
     mem = res["memory"]

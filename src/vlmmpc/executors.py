@@ -101,20 +101,35 @@ def _run_threads(fn, items, workers: int) -> Iterator[tuple[int, Any]]:
 
 def _run_processes(fn, items, workers: int) -> Iterator[tuple[int, Any]]:
     ctx = mp.get_context("spawn")  # no fork of a parent holding solver state or threads
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = {pool.submit(_call, fn, item): i for i, item in enumerate(items)}
-        try:
-            for fut in as_completed(futures):
-                try:
-                    yield futures[fut], fut.result()
-                except BrokenProcessPool as exc:
-                    raise RuntimeError(
-                        "a worker process died (out of memory, or a script started the process "
-                        "executor without an `if __name__ == \"__main__\":` guard — spawned workers "
-                        f"re-import the main module); {_CRASH_HINT}") from exc
-        finally:
-            for fut in futures:
-                fut.cancel()
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    futures = {pool.submit(_call, fn, item): i for i, item in enumerate(items)}
+    try:
+        for fut in as_completed(futures):
+            try:
+                yield futures[fut], fut.result()
+            except BrokenProcessPool as exc:
+                raise RuntimeError(
+                    "a worker process died (out of memory, or a script started the process "
+                    "executor without an `if __name__ == \"__main__\":` guard — spawned workers "
+                    f"re-import the main module); {_CRASH_HINT}") from exc
+    except BaseException:  # Ctrl-C, SIGTERM, an error, or the caller closed us: stop the workers now
+        _stop_pool(pool, futures)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop_pool(pool: ProcessPoolExecutor, futures) -> None:
+    """Cancel what has not started and terminate the workers (their half-done scenes are lost,
+    never stored), instead of waiting for the running tasks to finish."""
+    for fut in futures:
+        fut.cancel()
+    procs = list(getattr(pool, "_processes", {}).values())
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        p.join(timeout=5)
 
 
 def ray_task_cpus(tasks_per_worker: int) -> float:

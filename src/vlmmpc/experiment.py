@@ -7,6 +7,8 @@ figures, ``manifest.json`` and ``report.md`` are rebuilt from what is on disk.
 
 from __future__ import annotations
 
+from contextlib import closing
+
 import hashlib
 import json
 import platform
@@ -32,6 +34,7 @@ from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
 from vlmmpc.fileio import atomic_write, atomic_write_text
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
+from vlmmpc.runstore import KeyMaker, RunStoreError, check_same_experiment, read_result
 from vlmmpc.sim import SimConfig, SimResult
 from vlmmpc.sim.agents import IDMParams
 from vlmmpc.types import Scene
@@ -696,19 +699,6 @@ def _scene_task(args: tuple[Scene, RunConfig, list[str], str]) -> list[tuple[str
     return [(key, ctls[key].run(scene)) for key in keys]
 
 
-class RunStoreError(ValueError):
-    """An output directory that holds results of another config."""
-
-
-def _read_result(row_path: Path, traj_path: Path, config_hash: str) -> dict | None:
-    """A finished result of this config, or None (absent, partial, or another config)."""
-    if not (row_path.is_file() and traj_path.is_file()):
-        return None
-    try:
-        row = json.loads(row_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
-        return None
-    return row if isinstance(row, dict) and row.get("config_hash") == config_hash else None
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
@@ -719,24 +709,17 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
                    scenes: list[Scene] | None = None, force: bool = False) -> pd.DataFrame:
     """Run every configured controller on every scene; write all outputs under ``out``.
 
-    Resumable: each scene × controller result (``results/*.json`` + ``trajectories/*.parquet``)
-    is written atomically as it finishes, and a re-run of the same config skips what is done
-    (``force`` redoes everything). A directory holding results of another config is refused.
+    Resumable and content-addressed (:mod:`vlmmpc.runstore`): each scene × controller result
+    (``results/*.json`` + ``trajectories/*.parquet``) is written atomically as it finishes with
+    the key of everything it depends on; a re-run reuses the results whose key is unchanged and
+    computes the rest (``force`` redoes everything). A directory holding another experiment (a
+    manifest with another ``name``) is refused.
     Scenes are spread as :func:`executor_plan` says (recorded as ``executor`` in the manifest).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     h = cfg.config_hash()
-    old = out / "manifest.json"
-    if old.is_file() and not force:
-        try:
-            prev = json.loads(old.read_text())
-            prev = prev.get("config_hash") if isinstance(prev, dict) else None
-        except (json.JSONDecodeError, UnicodeDecodeError):  # a corrupt manifest is rewritten
-            prev = None
-        if prev is not None and prev != h:
-            raise RunStoreError(f"{out} holds results of another config (hash {prev}, this one is {h}); "
-                                f"use another --out, or --force to replace them")
+    check_same_experiment(out, cfg.name, force=force)
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
@@ -805,11 +788,15 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     _write_manifest(out, manifest)
     results: dict[tuple[int, str], dict] = {}
     todo: list[tuple[int, list[str]]] = []
+    specs = {s.key: s for s in cfg.controllers}
+    keymaker = KeyMaker(cfg, memory)
+    rkeys = {(k, key): keymaker.key(specs.get(key) or ControllerSpec(name=key), scene)
+             for k, scene in enumerate(scenes) for key in controllers}
     for k, scene in enumerate(scenes):
         missing = []
         for key in controllers:
             traj_path, row_path = result_paths(out, scene, key)
-            row = None if force else _read_result(row_path, traj_path, h)
+            row = None if force else read_result(row_path, traj_path, rkeys[(k, key)])
             if row is not None and any(bool(row.get(t)) != v for t, v in scene.tags.as_dict().items()):
                 row = None  # the scene's tags changed since (an edited tags table): its memory cell may too
             if row is None:
@@ -825,28 +812,31 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     errors = []
     worker_cfg = _worker_config(cfg, upper)
     tasks = [(scenes[k], worker_cfg, keys, token) for k, keys in todo]
-    for j, res_list in run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
-                                 tasks_per_worker=plan.tasks_per_worker, address=plan.address):
-        k = todo[j][0]
-        scene = scenes[k]
-        if isinstance(res_list, TaskError):
-            errors.append(f"{scene.name}: {res_list.message}")
-            continue
-        for key, res in res_list:
-            traj_path, row_path = result_paths(out, scene, key)
-            tr = res.trajectory.copy()
-            tr.insert(0, "controller", key)
-            tr.insert(0, "scene_name", scene.name)
-            atomic_write(traj_path, lambda p: tr.to_parquet(p, index=False))
-            row = metrics_row(scene, key, res)
-            row["config_hash"] = h
-            row["calls"] = res.calls
-            row["events"] = {"contacts": res.contacts, "overruns": res.overruns}  # for the scene cards
-            atomic_write_text(row_path, json.dumps(row, default=_json_default))
-            results[(k, key)] = row
-            done += 1
-            if progress is not None:
-                progress(done, total, f"{scene.name} · {key}")
+    # closing(): an exception in this loop (Ctrl-C while writing) stops the workers at once
+    with closing(run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
+                           tasks_per_worker=plan.tasks_per_worker, address=plan.address)) as stream:
+        for j, res_list in stream:
+            k = todo[j][0]
+            scene = scenes[k]
+            if isinstance(res_list, TaskError):
+                errors.append(f"{scene.name}: {res_list.message}")
+                continue
+            for key, res in res_list:
+                traj_path, row_path = result_paths(out, scene, key)
+                tr = res.trajectory.copy()
+                tr.insert(0, "controller", key)
+                tr.insert(0, "scene_name", scene.name)
+                atomic_write(traj_path, lambda p: tr.to_parquet(p, index=False))
+                row = metrics_row(scene, key, res)
+                row["config_hash"] = h
+                row["result_key"] = rkeys[(k, key)]
+                row["calls"] = res.calls
+                row["events"] = {"contacts": res.contacts, "overruns": res.overruns}  # for the scene cards
+                atomic_write_text(row_path, json.dumps(row, default=_json_default))
+                results[(k, key)] = row
+                done += 1
+                if progress is not None:
+                    progress(done, total, f"{scene.name} · {key}")
     if errors:
         manifest.update(status="failed", failures=errors, wall_s=round(time.perf_counter() - t0, 3),
                         finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
@@ -868,7 +858,7 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
     calls = [{"scene_name": r["scene_name"], "controller": r["controller"], **c}
              for r in rows for c in r.get("calls", [])]
     df = pd.DataFrame([{k: v for k, v in r.items() if k not in ("calls", "events")} for r in rows])
-    df = df.drop(columns=["config_hash"], errors="ignore")
+    df = df.drop(columns=["config_hash", "result_key"], errors="ignore")
     df.to_csv(out / "metrics.csv", index=False)
     calls_path = out / "calls.csv"
     if calls:

@@ -1,0 +1,45 @@
+"""Stopping a long command cleanly (issue: runs that never store a wrong result).
+
+Ctrl-C (SIGINT) and SIGTERM both raise in the main thread — :class:`KeyboardInterrupt` and its
+subclass :class:`Terminated` — so the run unwinds through the normal ``finally`` blocks: worker
+processes are terminated, the manifest is marked ``interrupted``, nothing half-done is kept
+(every result is written atomically only once its scene finished), and the command exits with
+the shell's conventional status (130 for SIGINT, 143 for SIGTERM). A solver that catches SIGINT
+itself (IPOPT) reports it as a status, which the MPC turns back into a KeyboardInterrupt, so an
+interrupted solve is never a result.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM received (a KeyboardInterrupt, so every Ctrl-C path handles it too)."""
+
+
+def exit_status(exc: BaseException) -> int:
+    """The shell's status for a stop by ``exc``: 143 (SIGTERM) or 130 (SIGINT)."""
+    return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
+
+
+def _raise_terminated(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise Terminated("terminated (SIGTERM)")
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """While inside, SIGTERM raises :class:`Terminated` and SIGINT KeyboardInterrupt (Python's
+    default, restored here in case a library replaced it). No-op outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)

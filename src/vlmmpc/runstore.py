@@ -1,0 +1,152 @@
+"""The run store: content-addressed results of ``vlmmpc run`` (resume, extend, never stale).
+
+A run directory holds one result per scene × controller: ``results/<scene>__<controller>.json``
+(the metrics row, the upper-layer calls, the contact/overrun events) and
+``trajectories/<scene>__<controller>.parquet``, each written atomically when it finishes. Every
+result carries a **result key**: the sha256 of everything it depends on —
+
+- the package version;
+- the controller spec and the resolved sections it uses (``sim`` with its own timing, ``mpc``
+  with its own overrides; for an upper-layer controller also ``vlm``, ``environment``, the
+  memory key and the prompt templates' *texts*);
+- the memory cell's θ̄ values the controller can use (every cell for an upper layer, which may
+  look a cell up from E_t), not the memory file's path;
+- the scene's data identity (:func:`scene_fingerprint`: its arrays, tracks, stop lines, tags,
+  ego geometry and image files), not the dataset's path;
+- the scene-building settings, the seed.
+
+A re-run reuses exactly the results whose key is unchanged and computes the others, so editing
+v_d in the memory file, a prompt template or the data recomputes what they affect, and adding a
+scene to ``scenes.names`` computes only the new scene. A directory is refused only when it holds
+another experiment (a manifest with another ``name``), unless ``--force``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from vlmmpc.experiment import ControllerSpec, RunConfig
+    from vlmmpc.memory import ReferenceMemory
+    from vlmmpc.types import Scene
+
+BASELINE_KINDS = ("real_world", "mpc")
+
+
+class RunStoreError(ValueError):
+    """An output directory that holds another experiment."""
+
+
+def _h(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str, separators=(",", ":")).encode()).hexdigest()
+
+
+def _arr(h, a) -> None:
+    a = np.ascontiguousarray(np.asarray(a, dtype=float))
+    h.update(str(a.shape).encode())
+    h.update(a.tobytes())
+
+
+def scene_fingerprint(scene: "Scene") -> str:
+    """sha256 of a scene's data: keyframe times, ego path and kinematics, every object track
+    (token, category, size and its t, s, d, v, yaw, x, y), stop lines with their binding
+    intervals, tags, ego geometry, and each image file's name and size (not its path)."""
+    cached = scene.__dict__.get("_fingerprint")
+    if cached is not None:
+        return cached
+    h = hashlib.sha256()
+    h.update(json.dumps([scene.token, scene.name, scene.tags.as_dict(), scene.ego.__dict__,
+                         scene.speed_source], sort_keys=True, default=str).encode())
+    for a in (scene.t, scene.ego_s, scene.ego_v, scene.ego_a, scene.ego_d, scene.path.xy):
+        _arr(h, a)
+    for o in scene.obstacles:
+        h.update(f"{o.instance_token}|{o.category}|{o.length!r}|{o.width!r}".encode())
+        for a in (o.t, o.s, o.d, o.v, o.yaw_rel, o.x, o.y):
+            _arr(h, a)
+    for sl in scene.stop_lines:
+        h.update(f"{sl.token}|{sl.s!r}|{sl.stop_line_type}|{sl.bind_start!r}|{sl.bind_end!r}".encode())
+    for im in scene.images:
+        p = Path(im) if im else None
+        h.update(f"{p.name}:{p.stat().st_size}".encode() if p is not None and p.is_file() else b"-")
+    out = h.hexdigest()
+    object.__setattr__(scene, "_fingerprint", out)  # frozen dataclass: memoised on the instance
+    return out
+
+
+def package_version() -> str:
+    """The installed vlmmpc version (results of another version are recomputed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("vlmmpc")
+    except PackageNotFoundError:  # running from a source tree without an install
+        return "0+unknown"
+
+
+def _templates(cfg: "RunConfig") -> dict[str, str]:
+    from vlmmpc.prompting.generator import PromptGenerator
+
+    d = PromptGenerator(cfg.prompts).template_dir
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(Path(d).glob("*.j2"))}
+
+
+class KeyMaker:
+    """Result keys for one run: ``key(spec, scene)`` (see the module docstring)."""
+
+    def __init__(self, cfg: "RunConfig", memory: "ReferenceMemory"):
+        self.cfg, self.memory = cfg, memory
+        self._common = {"version": package_version(), "build": cfg.scenes.build.model_dump(mode="json"),
+                        "ego": cfg.scenes.ego.model_dump(mode="json"), "seed": cfg.seed}
+        self._templates: dict[str, str] | None = None
+        self._all_cells = _h(sorted((str(k), v.as_dict()) for k, v in memory.cells.items()))
+
+    def key(self, spec: "ControllerSpec", scene: "Scene") -> str:
+        cfg = self.cfg
+        m = {**self._common, "controller": spec.name, "spec": spec.model_dump(mode="json"),
+             "scene": scene_fingerprint(scene), "sim": cfg.sim_for(spec).model_dump(mode="json")}
+        if spec.name != "real_world":
+            m["mpc"] = cfg.mpc_for(spec).model_dump(mode="json")
+            m["memory_key"] = cfg.memory_key
+            if spec.name == "mpc":
+                m["theta_bar"] = self.memory.lookup(scene.tags).as_dict()
+            else:
+                if self._templates is None:
+                    self._templates = _templates(cfg)
+                m["memory"] = self._all_cells
+                m["vlm"] = cfg.vlm_for(spec).model_dump(mode="json", exclude={"cache"})
+                m["environment"] = cfg.environment.model_dump(mode="json")
+                m["prompts"] = self._templates
+        return _h(m)
+
+
+def read_result(row_path: Path, traj_path: Path, key: str) -> dict | None:
+    """A finished result with this key, or None (absent, partial, unreadable, or stale)."""
+    if not (row_path.is_file() and traj_path.is_file()):
+        return None
+    try:
+        row = json.loads(row_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+        return None
+    return row if isinstance(row, dict) and row.get("result_key") == key else None
+
+
+def check_same_experiment(out: Path, name: str, *, force: bool) -> None:
+    """Refuse a directory whose manifest names another experiment (``RunStoreError``); a corrupt
+    or absent manifest, or ``force``, is no objection."""
+    p = Path(out) / "manifest.json"
+    if force or not p.is_file():
+        return
+    try:
+        prev = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+        return
+    prev_name = prev.get("name") if isinstance(prev, dict) else None
+    if prev_name is not None and prev_name != name:
+        raise RunStoreError(f"{out} holds results of another experiment ({prev_name!r}; this config is "
+                            f"{name!r}); use another --out, give this config the same `name:` to extend "
+                            f"that run, or --force to replace them")

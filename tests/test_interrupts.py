@@ -1,0 +1,81 @@
+"""Ctrl-C and SIGTERM stop `vlmmpc run` promptly with 130 / 143, store nothing half-done, and a
+resumed run equals an uninterrupted one — serial (IPOPT catches SIGINT itself) and process
+executors (issue #12 item 1)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from vlmmpc.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def six(tmp_path_factory):
+    from vlmmpc.data.synthetic import generate
+
+    root = tmp_path_factory.mktemp("six")
+    generate(root, n_scenes=6, seed=3, images=False)
+    return root
+
+
+def _metrics(p: Path) -> pd.DataFrame:
+    df = pd.read_csv(p).drop(columns=["wall_s", "solve_ms_median"], errors="ignore")
+    return df.sort_values(["scene_name", "controller"]).reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def reference(six, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    res = runner.invoke(app, ["run", "--config", str(ROOT / "configs/mpc.yaml"), "--out", str(out),
+                              "--set", f"scenes.dataroot={six}", "--set", "mpc.backend=ipopt"])
+    assert res.exit_code == 0, res.output
+    return _metrics(out / "metrics.csv")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("executor", ["serial", "process"])
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_stops_the_run_and_resume_equals_a_clean_run(six, reference, tmp_path, executor, sig, status):
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "vlmmpc.cli", "run", "--config", str(ROOT / "configs/mpc.yaml"),
+            "--out", str(out), "--set", f"scenes.dataroot={six}", "--set", "mpc.backend=ipopt",
+            "--set", f"executor.kind={executor}", "--set", "executor.workers=2"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 180
+    while time.time() < deadline and len(list((out / "results").glob("*.json"))) < 3 and proc.poll() is None:
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before the signal: make the scenes longer"
+    os.kill(proc.pid, sig)
+    t0 = time.time()
+    text, _ = proc.communicate(timeout=30)
+    assert time.time() - t0 < 10, "stopping took too long"
+    assert proc.returncode == status, text
+    assert "Traceback" not in text and ("interrupted" in text or "terminated" in text), text
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["status"] == "interrupted"
+    n_done = len(list((out / "results").glob("*.json")))
+    assert n_done < 12 and not (out / "metrics.csv").exists()
+    assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.tmp*"))
+    for p in (out / "results").glob("*.json"):  # what is stored is whole and failure-free
+        row = json.loads(p.read_text())
+        assert row["solver_failures"] == 0, (p.name, row["solver_failures"])
+    if executor == "process":  # no worker outlives the run
+        time.sleep(0.5)
+        kids = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.strip()
+        assert kids == "", f"worker processes left behind: {kids}"
+    res = runner.invoke(app, args[3:])
+    assert res.exit_code == 0, res.output
+    pd.testing.assert_frame_equal(_metrics(out / "metrics.csv"), reference)
