@@ -160,12 +160,13 @@ def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Datase
     except ValueError as exc:
         _fail(f"synthetic mix: {exc}")
     try:
+        ensure_writable_dir(out, what="--out")
         with _progress() as prog:
             task = prog.add_task("synthesising scenes", total=scenes, item="")
             summary = generate(out, n_scenes=scenes, seed=seed, version=version, noise=noise,
                                images=not no_images, mix=the_mix,
                                progress=lambda i, n, name: prog.update(task, completed=i, item=name))
-    except SynthError as exc:
+    except (SynthError, OutputError) as exc:
         _fail(str(exc))
     console.print(f"wrote {len(summary.scene_names)} scenes and {summary.n_images} CAM_FRONT images "
                   f"to {summary.root} ({version}); ground truth in {summary.root}/synthetic_ground_truth.json")
