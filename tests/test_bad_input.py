@@ -370,3 +370,12 @@ def test_synth_into_a_file(tmp_path):
     res = runner.invoke(app, ["synth", "--out", str(f / "set"), "--scenes", "1", "--no-images"])
     assert res.exit_code == 2 and "Traceback" not in res.output
     assert f"--out {f / 'set'} lies under {f}, which is a file" in " ".join(res.stderr.split())
+
+
+def test_build_memory_out_dir_that_is_a_file(small_synth, tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    res = runner.invoke(app, ["build-memory", "--config", str(ROOT / "configs" / "build_memory.yaml"),
+                              "--dataroot", str(small_synth), "--out-dir", str(f)])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert f"--out-dir {f} is a file, not a folder" in " ".join(res.stderr.split())

@@ -460,6 +460,7 @@ def build_memory_cmd(
     try:
         cfg = load_config(config, BuildMemoryConfig, overrides)
         folder = out_dir or cfg.out_dir or Path("runs") / cfg.name
+        ensure_writable_dir(folder, what="--out-dir")
         with warnings.catch_warnings(record=True) as caught, stop_on_signals():
             warnings.simplefilter("always")
             with _progress() as prog:
@@ -470,7 +471,7 @@ def build_memory_cmd(
         _print_warnings(caught, skip="CAM_FRONT files are missing")
     except KeyboardInterrupt as exc:
         _interrupted(exc, "the scenes already fitted are kept; re-run the same command to resume")
-    except (ConfigError, DataError, InvalidParamsError, RuntimeError) as exc:
+    except (ConfigError, DataError, InvalidParamsError, RuntimeError, OutputError) as exc:
         _fail(str(exc))
     mem = res["memory"]
     table = Table(title=f"memory {mem.name!r} → {res['memory_path']}")
