@@ -10,8 +10,7 @@
 # vlm_mpc_no_env.yaml (each `base: vlm_mpc.yaml` with its own controllers).
 name: vlm_mpc
 scenes:
-  source: synthetic
-  dataroot: data/synthetic
+  source: synthetic              # no dataroot: generated on first use into the cache (the path is printed)
   version: v1.0-mini
 controllers:
   - {name: real_world}
@@ -25,7 +24,7 @@ controllers:
   - {name: vlm_mpc}                                      # image + E_t + memory, every sim.upper_dt
   - {name: vlm_mpc_no_memory, vlm: {fixed_latency_s: 1.5}}  # ablation: without M
   - {name: vlm_mpc_no_env}                               # ablation: without E_t
-memory: configs/memory/paper_table2.yaml
+memory: memory/paper_table2.yaml  # the paper's TABLE 2 (relative to this folder)
 memory_key: ground_truth         # ground_truth | perceived (rain/night from E_t)
 vlm:
   backend: llamacpp              # llamacpp | openai | ollama
