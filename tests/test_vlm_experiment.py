@@ -68,9 +68,14 @@ def test_a_red_light_overrun_is_counted_and_reported(synth_root, tmp_path, monke
                               "--set", "controllers=[{name: real_world}, {name: mpc}, {name: vlm_mpc}]"])
     assert res.exit_code == 0, res.output
     df = pd.read_csv(tmp_path / "metrics.csv").set_index("controller")
-    for ctl in df.index:
+    from vlmmpc.data.nuscenes import load_scenes
+
+    (scene,) = [s for s in load_scenes(synth_root, cache_dir=tmp_path / "c") if s.name == "scene-0553"]
+    for ctl in df.index:  # an independent check: the front bumper passes a line while it binds
         tr = pd.read_parquet(tmp_path / "trajectories" / f"scene-0553__{ctl}.parquet")
-        ran = bool(((tr.obstacle_kind == "stop_line") & (tr.gap < 0)).any())
+        t, f = tr["t"].to_numpy(), tr["front_s"].to_numpy()
+        ran = any(f[k] <= sl.s < f[k + 1] and sl.binding_at(t[k] + (sl.s - f[k]) / (f[k + 1] - f[k]) * 0.1)
+                  for sl in scene.stop_lines if sl.binds for k in range(len(t) - 1))
         assert bool(df.loc[ctl, "stop_line_overrun"]) == ran
     assert not df.loc["real_world", "stop_line_overrun"] and not df.loc["mpc", "stop_line_overrun"]
     assert df.loc["vlm_mpc", "stop_line_overrun"]
