@@ -15,6 +15,11 @@ re-run of `configs/vlm_mpc.yaml`.
 3. Cached re-run: `configs/vlm_mpc.yaml` (all seven controllers) on the same scenes with a
    fresh SQLite response cache, then the same command again (`--force`, so everything is
    re-simulated; the answers and their recorded latencies come from the cache). Target ≥ 10×.
+4. `--compare-reuse RUN_DIR` (alone): every call of a finished run of the embedded backend
+   (`calls.csv`; answered in one attempt, not from the cache) is asked again with prefix reuse
+   off — each prompt evaluated whole, one thread per process as in the run, `--workers`
+   processes — and the answer compared with the run's. Equal answers everywhere would make
+   prefix reuse a pure speed-up; any difference makes it a reproducibility choice.
 """
 
 from __future__ import annotations
@@ -51,8 +56,6 @@ def _ms(xs: list[float]) -> str:
 
 def prompt_and_env_costs(cfg, scenes) -> tuple[list, dict]:
     """Step 1: returns the rendered prompts (for step 2) and the timings."""
-    import open_clip
-
     from vlmmpc.controllers import UpperLayerMPC
     from vlmmpc.experiment import UpperLayerFactory
     from vlmmpc.memory import ReferenceMemory
@@ -65,9 +68,14 @@ def prompt_and_env_costs(cfg, scenes) -> tuple[list, dict]:
     fac.client = ScriptedClient([answer], latency_s=0.5, cycle=True)
     results: dict[str, list[float]] = {}
     prompts = []
-    encoders = {"scene_tags": SceneTagsEncoder(),
-                "clip_vit_b32_random": ClipEnvironmentEncoder.from_config(open_clip.get_model_config("ViT-B-32"),
-                                                                         seed=0, name="ViT-B-32-random")}
+    encoders = {"scene_tags": SceneTagsEncoder()}
+    try:  # the [clip] extra is opt-in: without it only the scene-tag E_t is timed
+        import open_clip
+
+        encoders["clip_vit_b32_random"] = ClipEnvironmentEncoder.from_config(
+            open_clip.get_model_config("ViT-B-32"), seed=0, name="ViT-B-32-random")
+    except ImportError:
+        print("   (no open_clip/torch: the CLIP E_t is not timed; pip install '.[clip]')")
     for label, enc in encoders.items():
         fac.env_encoder = enc
         policy = fac.policy("vlm_mpc", "vlm_mpc", memory)
@@ -134,13 +142,70 @@ def cached_rerun(cfg, scenes, out: Path) -> dict:
             "runs": len(df1)}
 
 
+def _replay_part(args) -> list[tuple[int, str, float]]:
+    rows, vlm, v_max, threads = args
+    from vlmmpc.experiment import VLMSection
+    from vlmmpc.policies import plan_schema
+    from vlmmpc.vlm.base import VLMRequest, theta_schema
+    from vlmmpc.vlm.llamacpp import LlamaCppClient
+
+    v = VLMSection.model_validate(vlm)
+    client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed, n_threads=threads, prefix_reuse=False,
+                            slots=1, timeout_s=600)
+    out = []
+    for i, kind, system, user in rows:
+        schema = plan_schema(reasoning=v.reasoning) if kind == "action" else theta_schema(v_max, reasoning=v.reasoning)
+        r = client.complete(VLMRequest(system=system, user=user, json_schema=schema if v.structured != "none" else None,
+                                       temperature=v.temperature, seed=v.seed, max_tokens=v.max_tokens, timeout_s=600))
+        out.append((i, r.text, r.latency_s))
+    return out
+
+
+def compare_reuse(run_dir: Path, workers: int) -> dict:
+    """Step 4: the run's answers (with its prefix reuse) against a fresh evaluation of each prompt."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    import pandas as pd
+
+    man = json.loads((run_dir / "manifest.json").read_text())
+    cfg = man["config"]
+    calls = pd.read_csv(run_dir / "calls.csv", keep_default_na=False)
+    made = calls[(calls.get("skipped", "") == "") & (calls.backend.astype(str).str.startswith("llamacpp"))]
+    one = made[(made.attempts.astype(int) == 1) & ~made.cached.astype(str).eq("True")
+               & ~made.transport_error.astype(str).eq("True")]
+    rows = [(int(i), r.prompt_kind, r.prompt_system, r.prompt_user) for i, r in one.iterrows()]
+    parts = [(rows[k::workers], cfg["vlm"], float(cfg["mpc"]["v_max"]), 1) for k in range(workers)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers) as ex:
+        fresh = {i: (text, lat) for part in ex.map(_replay_part, parts) for i, text, lat in part}
+    diff = [(i, one.loc[i, "controller"], one.loc[i, "raw_text"], fresh[i][0]) for i, *_ in rows
+            if fresh[i][0] != one.loc[i, "raw_text"]]
+    return {"calls": len(made), "compared": len(rows), "different": len(diff), "examples": diff[:5],
+            "by_controller": pd.Series([d[1] for d in diff]).value_counts().to_dict() if diff else {},
+            "prefix_reuse_in_run": cfg["vlm"].get("prefix_reuse"), "wall_s": time.perf_counter() - t0,
+            "fresh_latency_median_s": statistics.median([f[1] for f in fresh.values()]) if fresh else float("nan")}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", type=Path, default=ROOT / "configs" / "vlm_mpc.yaml")
     ap.add_argument("--scenes", type=int, default=2, help="synthetic scenes (the first N of the set)")
     ap.add_argument("--warm-calls", type=int, default=10)
     ap.add_argument("--skip", nargs="*", default=[], choices=["prompt", "embedded", "rerun"])
+    ap.add_argument("--threads", type=int, default=None, help="llama.cpp threads in step 2 (default: all cores)")
+    ap.add_argument("--no-reuse", action="store_true", help="step 2 without prefix reuse")
+    ap.add_argument("--compare-reuse", type=Path, default=None, metavar="RUN_DIR", help="step 4 only")
+    ap.add_argument("--workers", type=int, default=2, help="processes for --compare-reuse")
     args = ap.parse_args()
+    if args.compare_reuse is not None:
+        r = compare_reuse(args.compare_reuse.resolve(), args.workers)
+        print(f"4. prefix reuse: {r['compared']} of {r['calls']} calls of {args.compare_reuse} asked again with "
+              f"every prompt evaluated whole (run's prefix_reuse: {r['prefix_reuse_in_run']}); "
+              f"{r['different']} answers differ {r['by_controller']}; {r['wall_s']:.0f} s, "
+              f"median {r['fresh_latency_median_s']:.2f} s a call")
+        for i, ctl, a, b in r["examples"]:
+            print(f"   calls.csv row {i} ({ctl}):\n     with reuse:    {a!r}\n     evaluated whole: {b!r}")
+        return
     os.chdir(ROOT)
     from vlmmpc.config import load_config
     from vlmmpc.data.sources import load_configured_scenes
@@ -161,9 +226,11 @@ def main() -> None:
         for k, xs in res.items():
             print(f"   {k:38s} {_ms(xs)}")
     if "embedded" not in args.skip:
-        r = embedded_latency(cfg, prompts, args.warm_calls)
+        r = embedded_latency(cfg, prompts, args.warm_calls, threads=args.threads,
+                             prefix_reuse=False if args.no_reuse else None)
         w = r["warm_s"]
-        print(f"\n2. embedded llama.cpp, {r['model']}")
+        print(f"\n2. embedded llama.cpp (xllamacpp), {r['model']}, {r['threads']} thread(s), "
+              f"prefix reuse {'on' if r['prefix_reuse'] else 'off'}")
         print(f"   first call (model load + answer)      {r['first_call_s']:.2f} s")
         print(f"   warm calls                             median {statistics.median(w):.2f} s, "
               f"p95 {np.percentile(w, 95):.2f} s (n={len(w)}); prompt {statistics.median(r['prompt_tokens']):.0f} "

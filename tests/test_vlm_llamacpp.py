@@ -143,6 +143,15 @@ def test_missing_mmproj_stops_the_run_with_one_message(synth1, tmp_path, gguf):
     assert "Traceback" not in res.output
 
 
+def test_prefix_reuse_answers_are_cached_apart(gguf, tmp_path):
+    from vlmmpc.vlm.cache import CachedClient, ResponseCache
+
+    cache = ResponseCache(tmp_path / "r.sqlite")
+    on, off = (CachedClient(L.LlamaCppClient(gguf, prefix_reuse=r), cache) for r in (True, False))
+    assert on.name == "llamacpp+prefix_reuse" and off.name == "llamacpp" and on.model == off.model
+    assert on.key(REQ) != off.key(REQ)
+
+
 def test_client_pickles_without_its_model(gguf):
     c = L.LlamaCppClient(gguf, n_threads=2, slots=3)
     c2 = pickle.loads(pickle.dumps(c))

@@ -8,6 +8,12 @@
 - ``cot.j2``     — the five chain-of-thought steps and the JSON answer format (included by both);
 - ``action_system.j2``/``action.j2`` — the ``llm_to_action`` baseline (waypoints, no MPC).
 
+Order for prefix reuse (llama.cpp re-evaluates only what follows the longest common prefix of
+consecutive prompts): the text that is the same for every call comes first — the system prompt,
+then in the user message the chain-of-thought steps and the answer format, then what is fixed
+within a scene (memory, E_t from the tags, θ in force while it does not change) — and the
+per-call state last (time, S_t), closed by a one-line reminder to answer with the JSON object.
+
 Variables available to every template: ``t``, ``state`` (S_t text), ``state_dict``,
 ``environment`` (E_t text or None), ``memory`` (θ̄ dict or None), ``memory_note``,
 ``theta_prev`` (dict or None), ``image_attached``, ``v_max``, ``upper_dt``, ``d0``, ``u_min``,

@@ -105,6 +105,9 @@ class LlamaCppClient:
         if slots < 1:
             raise VLMConfigError(f"vlm.slots must be >= 1, got {slots}")
         self.supports_images = self.mmproj is not None
+        # the backend name keys the response cache: answers given with a reused prefix are stored
+        # apart from answers to the prompt evaluated whole (they may differ; see the README)
+        self.name = "llamacpp+prefix_reuse" if prefix_reuse else "llamacpp"
         self.model = self.model_path.stem
         self.n_ctx, self.seed, self.slots = int(n_ctx), int(seed), int(slots)
         self.n_threads = int(n_threads) if n_threads else default_threads(1)
