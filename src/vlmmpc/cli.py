@@ -419,6 +419,56 @@ def influence(run_dir: Path = typer.Argument(..., help="The --out folder of a `v
 
 
 @app.command()
+def stability(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g. configs/stability.yaml."),
+              repeats: int = typer.Option(5, "--repeats", min=1, help="K: how many times each prompt is asked."),
+              temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature (> 0; "
+                                                          "default the config's if > 0, else 0.7)."),
+              seed: Optional[int] = typer.Option(None, "--seed", help="Seed of repeat 0 (repeat r: seed + r; "
+                                                 "default vlm.seed)."),
+              out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default runs/<name>_stability)."),
+              set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value."),
+              force: bool = typer.Option(False, "--force", help="Redo finished results (default: resume).")) -> None:
+    """Response stability: the configured run K times with sampling (seeds recorded), per
+    controller the spread of each θ component (std, IQR), out-of-bounds answers, influence and
+    the effect on the closed-loop metrics; figure of the θ distributions. See docs/explain.md."""
+    from vlmmpc.experiment import RunConfig, RunStoreError
+    from vlmmpc.stability import run_stability
+
+    try:
+        cfg = load_config(config, RunConfig, list(set_))
+        out_dir = out or Path("runs") / f"{cfg.name}_stability"
+        ensure_writable_dir(out_dir, what="--out")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with _progress() as prog:
+                scenes_ = _load_scenes(prog, cfg.scenes)
+                task = prog.add_task("repeats", total=None, item="")
+                res = run_stability(cfg, out_dir, repeats, temperature=temperature, seed0=seed, scenes=scenes_,
+                                    force=force, progress=_bar_updater(prog, task))
+        _print_warnings(caught, skip="CAM_FRONT files are missing")
+    except (ConfigError, DataError, KeyError, ValueError, InvalidParamsError, RuntimeError, RunStoreError,
+            OutputError) as exc:
+        _fail(str(exc).strip('"'))
+    sp = res["spread"]
+    if len(sp):
+        table = Table(title=f"θ spread over {repeats} repeats (sample std, all answers) → {out_dir}")
+        for col in ("controller", "answers", *FIELDS_CLI, "out of bounds"):
+            table.add_column(col)
+        for ctl, g in sp.groupby("controller", sort=False):
+            g = g.set_index("component")
+            table.add_row(str(ctl), str(int(g["answers"].iloc[0])),
+                          *[("n/a" if g.loc[f, "std"] != g.loc[f, "std"] else f"{g.loc[f, 'std']:.3g}") for f in FIELDS_CLI],
+                          f"{100 * g['share_out_of_bounds'].iloc[0]:.0f} %")
+        Console(width=None if sys.stdout.isatty() else 150).print(table)
+    if res.get("left_out"):
+        console.print(f"left out (no θ answers): {', '.join(res['left_out'])}", highlight=False)
+    console.print(f"report: {res['report']}")
+
+
+FIELDS_CLI = ("N", "Q", "R", "Q_h", "v_d", "h_d")
+
+
+@app.command()
 def prompts(out: Path = typer.Option(..., "--out", help="Folder to copy the shipped templates into."),
             force: bool = typer.Option(False, "--force", help="Overwrite templates already there.")) -> None:
     """Copy the shipped prompt templates (*.j2) into a folder to edit them; then set
