@@ -134,3 +134,12 @@ def test_record_roundtrip_phrase_and_relative(tmp_path):
 def test_record_key():
     assert X.record_key("ab" * 32, "") == "ab" * 16 + "-text"
     assert X.record_key("ab" * 32, "cd" * 32) == "ab" * 16 + "-" + "cd" * 8
+
+
+def test_attention_config_needs_the_hf_backend():
+    from vlmmpc.config import ConfigError, load_config
+    from vlmmpc.experiment import RunConfig, VLMSection
+
+    assert VLMSection(backend="hf", model="m", attention=True).attention
+    with pytest.raises(ConfigError, match="only by the hf backend"):
+        load_config(None, RunConfig, ["vlm.attention=true"])

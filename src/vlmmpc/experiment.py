@@ -172,6 +172,13 @@ class VLMSection(_Model):
     attention_relative: bool = False  # also the generic prompt's attention ("relative attention")
     attention_dir: str = Field("default", json_schema_extra={"path_except": ["default"]})  # default: next to the cache
 
+    @model_validator(mode="after")
+    def _attention_needs_hf(self) -> "VLMSection":
+        if (self.attention or self.attention_relative) and self.backend != "hf":
+            raise ValueError(f"vlm.attention is recorded only by the hf backend (transformers), not {self.backend}; "
+                             "set vlm.backend: hf or turn attention off")
+        return self
+
 
 class EnvironmentSection(_Model):
     """E_t: ``kind`` clip (open_clip ViT-B-32; ``pretrained`` tag or ``checkpoint`` file) or
