@@ -54,5 +54,5 @@ def test_run_dataroot(small_synth, tmp_path):
                               str(tmp_path), "--set", f"scenes.names=[{name}]", "--set", "mpc.backend=daqp"])
     assert res.exit_code == 0, res.output
     man = json.loads((tmp_path / "manifest.json").read_text())
-    assert man["config"]["scenes"]["dataroot"] == str(small_synth) and man["config"]["scenes"]["source"] == "synthetic"
+    assert man["config"]["scenes"]["dataroot"] == str(small_synth.resolve()) and man["config"]["scenes"]["source"] == "synthetic"
     assert [s["name"] for s in man["scenes"]] == [name]

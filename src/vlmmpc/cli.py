@@ -247,7 +247,7 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
 
     set_ = list(set_)
     if dataroot is not None:
-        set_.append(f"scenes.dataroot={dataroot}")
+        set_.append(f"scenes.dataroot={dataroot.expanduser().resolve()}")  # absolute: `vlmmpc report` from anywhere
         if _looks_like_authors(dataroot):
             set_.append("scenes.source=authors")
     try:
