@@ -16,6 +16,15 @@ from vlmmpc.data.synthetic import GROUND_TRUTH_FILE, generate
 
 AUTHORS_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "authors-example-scenes"
 
+#: faults injected by tests/test_fault_injection.py and wrong results found after a resume
+FAULTS = {"injected": 0, "wrong": 0}
+
+
+def pytest_terminal_summary(terminalreporter):
+    if FAULTS["injected"]:
+        terminalreporter.write_line(f"fault injection: {FAULTS['injected']} faults injected, "
+                                    f"{FAULTS['wrong']} wrong results stored")
+
 
 def pytest_configure(config):
     # never write the scene cache into the user's home during tests

@@ -124,9 +124,21 @@ class KeyMaker:
         return _h(m)
 
 
+def _whole_parquet(path: Path) -> bool:
+    """A Parquet file starts and ends with the magic ``PAR1``: a truncated one does not."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+            f.seek(-4, 2)
+            return head == b"PAR1" and f.read(4) == b"PAR1"
+    except OSError:
+        return False
+
+
 def read_result(row_path: Path, traj_path: Path, key: str) -> dict | None:
-    """A finished result with this key, or None (absent, partial, unreadable, or stale)."""
-    if not (row_path.is_file() and traj_path.is_file()):
+    """A finished result with this key, or None (absent, partial, unreadable, truncated, or
+    stale). The trajectory is written before the row, so a row implies its trajectory."""
+    if not (row_path.is_file() and traj_path.is_file()) or not _whole_parquet(traj_path):
         return None
     try:
         row = json.loads(row_path.read_text())
