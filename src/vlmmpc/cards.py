@@ -260,11 +260,13 @@ def draw_card(path: Path, *, scene_name: str, controller: str, traj: "pd.DataFra
             ax_s.annotate(f"stop line {sl.stop_line_type}" + (" (binding: shaded)" if sl.binds else ""),
                           (t[0], sl.s), fontsize=7, va="bottom", color="tab:red" if sl.binds else "0.4")
         for ob, inside in _crossing_tracks(scene, corridor_half_width):
-            half_par = 0.5 * (np.abs(np.cos(ob.yaw_rel)) * ob.length + np.abs(np.sin(ob.yaw_rel)) * ob.width)
-            lo = np.where(inside, ob.s - half_par, np.nan)
-            hi = np.where(inside, ob.s + half_par, np.nan)
-            ax_s.fill_between(ob.t, lo, hi, color="tab:brown", alpha=0.35, lw=0,
-                              label=f"crossing {ob.category.split('.')[-1]} {ob.instance_token[:6]} (in corridor)")
+            # its along-path position: thick while in the corridor, dotted while approaching (15 m)
+            near = np.abs(np.sin(ob.yaw_rel)) > np.sin(np.radians(45.0))
+            near &= np.abs(ob.d) < corridor_half_width + 15.0
+            ax_s.plot(ob.t, np.where(near, ob.s, np.nan), ":", color="tab:brown", lw=1.2)
+            ax_s.plot(ob.t, np.where(inside, ob.s, np.nan), "-", color="tab:brown", lw=6, alpha=0.55,
+                      solid_capstyle="butt", marker="|", ms=8,
+                      label=f"crossing {ob.category.split('.')[-1]} {ob.instance_token[:6]} (thick: in the corridor)")
         followed = [i for i in dict.fromkeys(ids[(kinds == "vehicle") | (kinds == "pedestrian")]) if i]
         for i in followed[:6]:
             try:
