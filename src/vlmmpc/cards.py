@@ -373,6 +373,11 @@ def draw_card(path: Path, *, scene_name: str, controller: str, traj: "pd.DataFra
                                (tc, 1.08), fontsize=6.5, color=col, annotation_clip=False)
             else:
                 ax_th.annotate("skipped (busy)", (tc, 1.08), fontsize=6.5, color=col, annotation_clip=False)
+        if "solver_status" in traj:
+            plan = (traj["solver_status"].astype(str) == "plan").to_numpy()
+            if plan.any():  # LLM-to-Action: its waypoints are followed without the MPC
+                ax_th.fill_between(t, -0.05, 1.2, where=plan, step="post", color="0.85", alpha=0.6, lw=0,
+                                   label="plan followed (no MPC, θ unused)")
         if not calls:
             ax_th.text(0.99, 0.9, "no upper-layer call: the memory θ̄ of the scene's cell throughout",
                        transform=ax_th.transAxes, ha="right", fontsize=7, color="0.4")
