@@ -222,6 +222,12 @@ class ControllerSpec(_Model):
         return self.label or self.name
 
 
+def _override_error(where: str, section: str, exc: ValidationError) -> ValueError:
+    """One message for the invalid keys of a controller's ``mpc:`` / ``sim:`` override."""
+    return ValueError("; ".join(f"{where}: {section}{''.join('.' + str(x) for x in e['loc'])}: {e['msg']}"
+                                for e in exc.errors()))
+
+
 class RunConfig(_Model):
     """``vlmmpc run`` config: scenes, controllers, memory, lower layer and loop settings."""
 
@@ -282,9 +288,7 @@ class RunConfig(_Model):
         try:
             self.mpc_for(spec)
         except ValidationError as exc:
-            errs = "; ".join(f"{where}: mpc{''.join('.' + str(x) for x in e['loc'])}: {e['msg']}"
-                             for e in exc.errors())
-            raise ValueError(errs) from None
+            raise _override_error(where, "mpc", exc) from None
 
     def _check_sim_override(self, i: int, spec: "ControllerSpec") -> None:
         if spec.sim is None:
@@ -299,9 +303,7 @@ class RunConfig(_Model):
         try:
             self.sim_for(spec)
         except ValidationError as exc:
-            errs = "; ".join(f"{where}: sim{''.join('.' + str(x) for x in e['loc'])}: {e['msg']}"
-                             for e in exc.errors())
-            raise ValueError(errs) from None
+            raise _override_error(where, "sim", exc) from None
 
     def sim_for(self, spec: "ControllerSpec | None" = None) -> SimSection:
         """The ``sim`` section a controller uses: the run's, with its ``sim:`` keys merged over it."""
