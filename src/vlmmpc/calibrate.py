@@ -138,9 +138,11 @@ class SceneObjective:
         return DrivingParams(N=int(round(x[0])), Q=self.cal.Q, R=float(x[1]), Q_h=float(x[2]),
                              v_d=float(x[3]), h_d=float(x[4]))
 
-    def errors(self, theta: DrivingParams) -> tuple[float, float, int]:
-        """(RMSE of s in m, RMSE of v in m/s, collisions) of the replay with θ."""
-        res = simulate(self.scene, theta, mpc=self.bank.cfg, cfg=self.sim, bank=self.bank, tracks=self.tracks)
+    def errors(self, theta: DrivingParams, *, states_only: bool = False) -> tuple[float, float, int]:
+        """(RMSE of s in m, RMSE of v in m/s, collisions) of the replay with θ. ``states_only``:
+        the same replay without the contact test (collisions reported as 0), for the loss."""
+        res = simulate(self.scene, theta, mpc=self.bank.cfg, cfg=self.sim, bank=self.bank, tracks=self.tracks,
+                       states_only=states_only)
         tr = res.trajectory
         t = self.scene.t[self.keep]
         s = np.interp(t, tr["t"].to_numpy(), tr["s"].to_numpy())
@@ -151,7 +153,7 @@ class SceneObjective:
 
     def __call__(self, x: np.ndarray) -> float:
         self.evaluations += 1
-        rs, rv, _ = self.errors(self.theta(x))
+        rs, rv, _ = self.errors(self.theta(x), states_only=True)
         return self.cal.weight_s * rs + self.cal.weight_v * rv
 
 

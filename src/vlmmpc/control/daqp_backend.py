@@ -89,6 +89,9 @@ class DaqpMPC:
         self._key: tuple | None = None
         self._q = np.zeros(self.nq)
         self._q[-1] = 1.0
+        from vlmmpc.control.mpc import MPCResult  # (mpc imports this module lazily)
+
+        self._result = MPCResult
 
     # -- problem data -------------------------------------------------------------------------
 
@@ -202,8 +205,7 @@ class DaqpMPC:
         self._key = None
 
     def solve(self, x0: np.ndarray, theta, limit: np.ndarray | None):
-        from vlmmpc.control.mpc import MPCResult
-
+        MPCResult = self._result
         t0 = time.perf_counter()
         n = self.N
         has_obs = limit is not None
@@ -239,7 +241,7 @@ class DaqpMPC:
         success = exitflag > 0
         status = EXITFLAGS.get(exitflag, f"exitflag {exitflag}")
         z = np.asarray(z, dtype=float)
-        if not success or not np.all(np.isfinite(z)):
+        if not success or not np.isfinite(z).all():
             self._model = None  # start the next solve from scratch
             return MPCResult(u0=np.nan, plan=np.zeros(0), status=status, success=False,
                              solve_time=time.perf_counter() - t0)

@@ -338,11 +338,13 @@ class MPCBank:
         self._mpcs: dict[int, LongitudinalMPC] = {}
         self._plan: np.ndarray | None = None
         self._plan_age = 0
+        self._checked: DrivingParams | None = None  # the θ last validated (θ is frozen)
 
     def get(self, N: int) -> LongitudinalMPC:
-        if N not in self._mpcs:
-            self._mpcs[N] = LongitudinalMPC(N, self.cfg)
-        return self._mpcs[N]
+        m = self._mpcs.get(N)
+        if m is None:
+            m = self._mpcs[N] = LongitudinalMPC(N, self.cfg)
+        return m
 
     def reset(self) -> None:
         for m in self._mpcs.values():
@@ -354,7 +356,9 @@ class MPCBank:
         """Solve and return the input to apply. ``theta`` is validated first (an invalid θ
         raises :class:`~vlmmpc.types.InvalidParamsError`); ``gap0``: current bumper gap to the
         obstacle (m) for the braking fallback."""
-        theta.validated(self.cfg.v_max)
+        if theta is not self._checked:  # θ changes only when an answer arrives: validate it once
+            theta.validated(self.cfg.v_max)
+            self._checked = theta
         try:
             res = self.get(theta.N).solve(x0, theta, limit)
         except RuntimeError as exc:  # CasADi evaluation error: treat as a failed solve
@@ -362,8 +366,9 @@ class MPCBank:
                             solve_time=0.0)
         if res.success:
             self._plan, self._plan_age = res.plan, 0
-            return ControlOutput(u=float(np.clip(res.u0, -1e3, 1e3)), status=res.status, success=True,
-                                 fallback="", solve_time=res.solve_time)
+            u = float(res.u0)  # clipped to ±1e3 (as np.clip: NaN stays NaN)
+            u = 1e3 if u > 1e3 else -1e3 if u < -1e3 else u
+            return ControlOutput(u=u, status=res.status, success=True, fallback="", solve_time=res.solve_time)
         self.failures += 1
         self._plan_age += 1
         if self._plan is not None and self._plan_age < len(self._plan):

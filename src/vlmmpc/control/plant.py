@@ -44,10 +44,16 @@ class Plant:
         self._a, self._b = discretize(self.tau, self.dt)
 
     def step(self, u: float) -> np.ndarray:
-        nxt = self._a @ self.x + self._b * float(u)
+        self.advance(u)
+        return self.x.copy()
+
+    def advance(self, u: float) -> None:
+        """:meth:`step` without the returned copy (the closed loop's per-step call). The product
+        stays a NumPy matmul: scalar Python arithmetic rounds differently (BLAS uses FMA)."""
+        nxt = self._a @ self.x
+        nxt += self._b * float(u)
         if nxt[1] < 0.0:  # it stops within this step and stays there (never reverses)
             nxt[0] = min(max(nxt[0], self.x[0]), self.x[0] + max(self.x[1], 0.0) * self.dt)
             nxt[1] = 0.0
             nxt[2] = max(nxt[2], 0.0)
         self.x = nxt
-        return self.x.copy()

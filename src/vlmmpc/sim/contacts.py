@@ -139,15 +139,32 @@ class ContactMonitor:
         self._lat = np.ascontiguousarray((tracks.seen & tracks.valid[:, None]
                                           & (np.abs(tracks.d) < self._band[:, None])).T)
         self._s = tracks.s_major  # shared: reactive agents move objects during a run
+        # per step, plain Python: the objects inside the lateral band (usually none or a few), so
+        # the longitudinal prefilter is a few scalar comparisons (cached on the tracks: the band
+        # depends only on the ego's size)
+        key = (g.length, g.width)
+        cache = tracks.__dict__.setdefault("_contact_lat", {})
+        if key not in cache:
+            cache[key] = [row.nonzero()[0].tolist() for row in self._lat]
+        self._lat_idx = cache[key]
+        self._band_list = self._band.tolist()
 
     def check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
         """Contacts at grid step ``k`` (time ``t``); returns the events that *started* here."""
         tr = self.tracks
         if not len(tr):
             return []
-        g = self.scene.ego
-        sc = s_ego + g.rear_axle_to_front - g.length / 2
-        idx = np.flatnonzero(self._lat[k] & (np.abs(self._s[k] - sc) < self._band))
+        lat = self._lat_idx[k]
+        if lat:
+            g = self.scene.ego
+            sc = s_ego + g.rear_axle_to_front - g.length / 2
+            s_k, band = self._s[k], self._band_list
+            lat = [i for i in lat if abs(s_k[i] - sc) < band[i]]
+        if not lat:  # nothing within the bounding circles: no contact, every open event ends
+            if self._open:
+                self._open.clear()
+            return []
+        idx = np.array(lat, dtype=np.intp)
         hits: set[str] = set()
         started: list[Contact] = []
         if len(idx):
@@ -176,7 +193,7 @@ class ContactMonitor:
     @property
     def in_at_fault_contact(self) -> bool:
         """Whether an at-fault contact is going on at the last checked step."""
-        return any(e.at_fault for e in self._open.values())
+        return bool(self._open) and any(e.at_fault for e in self._open.values())
 
     @property
     def at_fault(self) -> list[Contact]:

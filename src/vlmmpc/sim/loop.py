@@ -28,7 +28,8 @@ from vlmmpc.control.plant import Plant
 from vlmmpc.metrics import line_crossings
 from vlmmpc.sim.agents import IDMAgents, IDMParams
 from vlmmpc.sim.contacts import ContactMonitor
-from vlmmpc.sim.obstacles import ObstacleView, SceneTracks, SelectionMemory, prediction_limit, select_obstacles, yield_look_ahead
+from vlmmpc.sim.obstacles import (LOOK_AHEAD_MARGIN, ObstacleView, SceneTracks, SelectionMemory, prediction_limit_tuples,
+                                  select_obstacle_tuples, select_obstacles, yield_look_ahead)
 from vlmmpc.types import DrivingParams, Scene
 
 
@@ -143,10 +144,13 @@ def _grid(scene: Scene, dt: float) -> np.ndarray:
 def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy | None = None, *,
              mpc: MPCConfig | None = None, cfg: SimConfig | None = None,
              bank: MPCBank | None = None, tracks: SceneTracks | None = None,
-             on_step: Callable[[int, int], None] | None = None) -> SimResult:
+             on_step: Callable[[int, int], None] | None = None, states_only: bool = False) -> SimResult:
     """Run the closed loop over ``scene`` from the logged initial state to the last keyframe.
     ``tracks``: the scene's obstacles resampled on the control grid, when the caller reuses them
-    across many runs of the same scene (calibration)."""
+    across many runs of the same scene (calibration). ``states_only``: the same run, but only
+    the trajectory's t, s, v, a, u columns and no events (no contact test — unless
+    ``stop_on_collision``, which needs it —, no overruns, no leader segments): for objective
+    evaluations that read the states alone (calibration)."""
     wall0 = time.perf_counter()
     cfg = cfg or SimConfig()
     mpc = mpc or MPCConfig(dt=cfg.dt, front_offset=scene.ego.rear_axle_to_front)
@@ -172,25 +176,42 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     plan = None  # (t, s) waypoints in force (LLM-to-Action): followed without the MPC
     calls: list[dict] = []
     n = len(grid)
-    cols = {k: np.full(n, np.nan) for k in ("s", "v", "a", "u", "gap", "obstacle_v", "solve_time_ms")}
-    th_cols = {k: np.zeros(n) for k in DrivingParams.FIELDS}
+    # per step, plain Python lists (one array per column is built after the run)
+    xs: list[np.ndarray] = []  # the state [s, v, a] at each step
+    us: list[float] = []
+    solve_ms: list[float] = []
+    th_at: list[DrivingParams] = []  # θ in force at each step (the same object while unchanged)
+    gaps: list[float] = [math.nan] * n
+    ob_v: list[float] = [math.nan] * n
     ob_id: list[str] = [""] * n
     ob_kind: list[str] = [""] * n
     status: list[str] = [""] * n
     fallback: list[str] = [""] * n
-    ok = np.zeros(n, dtype=bool)
+    ok: list[bool] = [False] * n
     coll = np.zeros(n, dtype=bool)
-    rears = np.full(n, np.nan)
+    rears: list[float] = [math.nan] * n
     contacts = ContactMonitor(scene, tracks, cfg.dt)
     seen_before = SelectionMemory.empty(len(tracks))
     next_call = 0
+    n_calls = len(call_times)
     last = n - 1
-    for k, t in enumerate(grid):
+    front_offset = scene.ego.rear_axle_to_front
+    dt = cfg.dt
+    sel = dict(corridor_half_width=cfg.corridor_half_width, crossing_yield=cfg.crossing_yield,
+               crossing_angle_deg=cfg.crossing_angle_deg, memory=seen_before)
+    look_min, brake, tau = float(cfg.look_ahead), max(abs(mpc.u_min), 1e-6), float(mpc.tau)
+    control, check = bank.control, contacts.check
+    check_contacts = not states_only or cfg.stop_on_collision
+    for k, t in enumerate(grid.tolist()):
         x = plant.x
         s_ego, v = float(x[0]), float(x[1])
-        front = s_ego + scene.ego.rear_axle_to_front
-        obstacles = obstacles_at(tracks, k, float(t), front, v, scene, cfg, mpc, seen_before)
-        near = min(obstacles, key=lambda o: o.gap) if obstacles else None
+        front = s_ego + front_offset
+        obstacles = select_obstacle_tuples(tracks, k, t, front, scene, look_ahead=max(
+            look_min, v / brake + tau + LOOK_AHEAD_MARGIN), **sel)  # = yield_look_ahead(v, ...)
+        near = None  # the nearest (smallest gap; the first of equals)
+        for o in obstacles:
+            if near is None or o[4] < near[4]:
+                near = o
         # upper layer: answers that have arrived take effect, then a new call if one is due
         if pending is not None and t + 1e-9 >= pending[0]:
             if pending[1] is not None:
@@ -198,15 +219,17 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
             if pending[2] is not None:
                 plan = pending[2]
             pending = None
-        if next_call < len(call_times) and t + 1e-9 >= call_times[next_call]:
+        if next_call < n_calls and t + 1e-9 >= call_times[next_call]:
             if pending is None:
+                views = [ObstacleView(*o) for o in obstacles]
+                hist = np.array(xs, dtype=float).reshape(-1, 3)
                 ctx = UpperLayerContext(
                     t=float(t), scene=scene,
-                    history={"t": grid[:k + 1], "s": np.r_[cols["s"][:k], s_ego],
-                             "v": np.r_[cols["v"][:k], v], "a": np.r_[cols["a"][:k], x[2]]},
-                    lead=min((o for o in obstacles if o.kind != "stop_line"), key=lambda o: o.gap,
+                    history={"t": grid[:k + 1], "s": np.r_[hist[:, 0], s_ego],
+                             "v": np.r_[hist[:, 1], v], "a": np.r_[hist[:, 2], x[2]]},
+                    lead=min((o for o in views if o.kind != "stop_line"), key=lambda o: o.gap,
                              default=None),
-                    stop_line_gap=min((o.gap for o in obstacles if o.kind == "stop_line"), default=np.nan),
+                    stop_line_gap=min((o.gap for o in views if o.kind == "stop_line"), default=np.nan),
                     theta_prev=theta, memory_theta=memory_theta, call_index=len(calls),
                     image=_image_at(scene, float(t)))
                 ans = policy(ctx)
@@ -227,39 +250,54 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         if plan is not None:
             out = _follow_plan(plan, float(t), x, mpc)
         else:
-            limit = prediction_limit(obstacles, theta.N, cfg.dt)
-            out = bank.control(x, theta, limit, gap0=near.gap if near is not None else np.nan)
-        cols["s"][k], cols["v"][k], cols["a"][k] = x
-        cols["u"][k] = out.u
-        cols["solve_time_ms"][k] = out.solve_time * 1e3
-        for f in DrivingParams.FIELDS:
-            th_cols[f][k] = getattr(theta, f)
+            limit = prediction_limit_tuples(obstacles, theta.N, dt)
+            out = control(x, theta, limit, gap0=near[4] if near is not None else np.nan)
+        xs.append(x)
+        us.append(out.u)
+        solve_ms.append(out.solve_time * 1e3)
+        th_at.append(theta)
         if near is not None:
-            cols["gap"][k], cols["obstacle_v"][k] = near.gap, near.v
-            ob_id[k], ob_kind[k], rears[k] = near.id, near.kind, near.rear
+            ob_id[k], ob_kind[k], rears[k], ob_v[k], gaps[k] = near
         status[k], fallback[k], ok[k] = out.status, out.fallback, out.success
-        contacts.check(k, float(t), s_ego, v)
-        if contacts.in_at_fault_contact:
-            coll[k] = True
-            if cfg.stop_on_collision:
-                last = k
-                break
+        if check_contacts:
+            check(k, t, s_ego, v)
+            if contacts.in_at_fault_contact:
+                coll[k] = True
+                if cfg.stop_on_collision:
+                    last = k
+                    break
         if on_step is not None:
             on_step(k, n)
         if k < n - 1:
             if agents is not None:
-                agents.step(k, front, v, cfg.dt)
-            plant.step(out.u)
+                agents.step(k, front, v, dt)
+            plant.advance(out.u)
     m = last + 1
-    traj = pd.DataFrame({"t": grid[:m], **{c: cols[c][:m] for c in ("s", "v", "a", "u")},
-                         "front_s": cols["s"][:m] + scene.ego.rear_axle_to_front,
-                         **{f: th_cols[f][:m] for f in DrivingParams.FIELDS},
-                         "gap": cols["gap"][:m], "obstacle_id": ob_id[:m], "obstacle_kind": ob_kind[:m],
-                         "obstacle_v": cols["obstacle_v"][:m], "solver_ok": ok[:m],
+    X = np.array(xs, dtype=float).reshape(-1, 3)
+    if states_only:
+        return SimResult(trajectory=pd.DataFrame({"t": grid[:m], "s": X[:, 0], "v": X[:, 1], "a": X[:, 2],
+                                                  "u": np.array(us, dtype=float)}),
+                         collisions=[], solver_failures=bank.failures, calls=calls, leader_segments=[],
+                         wall_time=time.perf_counter() - wall0)
+    th_cols = {f: np.zeros(m) for f in DrivingParams.FIELDS}
+    j = 0
+    for i in range(1, m + 1):  # θ per step, one slice per stretch with the same θ
+        if i == m or th_at[i] is not th_at[j]:
+            for f in DrivingParams.FIELDS:
+                th_cols[f][j:i] = getattr(th_at[j], f)
+            j = i
+    rears_a = np.array(rears[:m], dtype=float)
+    traj = pd.DataFrame({"t": grid[:m], "s": X[:, 0], "v": X[:, 1], "a": X[:, 2],
+                         "u": np.array(us, dtype=float),
+                         "front_s": X[:, 0] + scene.ego.rear_axle_to_front,
+                         **th_cols,
+                         "gap": np.array(gaps[:m], dtype=float), "obstacle_id": ob_id[:m],
+                         "obstacle_kind": ob_kind[:m],
+                         "obstacle_v": np.array(ob_v[:m], dtype=float), "solver_ok": np.array(ok[:m], dtype=bool),
                          "solver_status": status[:m], "fallback": fallback[:m],
-                         "solve_time_ms": cols["solve_time_ms"][:m], "collision": coll[:m]})
+                         "solve_time_ms": np.array(solve_ms, dtype=float), "collision": coll[:m]})
     traj["N"] = traj["N"].astype(int)
-    segs = _leader_segments(grid[:m], ob_id[:m], ob_kind[:m], rears[:m])
+    segs = _leader_segments(grid[:m], ob_id[:m], ob_kind[:m], rears_a)
     return SimResult(trajectory=traj, collisions=[e.as_dict() for e in contacts.at_fault],
                      solver_failures=bank.failures, calls=calls, leader_segments=segs,
                      wall_time=time.perf_counter() - wall0,

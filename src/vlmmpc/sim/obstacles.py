@@ -146,6 +146,11 @@ class _SelectionView:
         # what can ever be an obstacle: in the corridor, or crossing (it may be about to enter)
         self.relevant = np.ascontiguousarray(seen & (self.inside | self.crossing))
         self.lane = np.ascontiguousarray(seen & self.inside & ~self.crossing)
+        # per step, plain Python: whether any object is seen (else the step selects no object and
+        # leaves the memory unchanged); per object: id and kind as str
+        self.any_seen = seen.any(axis=1).tolist()
+        self.ids = list(tracks.ids)
+        self.kinds = [str(x) for x in tracks.kind]
 
 
 def _view(tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: float) -> _SelectionView:
@@ -154,6 +159,57 @@ def _view(tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: f
     if key not in cache:
         cache[key] = _SelectionView(tracks, *key)
     return cache[key]
+
+
+#: one selected obstacle as a plain tuple (id, kind, rear, v, gap): the fields of ObstacleView
+ObstacleTuple = tuple[str, str, float, float, float]
+
+
+def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, scene: Scene, *,
+                           corridor_half_width: float, crossing_yield: bool, crossing_angle_deg: float,
+                           look_ahead: float, memory: SelectionMemory | None = None) -> list[ObstacleTuple]:
+    """:func:`select_obstacles` as ``(id, kind, rear, v, gap)`` tuples (the closed loop's fast
+    path: no objects built per step). Same selection, same order, same numbers."""
+    out: list[ObstacleTuple] = []
+    if len(tracks):
+        vw = _view(tracks, corridor_half_width, crossing_angle_deg)
+        if vw.any_seen[k]:
+            s_k, hp_k = vw.s[k], vw.half_par[k]
+            rear = s_k - hp_k
+            gt = rear > front
+            ahead = vw.seen[k] & gt
+            if memory is None:
+                cand = ahead & vw.relevant[k]
+            else:
+                was_ahead, from_behind = memory.was_ahead, memory.from_behind
+                behind = vw.lane[k] & ~gt  # lane ⊆ seen: = lane & ~ahead
+                if behind.any():
+                    from_behind |= behind & ~was_ahead
+                    was_ahead |= ahead
+                    reached = behind & was_ahead & ~from_behind & (s_k + hp_k > front)
+                    cand = (ahead & vw.relevant[k] & ~from_behind) | reached
+                else:
+                    was_ahead |= ahead
+                    cand = ahead & vw.relevant[k] & ~from_behind
+            idx = cand.nonzero()[0]
+            if len(idx):
+                crossing_k = vw.crossing[k]
+                for i in idx.tolist():
+                    r = float(rear[i])
+                    if crossing_k[i]:
+                        ent = bool(vw.inside[k, i])
+                        d, dd = tracks.d[i, k], tracks.ddot[i, k]
+                        if crossing_yield and not ent and d * dd < 0:  # moving towards the path
+                            fut = d + dd * np.linspace(0.0, look_ahead, 17)
+                            ent = bool(np.any(np.abs(fut) - tracks.half_perp[i, k] < corridor_half_width))
+                        if ent:
+                            out.append((vw.ids[i], "crossing", r, 0.0, r - front))
+                    else:
+                        out.append((vw.ids[i], vw.kinds[i], r, float(max(tracks.v[i, k], 0.0)), r - front))
+    for sl in scene.stop_lines:
+        if sl.binding_at(t) and sl.s > front:
+            out.append((sl.token, "stop_line", float(sl.s), 0.0, float(sl.s) - front))
+    return out
 
 
 def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene: Scene, *,
@@ -165,35 +221,34 @@ def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene:
     place (without it every step is judged alone: objects behind the front bumper are never
     obstacles). Stop lines and crossing points have ``gap > 0``; a road user the ego has reached
     may have ``gap ≤ 0``."""
-    out: list[ObstacleView] = []
-    if len(tracks):
-        vw = _view(tracks, corridor_half_width, crossing_angle_deg)
-        rear = vw.s[k] - vw.half_par[k]
-        ahead = vw.seen[k] & (rear > front)
-        cand = ahead & vw.relevant[k]
-        if memory is not None:
-            behind = vw.lane[k] & ~ahead
-            memory.from_behind |= behind & ~memory.was_ahead
-            memory.was_ahead |= ahead
-            reached = behind & memory.was_ahead & ~memory.from_behind & (vw.s[k] + vw.half_par[k] > front)
-            cand = (cand & ~memory.from_behind) | reached
-        for i in np.flatnonzero(cand):
-            r = float(rear[i])
-            if vw.crossing[k, i]:
-                ent = bool(vw.inside[k, i])
-                d, dd = tracks.d[i, k], tracks.ddot[i, k]
-                if crossing_yield and not ent and d * dd < 0:  # moving towards the path
-                    fut = d + dd * np.linspace(0.0, look_ahead, 17)
-                    ent = bool(np.any(np.abs(fut) - tracks.half_perp[i, k] < corridor_half_width))
-                if ent:
-                    out.append(ObstacleView(tracks.ids[i], "crossing", r, 0.0, r - front))
-            else:
-                out.append(ObstacleView(tracks.ids[i], str(tracks.kind[i]), r,
-                                        float(max(tracks.v[i, k], 0.0)), r - front))
-    for sl in scene.stop_lines:
-        if sl.binding_at(t) and sl.s > front:
-            out.append(ObstacleView(sl.token, "stop_line", float(sl.s), 0.0, float(sl.s) - front))
-    return out
+    return [ObstacleView(*o) for o in select_obstacle_tuples(
+        tracks, k, t, front, scene, corridor_half_width=corridor_half_width, crossing_yield=crossing_yield,
+        crossing_angle_deg=crossing_angle_deg, look_ahead=look_ahead, memory=memory)]
+
+
+_STEPS: dict[tuple[int, float], np.ndarray] = {}
+
+
+def _step_times(N: int, dt: float) -> np.ndarray:
+    """``np.arange(1, N + 1) * dt`` (read-only, cached)."""
+    key = (N, dt)
+    k = _STEPS.get(key)
+    if k is None:
+        k = np.arange(1, N + 1) * dt
+        k.setflags(write=False)
+        _STEPS[key] = k
+    return k
+
+
+def prediction_limit_tuples(obstacles: list[ObstacleTuple], N: int, dt: float) -> np.ndarray | None:
+    """:func:`prediction_limit` of :func:`select_obstacle_tuples`' output (the same numbers)."""
+    if not obstacles:
+        return None
+    k = _step_times(N, dt)
+    if len(obstacles) == 1:
+        o = obstacles[0]
+        return o[2] + o[3] * k
+    return np.min(np.array([o[2] + o[3] * k for o in obstacles]), axis=0)
 
 
 def prediction_limit(obstacles: list[ObstacleView], N: int, dt: float) -> np.ndarray | None:
