@@ -26,7 +26,9 @@ controllers:
   - {name: vlm_mpc_no_memory, vlm: {fixed_latency_s: 1.5}}
   - {name: vlm_mpc_no_env}
 # Reproducibility first: llama.cpp's prefix reuse gave answers that differ from a fresh evaluation
-# of the same prompt (README, "Upper layer"), so the paper run evaluates every prompt whole.
+# of the same prompt, and so did another thread count (README, "Upper layer"), so the paper run
+# evaluates every prompt whole on one thread per worker.
 # Answers take effect after the paper's response times (sim.latency: fixed, from vlm_mpc.yaml).
 vlm:
   prefix_reuse: false
+  threads: 1                     # the whole evaluation also depends on the thread split (README)

@@ -108,7 +108,7 @@ def embedded_latency(cfg, prompts, n_warm: int, threads: int | None = None, pref
     schema = theta_schema(cfg.mpc.v_max, reasoning=v.reasoning)
     client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed, n_threads=threads or v.threads,
                             prefix_reuse=v.prefix_reuse if prefix_reuse is None else prefix_reuse, slots=v.slots,
-                            mmproj=v.mmproj, timeout_s=v.timeout_s)
+                            mmproj=v.mmproj, timeout_s=600)  # a busy machine: time, do not give up
     reqs = [VLMRequest(system=s, user=u, json_schema=schema, temperature=v.temperature, seed=v.seed,
                        max_tokens=v.max_tokens) for s, u in prompts]
     t0 = time.perf_counter()

@@ -11,3 +11,4 @@ controllers:
   - {name: vlm_mpc}
 vlm:
   prefix_reuse: false           # as configs/paper.yaml: every prompt evaluated whole
+  threads: 1
