@@ -60,3 +60,20 @@ def small_synth(tmp_path_factory) -> Path:
 @pytest.fixture()
 def cache_dir(tmp_path) -> Path:
     return tmp_path / "cache"
+
+
+@pytest.fixture(scope="session")
+def six_scenes(tmp_path_factory) -> Path:
+    """Six synthetic scenes without images: small runs that signals and faults interrupt."""
+    root = tmp_path_factory.mktemp("six")
+    generate(root, n_scenes=6, seed=3, images=False)
+    return root
+
+
+def comparable_metrics(path: Path):
+    """metrics.csv without its wall-clock columns, in a fixed row order: equal for equal results."""
+    import pandas as pd
+
+    df = pd.read_csv(path).drop(columns=["wall_s", "solve_ms_median"], errors="ignore")
+    return df.sort_values(["scene_name", "controller"]).reset_index(drop=True)
+

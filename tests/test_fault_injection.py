@@ -21,56 +21,43 @@ import pytest
 from typer.testing import CliRunner
 
 import conftest
+from conftest import comparable_metrics
 from vlmmpc.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    from vlmmpc.data.synthetic import generate
-
-    root = tmp_path_factory.mktemp("faults")
-    generate(root, n_scenes=6, seed=11, images=False)
-    return root
-
-
-def _metrics(p: Path) -> pd.DataFrame:
-    df = pd.read_csv(p).drop(columns=["wall_s", "solve_ms_median"], errors="ignore")
-    return df.sort_values(["scene_name", "controller"]).reset_index(drop=True)
-
-
-def _args(data, out, *extra, backend="daqp"):
+def _args(dataroot, out, *extra, backend="daqp"):
     return ["run", "--config", str(ROOT / "configs/mpc.yaml"), "--out", str(out),
-            "--set", f"scenes.dataroot={data}", "--set", f"mpc.backend={backend}", *extra]
+            "--set", f"scenes.dataroot={dataroot}", "--set", f"mpc.backend={backend}", *extra]
 
 
-def _reference(data, tmp_path_factory, backend):
+def _reference(dataroot, tmp_path_factory, backend):
     out = tmp_path_factory.mktemp(f"ref_{backend}")
-    res = runner.invoke(app, _args(data, out, backend=backend))
+    res = runner.invoke(app, _args(dataroot, out, backend=backend))
     assert res.exit_code == 0, res.output
-    return out, _metrics(out / "metrics.csv")
+    return out, comparable_metrics(out / "metrics.csv")
 
 
 @pytest.fixture(scope="module")
-def ref_ipopt(data, tmp_path_factory):
+def ref_ipopt(six_scenes, tmp_path_factory):
     """IPOPT: slow enough for a signal to land mid-run, and it catches SIGINT itself."""
-    return _reference(data, tmp_path_factory, "ipopt")
+    return _reference(six_scenes, tmp_path_factory, "ipopt")
 
 
 @pytest.fixture(scope="module")
-def ref_daqp(data, tmp_path_factory):
-    return _reference(data, tmp_path_factory, "daqp")
+def ref_daqp(six_scenes, tmp_path_factory):
+    return _reference(six_scenes, tmp_path_factory, "daqp")
 
 
-def _check_resume(data, out, reference, backend="daqp"):
+def _check_resume(dataroot, out, reference, backend="daqp"):
     """Resume; count a wrong result if anything stored differs from the undisturbed run."""
-    res = runner.invoke(app, _args(data, out, backend=backend))
+    res = runner.invoke(app, _args(dataroot, out, backend=backend))
     ok = res.exit_code == 0 and not list(out.rglob("*.tmp"))
     if ok:
         try:
-            pd.testing.assert_frame_equal(_metrics(out / "metrics.csv"), reference)
+            pd.testing.assert_frame_equal(comparable_metrics(out / "metrics.csv"), reference)
         except AssertionError:
             ok = False
     conftest.FAULTS["wrong"] += 0 if ok else 1
@@ -79,12 +66,12 @@ def _check_resume(data, out, reference, backend="daqp"):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(4))
-def test_signals_at_random_points(data, ref_ipopt, tmp_path, seed):
+def test_signals_at_random_points(six_scenes, ref_ipopt, tmp_path, seed):
     rng = random.Random(seed)
     executor = rng.choice(["serial", "process"])
     sig = rng.choice([signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
     out = tmp_path / "run"
-    args = _args(data, out, "--set", f"executor.kind={executor}", backend="ipopt")
+    args = _args(six_scenes, out, "--set", f"executor.kind={executor}", backend="ipopt")
     proc = subprocess.Popen([sys.executable, "-m", "vlmmpc.cli", *args],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -98,11 +85,11 @@ def test_signals_at_random_points(data, ref_ipopt, tmp_path, seed):
         for kid in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split():
             pytest.fail(f"worker {kid} outlived the run")
     conftest.FAULTS["injected"] += 1
-    _check_resume(data, out, ref_ipopt[1], backend="ipopt")
+    _check_resume(six_scenes, out, ref_ipopt[1], backend="ipopt")
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_file_system_errors_at_random_writes(data, ref_daqp, tmp_path, seed, monkeypatch):
+def test_file_system_errors_at_random_writes(six_scenes, ref_daqp, tmp_path, seed, monkeypatch):
     """The k-th atomic write of the run fails (disk full, read-only file system, I/O error): the
     command stops with one message (exit 2), no partial file is left, the resume is clean."""
     import vlmmpc.experiment as E
@@ -126,17 +113,17 @@ def test_file_system_errors_at_random_writes(data, ref_daqp, tmp_path, seed, mon
     monkeypatch.setattr(E, "atomic_write", flaky)
     monkeypatch.setattr(E, "atomic_write_text", lambda p, text: flaky(p, lambda q: q.write_text(text)))
     out = tmp_path / "run"
-    res = runner.invoke(app, _args(data, out, "--set", "executor.kind=serial"))
+    res = runner.invoke(app, _args(six_scenes, out, "--set", "executor.kind=serial"))
     conftest.FAULTS["injected"] += 1
     assert res.exit_code in (0, 2), res.output
     assert "Traceback" not in res.output
     assert not list(out.rglob("*.tmp"))
     monkeypatch.undo()
-    _check_resume(data, out, ref_daqp[1])
+    _check_resume(six_scenes, out, ref_daqp[1])
 
 
 @pytest.mark.parametrize("damage", ["truncate_json", "truncate_parquet", "garbage_json", "other_key", "delete_json"])
-def test_damaged_stored_results_are_recomputed(data, ref_daqp, tmp_path, damage):
+def test_damaged_stored_results_are_recomputed(six_scenes, ref_daqp, tmp_path, damage):
     import shutil
 
     out = tmp_path / "run"
@@ -160,4 +147,4 @@ def test_damaged_stored_results_are_recomputed(data, ref_daqp, tmp_path, damage)
         row.unlink()
     (out / "metrics.csv").unlink()
     conftest.FAULTS["injected"] += 1
-    _check_resume(data, out, ref_daqp[1])
+    _check_resume(six_scenes, out, ref_daqp[1])

@@ -16,6 +16,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
+from conftest import comparable_metrics
 from vlmmpc.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,35 +24,21 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def six(tmp_path_factory):
-    from vlmmpc.data.synthetic import generate
-
-    root = tmp_path_factory.mktemp("six")
-    generate(root, n_scenes=6, seed=3, images=False)
-    return root
-
-
-def _metrics(p: Path) -> pd.DataFrame:
-    df = pd.read_csv(p).drop(columns=["wall_s", "solve_ms_median"], errors="ignore")
-    return df.sort_values(["scene_name", "controller"]).reset_index(drop=True)
-
-
-@pytest.fixture(scope="module")
-def reference(six, tmp_path_factory):
+def reference(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref")
     res = runner.invoke(app, ["run", "--config", str(ROOT / "configs/mpc.yaml"), "--out", str(out),
-                              "--set", f"scenes.dataroot={six}", "--set", "mpc.backend=ipopt"])
+                              "--set", f"scenes.dataroot={synth_root}", "--set", "mpc.backend=ipopt"])
     assert res.exit_code == 0, res.output
-    return _metrics(out / "metrics.csv")
+    return comparable_metrics(out / "metrics.csv")
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("executor", ["serial", "process"])
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_a_signal_stops_the_run_and_resume_equals_a_clean_run(six, reference, tmp_path, executor, sig, status):
+def test_a_signal_stops_the_run_and_resume_equals_a_clean_run(synth_root, reference, tmp_path, executor, sig, status):
     out = tmp_path / "run"
     args = [sys.executable, "-m", "vlmmpc.cli", "run", "--config", str(ROOT / "configs/mpc.yaml"),
-            "--out", str(out), "--set", f"scenes.dataroot={six}", "--set", "mpc.backend=ipopt",
+            "--out", str(out), "--set", f"scenes.dataroot={synth_root}", "--set", "mpc.backend=ipopt",
             "--set", f"executor.kind={executor}", "--set", "executor.workers=2"]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 180
@@ -61,13 +48,14 @@ def test_a_signal_stops_the_run_and_resume_equals_a_clean_run(six, reference, tm
     os.kill(proc.pid, sig)
     t0 = time.time()
     text, _ = proc.communicate(timeout=30)
-    assert time.time() - t0 < 10, "stopping took too long"
+    # ~1.5 s on an idle 2-core machine; the bound leaves room for a loaded CI host
+    assert time.time() - t0 < 20, "stopping took too long"
     assert proc.returncode == status, text
     assert "Traceback" not in text and ("interrupted" in text or "terminated" in text), text
     man = json.loads((out / "manifest.json").read_text())
     assert man["status"] == "interrupted"
     n_done = len(list((out / "results").glob("*.json")))
-    assert n_done < 12 and not (out / "metrics.csv").exists()
+    assert n_done < 32 and not (out / "metrics.csv").exists()
     assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.tmp*"))
     for p in (out / "results").glob("*.json"):  # what is stored is whole and failure-free
         row = json.loads(p.read_text())
@@ -78,4 +66,18 @@ def test_a_signal_stops_the_run_and_resume_equals_a_clean_run(six, reference, tm
         assert kids == "", f"worker processes left behind: {kids}"
     res = runner.invoke(app, args[3:])
     assert res.exit_code == 0, res.output
-    pd.testing.assert_frame_equal(_metrics(out / "metrics.csv"), reference)
+    pd.testing.assert_frame_equal(comparable_metrics(out / "metrics.csv"), reference)
+
+
+def test_a_solver_that_caught_sigterm_still_exits_143(monkeypatch):
+    """IPOPT catches the signal (our handler runs inside its callback) and reports only
+    'interrupted': the MPC re-raises it as the signal that was received."""
+    import vlmmpc.interrupts as I
+
+    monkeypatch.setattr(I, "_received", [])
+    assert type(I.solver_interrupted("x")) is KeyboardInterrupt
+    with pytest.raises(I.Terminated):
+        I._raise_terminated(signal.SIGTERM, None)
+    err = I.solver_interrupted("x")
+    assert isinstance(err, I.Terminated) and I.exit_status(err) == 143
+    assert I.exit_status(KeyboardInterrupt()) == 130

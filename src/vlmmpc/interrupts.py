@@ -25,8 +25,19 @@ def exit_status(exc: BaseException) -> int:
     return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
 
 
+#: the last stop signal this process received (a solver that caught it reports only "interrupted")
+_received: list[int] = []
+
+
 def _raise_terminated(signum, frame):  # noqa: ARG001 - signal handler signature
+    _received.append(signal.SIGTERM)
     raise Terminated("terminated (SIGTERM)")
+
+
+def solver_interrupted(what: str) -> KeyboardInterrupt:
+    """The exception for a solve that a stop signal interrupted (IPOPT and OSQP catch the signal
+    and report a status): :class:`Terminated` when SIGTERM was received, else KeyboardInterrupt."""
+    return Terminated(what) if _received and _received[-1] == signal.SIGTERM else KeyboardInterrupt(what)
 
 
 @contextlib.contextmanager

@@ -45,6 +45,7 @@ import casadi as ca
 import numpy as np
 
 from vlmmpc.control.plant import discretize
+from vlmmpc.interrupts import solver_interrupted
 from vlmmpc.types import DrivingParams
 
 Backend = Literal["ipopt", "qpoases", "osqp", "daqp"]
@@ -299,12 +300,12 @@ class LongitudinalMPC:
                 sol = self._solver(**args)
         except RuntimeError as exc:
             if any(m in str(exc) for m in _INTERRUPTED_ERRORS):
-                raise KeyboardInterrupt(f"MPC solve interrupted ({self.cfg.backend})") from None
+                raise solver_interrupted(f"MPC solve interrupted ({self.cfg.backend})") from None
             raise
         stats = self._solver.stats()
         status = str(stats.get("return_status", "unknown"))
         if is_interrupted_status(status):  # Ctrl-C caught inside the solver: stop, never a result
-            raise KeyboardInterrupt(f"MPC solve interrupted ({self.cfg.backend}: {status})")
+            raise solver_interrupted(f"MPC solve interrupted ({self.cfg.backend}: {status})")
         z = np.asarray(sol["x"], dtype=float).ravel()
         success = bool(stats.get("success", False)) and np.all(np.isfinite(z))
         if success:
