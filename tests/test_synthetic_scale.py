@@ -142,3 +142,29 @@ def test_synth_command_takes_a_mix(tmp_path):
     assert all((s["rain"], s["night"], s["intersection"]) == (True, False, True) for s in truth)
     bad = CliRunner().invoke(app, ["synth", "--out", str(tmp_path / "e"), "--scenes", "4", "--cells", "x=1"])
     assert bad.exit_code == 2 and "unknown cell key" in bad.output
+
+
+def test_a_run_config_can_set_the_synthetic_mix(tmp_path, monkeypatch):
+    """scenes.synthetic.mix reaches the generator and names its own cached set; a bad mix is an
+    error when the config loads."""
+    import pytest
+
+    from vlmmpc.config import ConfigError, ScenesConfig
+    from vlmmpc.data.nuscenes import load_scenes
+    from vlmmpc.data.sources import ensure_synthetic
+
+    monkeypatch.setenv("VLMMPC_CACHE", str(tmp_path / "cache" / "scenes"))
+    mix = {"cells": {"rni": 1}, "scenarios": {"late_crossing": 1}}
+    cfg = ScenesConfig.model_validate({"synthetic": {"n_scenes": 18, "images": False, "mix": mix}})
+    plain = ScenesConfig.model_validate({"synthetic": {"n_scenes": 18, "images": False}})
+    assert cfg.default_synthetic_root() != plain.default_synthetic_root()
+    root = ensure_synthetic(cfg)
+    extra = [s for s in load_scenes(root, cache_dir=tmp_path / "c") if s.name not in
+             {"scene-0061", "scene-0103", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-0916",
+              "scene-1077", "scene-1094", "scene-1100", "scene-0001", "scene-0002", "scene-0003", "scene-0004",
+              "scene-0005", "scene-0006"}]
+    assert len(extra) == 2
+    assert all(s.tags.rain and s.tags.night and s.tags.intersection for s in extra)
+    assert all("crossing" in s.description.lower() for s in extra)
+    with pytest.raises((ValueError, ConfigError)):
+        ScenesConfig.model_validate({"synthetic": {"mix": {"colour": 1}}})

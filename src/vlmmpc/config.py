@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from vlmmpc.data.scene_build import SceneBuildParams
 from vlmmpc.types import EgoGeometry
@@ -71,13 +71,33 @@ class EgoConfig(_Model):
 
 
 class SyntheticConfig(_Model):
-    """How the synthetic set is generated when it is absent."""
+    """How the synthetic set is generated when it is absent. ``mix``: the cell and scenario mix
+    of the scenes beyond the default 16 (the keys of ``vlmmpc synth --mix``: ``cells``,
+    ``scenarios``, ``parking_lot``, ``curved``; see README, Data); checked when the config loads."""
 
     n_scenes: int = Field(16, ge=1)
     seed: int = 0
     noise: float = Field(1.0, ge=0)
     duration: float = Field(20.0, ge=5.0, le=60.0)
     images: bool = True
+    mix: dict[str, Any] | None = None
+
+    @field_validator("mix")
+    @classmethod
+    def _valid_mix(cls, v):
+        if v is not None:
+            from vlmmpc.data.scenarios import SynthMix
+
+            SynthMix.from_dict(dict(v))  # ValueError names the bad key or weight
+        return v
+
+    def the_mix(self):
+        """The :class:`~vlmmpc.data.scenarios.SynthMix` (None: the default mix)."""
+        if self.mix is None:
+            return None
+        from vlmmpc.data.scenarios import SynthMix
+
+        return SynthMix.from_dict(dict(self.mix))
 
 
 class ScenesConfig(_Model):
@@ -123,6 +143,11 @@ class ScenesConfig(_Model):
         syn = self.synthetic
         name = (f"{self.version}-n{syn.n_scenes}-seed{syn.seed}-noise{syn.noise:g}-{syn.duration:g}s"
                 f"{'' if syn.images else '-noimages'}")
+        if syn.mix is not None:  # another mix is another set
+            import hashlib
+            import json
+
+            name += "-mix" + hashlib.sha1(json.dumps(syn.mix, sort_keys=True).encode()).hexdigest()[:8]
         return default_cache_dir().parent / "synthetic" / name
 
 

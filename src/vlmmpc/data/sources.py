@@ -39,7 +39,7 @@ def ensure_synthetic(cfg: ScenesConfig, progress: Progress | None = None) -> Pat
                   f"use with scenes.dataroot unset; set scenes.dataroot to use a dataset of your own",
                   stacklevel=2)
     generate(root, n_scenes=syn.n_scenes, seed=syn.seed, version=cfg.version, noise=syn.noise,
-             duration=syn.duration, images=syn.images, progress=progress)
+             duration=syn.duration, images=syn.images, mix=syn.the_mix(), progress=progress)
     return root
 
 
