@@ -173,3 +173,29 @@ def test_no_at_fault_collision_over_synthetic_seeds(seed, tmp_path):
         if two.collisions:
             assert "cuts in" in sc.description, (sc.name, sc.description, two.collisions)
             assert two.trajectory["v"].max() > 2 * MEM.lookup(sc.tags).v_d
+
+
+def test_a_replayed_follower_is_never_the_egos_collision(tmp_path, monkeypatch):
+    """Follower scenes beyond the default set (issue #10 item 1, seen at 303 scenes): a follower
+    replayed from the log drives into and through the slower one-sided MPC ego; even where the
+    overlap breaks up and it is already past the front bumper when it touches again, it is never
+    an at-fault collision. Without the from-behind record it would be (checked below)."""
+    from vlmmpc.data.scenarios import SynthMix
+    from vlmmpc.data.synthetic import generate
+    import vlmmpc.sim.loop as L
+
+    generate(tmp_path / "ds", n_scenes=40, seed=0, images=False,
+             mix=SynthMix.from_dict({"cells": {"---": 1, "r--": 1, "-n-": 1, "rn-": 1},
+                                     "scenarios": {"follower": 1}}))
+    scenes = [s for s in load_scenes(tmp_path / "ds", cache_dir=tmp_path / "c") if "close behind" in s.description]
+    assert len(scenes) >= 20
+    one = MPCConfig(backend="daqp", gap_cost="one_sided")
+    rear = 0
+    for sc in scenes:
+        res = simulate(sc, MEM.lookup(sc.tags), mpc=one)
+        assert not res.collisions, (sc.name, res.collisions)
+        rear += sum(c["cls"] == "active_rear" for c in res.contacts)
+    assert rear > 0  # the followers do reach the ego
+    real = L.ContactMonitor
+    monkeypatch.setattr(L, "ContactMonitor", lambda *a, from_behind=None, **k: real(*a, **k))
+    assert any(simulate(sc, MEM.lookup(sc.tags), mpc=one).collisions for sc in scenes)

@@ -21,6 +21,11 @@ class                rule (checked in this order)                               
 ``active_lateral``   anything else: the object came in from the side             no
 ===================  ==========================================================  ========
 
+An object that came from behind — in the corridor behind the ego's front bumper before ever
+being ahead of it (:class:`~vlmmpc.sim.obstacles.SelectionMemory`): a replayed follower, which
+cannot react, driving into or through a slower ego — is ``active_rear`` in every contact with
+the moving ego, even once it is past the front bumper.
+
 nuPlan counts a lateral contact as at fault only when the ego is in several lanes or off the
 drivable area; the ego here follows its logged path (longitudinal control only), so it never is.
 Only vehicles and pedestrians (road users) are tested: stop lines and crossing points are not
@@ -127,8 +132,10 @@ class Contact:
 class ContactMonitor:
     """Collects contact events step by step (call :meth:`check` once per control step)."""
 
-    def __init__(self, scene: Scene, tracks: SceneTracks, dt: float):
+    def __init__(self, scene: Scene, tracks: SceneTracks, dt: float, *, from_behind: np.ndarray | None = None):
         self.scene, self.tracks, self.dt = scene, tracks, dt
+        #: (n_objects,) bool, shared with the run's SelectionMemory: objects that came from behind
+        self.from_behind = from_behind
         self.events: list[Contact] = []
         self._open: dict[str, Contact] = {}
         g = scene.ego
@@ -178,8 +185,13 @@ class ContactMonitor:
                 if ev is not None:
                     ev.t_end = float(t)
                     continue
-                cls = classify(self.scene, s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],
-                               (tr.length[i], tr.width[i]), tr.speed[i, k])
+                if self.from_behind is not None and self.from_behind[i] and v_ego >= STOPPED_SPEED:
+                    # a replayed follower that drove into (or through) the ego: whatever the boxes'
+                    # geometry now — it may already be past the front bumper — it hit from behind
+                    cls = "active_rear"
+                else:
+                    cls = classify(self.scene, s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],
+                                   (tr.length[i], tr.width[i]), tr.speed[i, k])
                 ev = Contact(object=oid, kind=str(tr.kind[i]), category=tr.category[i], t=float(t),
                              t_end=float(t), speed=float(v_ego), object_speed=float(tr.speed[i, k]),
                              cls=cls, at_fault=AT_FAULT[cls])
