@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import vlmmpc.sim.loop as loop
+import vlmmpc.sim.obstacles as obstacles
 from vlmmpc.control.mpc import MPCConfig
 from vlmmpc.data.scene_build import RawTrack, assemble_scene
 from vlmmpc.experiment import metrics_row
@@ -250,8 +251,10 @@ def test_a_late_crossing_car_is_yielded_to(monkeypatch):
             theta = DrivingParams(N=9, Q=1, R=1.68, Q_h=2.75, v_d=v, h_d=2.6)  # TABLE 2, cell 000
             res = simulate(sc, theta, mpc=QP)
             assert res.contacts == [] and res.overruns == [], (v, lead_time, res.contacts, res.overruns)
-            with monkeypatch.context() as m:
-                m.setattr(loop, "yield_look_ahead", lambda v_, minimum, u_min, tau: minimum)
+            with monkeypatch.context() as m:  # the look-ahead is then max(2 s, −∞) = 2 s
+                for mod in (loop, obstacles):
+                    m.setattr(mod, "LOOK_AHEAD_MARGIN", -1e9)
+                assert obstacles.yield_look_ahead(v, 2.0, -3.5, 0.5) == 2.0
                 old = simulate(sc, theta, mpc=QP, cfg=SimConfig(look_ahead=2.0))
             failures_old += bool(old.contacts or old.overruns)
     assert failures_old >= 3
