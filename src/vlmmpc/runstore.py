@@ -5,7 +5,7 @@ A run directory holds one result per scene × controller: ``results/<scene>__<co
 ``trajectories/<scene>__<controller>.parquet``, each written atomically when it finishes. Every
 result carries a **result key**: the sha256 of everything it depends on —
 
-- the package version;
+- the package version and a fingerprint of its source files (other code, other results);
 - the controller spec and the resolved sections it uses (``sim`` with its own timing, ``mpc``
   with its own overrides; for an upper-layer controller also ``vlm``, ``environment``, the
   memory key and the prompt templates' *texts*);
@@ -79,13 +79,30 @@ def scene_fingerprint(scene: "Scene") -> str:
 
 
 def package_version() -> str:
-    """The installed vlmmpc version (results of another version are recomputed)."""
+    """The installed vlmmpc version and a fingerprint of its source files: results computed by
+    other code — another release, or an edited checkout — are recomputed."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:
-        return version("vlmmpc")
+        v = version("vlmmpc")
     except PackageNotFoundError:  # running from a source tree without an install
-        return "0+unknown"
+        v = "0+unknown"
+    return f"{v}+src.{_source_fingerprint()}"
+
+
+_SOURCE: list[str] = []
+
+
+def _source_fingerprint() -> str:
+    """sha256 (16 hex) over the package's Python files, computed once per process."""
+    if not _SOURCE:
+        pkg = Path(__file__).resolve().parent
+        h = hashlib.sha256()
+        for f in sorted(pkg.rglob("*.py")):
+            h.update(str(f.relative_to(pkg)).encode())
+            h.update(f.read_bytes())
+        _SOURCE.append(h.hexdigest()[:16])
+    return _SOURCE[0]
 
 
 def _templates(cfg: "RunConfig") -> dict[str, str]:
