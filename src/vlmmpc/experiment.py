@@ -698,14 +698,50 @@ def _release_worker_parts(token: str) -> None:
         del _LOCAL.parts
 
 
-def _scene_task(args: tuple[Scene, RunConfig, list[str], str]) -> list[tuple[str, SimResult]]:
-    """The given controllers on one scene (in a worker thread, process or Ray task)."""
-    scene, cfg, keys, token = args
+def _scene_task(args: tuple) -> list[tuple[str, SimResult]] | list[tuple[str, dict]]:
+    """The given controllers on one scene (in a worker thread, process or Ray task).
+
+    ``(scene, cfg, keys, token)``: returns ``(key, SimResult)`` per controller.
+    ``(scene, cfg, keys, token, store)`` with ``store = (out, config_hash, {key: result_key})``:
+    the worker stores each result itself (:func:`_store_result`, atomic, the trajectory first)
+    and returns ``(key, row)`` — the small metrics row the driver merges."""
+    scene, cfg, keys, token = args[:4]
+    store = args[4] if len(args) > 4 else None
     memory, upper = _worker_parts(cfg, token)
     if upper is not None:
         upper.new_scene()
     ctls = build_controllers(cfg, memory=memory, upper=upper)
-    return [(key, ctls[key].run(scene)) for key in keys]
+    if store is None:
+        return [(key, ctls[key].run(scene)) for key in keys]
+    out, h, rkeys = store
+    return [(key, _store_result(Path(out), scene, key, ctls[key].run(scene), h, rkeys[key])) for key in keys]
+
+
+def _store_result(out: Path, scene: Scene, key: str, res: SimResult, h: str, result_key: str) -> dict:
+    """Write one scene × controller result (``trajectories/*.parquet``, then ``results/*.json``
+    with ``config_hash`` and ``result_key``, each atomically) and return its row."""
+    traj_path, row_path = result_paths(out, scene, key)
+    tr = res.trajectory.copy()
+    tr.insert(0, "controller", key)
+    tr.insert(0, "scene_name", scene.name)
+    atomic_write(traj_path, lambda p: tr.to_parquet(p, index=False))
+    row = metrics_row(scene, key, res)
+    row["config_hash"] = h
+    row["result_key"] = result_key
+    row["calls"] = res.calls
+    row["events"] = {"contacts": res.contacts, "overruns": res.overruns}  # for the scene cards
+    atomic_write_text(row_path, json.dumps(row, default=_json_default))
+    return row
+
+
+def _remove_partial_files(out: Path) -> None:
+    """Temporary files of writes cut short (workers terminated mid-write on Ctrl-C / SIGTERM)."""
+    for sub in ("results", "trajectories"):
+        for p in (out / sub).glob(".*.tmp"):
+            try:
+                p.unlink()
+            except OSError:
+                pass
 
 
 
@@ -820,32 +856,31 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
         progress(done, total, f"{done} already done" if done else "")
     errors = []
     worker_cfg = _worker_config(cfg, upper)
-    tasks = [(scenes[k], worker_cfg, keys, token) for k, keys in todo]
-    # closing(): an exception in this loop (Ctrl-C while writing) stops the workers at once
-    with closing(run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
-                           tasks_per_worker=plan.tasks_per_worker, address=plan.address)) as stream:
-        for j, res_list in stream:
-            k = todo[j][0]
-            scene = scenes[k]
-            if isinstance(res_list, TaskError):
-                errors.append(f"{scene.name}: {res_list.message}")
-                continue
-            for key, res in res_list:
-                traj_path, row_path = result_paths(out, scene, key)
-                tr = res.trajectory.copy()
-                tr.insert(0, "controller", key)
-                tr.insert(0, "scene_name", scene.name)
-                atomic_write(traj_path, lambda p: tr.to_parquet(p, index=False))
-                row = metrics_row(scene, key, res)
-                row["config_hash"] = h
-                row["result_key"] = rkeys[(k, key)]
-                row["calls"] = res.calls
-                row["events"] = {"contacts": res.contacts, "overruns": res.overruns}  # for the scene cards
-                atomic_write_text(row_path, json.dumps(row, default=_json_default))
-                results[(k, key)] = row
-                done += 1
-                if progress is not None:
-                    progress(done, total, f"{scene.name} · {key}")
+    # the workers write their own results (they share this file system) and return the rows; on
+    # a Ray cluster (address:) the driver writes them
+    workers_store = plan.address is None
+    tasks = [(scenes[k], worker_cfg, keys, token,
+              *([(str(out.resolve()), h, {key: rkeys[(k, key)] for key in keys})] if workers_store else []))
+             for k, keys in todo]
+    try:
+        # closing(): an exception in this loop (Ctrl-C while writing) stops the workers at once
+        with closing(run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
+                               tasks_per_worker=plan.tasks_per_worker, address=plan.address)) as stream:
+            for j, res_list in stream:
+                k = todo[j][0]
+                scene = scenes[k]
+                if isinstance(res_list, TaskError):
+                    errors.append(f"{scene.name}: {res_list.message}")
+                    continue
+                for key, res in res_list:
+                    row = res if workers_store else _store_result(out, scene, key, res, h, rkeys[(k, key)])
+                    results[(k, key)] = row
+                    done += 1
+                    if progress is not None:
+                        progress(done, total, f"{scene.name} · {key}")
+    except BaseException:
+        _remove_partial_files(out)  # the workers are stopped by now
+        raise
     if errors:
         manifest.update(status="failed", failures=errors, wall_s=round(time.perf_counter() - t0, 3),
                         finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
