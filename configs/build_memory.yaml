@@ -7,7 +7,7 @@ scenes:
   source: synthetic            # synthetic (no dataroot: generated on first use) | nuscenes | authors (set dataroot)
   version: v1.0-mini
 mpc:
-  backend: qpoases             # the QP backend: ~0.13 ms a step, agrees with ipopt to 1e-3
+  backend: daqp                # the condensed QP: ~12 µs a step, agrees with ipopt to 1e-6
 sim:
   crossing_yield: true
 calibration:

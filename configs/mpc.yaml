@@ -1,6 +1,6 @@
 # The MPC baseline (paper §3.1.3): the memory θ̄ of each scene's (rain, night, intersection)
 # cell, fixed for the whole scene, against the logged real-world trajectory.
-#   vlmmpc run --config configs/mpc.yaml [--out DIR] [--set mpc.backend=qpoases ...]
+#   vlmmpc run --config configs/mpc.yaml [--out DIR] [--set mpc.backend=ipopt ...]
 name: mpc
 # Relative paths in a config are read from the config file's folder.
 scenes:
@@ -11,7 +11,7 @@ controllers:
   - {name: mpc}
 memory: memory/paper_table2.yaml   # the paper's TABLE 2 (relative to this folder)
 mpc:
-  backend: ipopt               # ipopt (reference) | qpoases | osqp
+  backend: daqp                # daqp (condensed QP, the fastest) | ipopt (the reference) | qpoases | osqp
   tau: 0.5                     # s, engine lag
   d0: 2.0                      # m, standstill gap
   v_min: 0.0

@@ -48,7 +48,7 @@ environment:
   pretrained: openai             # downloads once when online; or set checkpoint: /path/to/weights
   fallback: scene_tags           # no weights (offline): use the ground-truth tags, and say so
 mpc:
-  backend: qpoases
+  backend: daqp
 sim:
   upper_dt: 5.0
   latency: fixed                 # answers take effect after the paper's response time of the model

@@ -17,4 +17,4 @@ vlm:
   structured: json_schema
   timeout_s: 60
 environment: {kind: clip, pretrained: openai, fallback: none}
-mpc: {backend: qpoases}
+mpc: {backend: daqp}

@@ -20,4 +20,4 @@ vlm:
   # dtype: auto     # auto (bfloat16 on a GPU) | float32 | bfloat16 | float16
   timeout_s: 120
 environment: {kind: clip, pretrained: openai, fallback: none}
-mpc: {backend: qpoases}
+mpc: {backend: daqp}

@@ -14,4 +14,4 @@ vlm:
   model: llava:7b
   timeout_s: 120
 environment: {kind: clip, pretrained: openai, fallback: none}
-mpc: {backend: qpoases}
+mpc: {backend: daqp}

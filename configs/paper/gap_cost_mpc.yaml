@@ -1,6 +1,6 @@
 # The MPC-only part of configs/paper/gap_cost.yaml: the MPC baseline with eq. 15 as written
 # (`mpc`) and with the one-sided gap cost (`mpc_one_sided`) beside the logged drive, synthetic set,
-# IPOPT (the reference backend, as configs/mpc.yaml). No upper layer: runs in seconds.
+# DAQP (the default backend, as configs/mpc.yaml; IPOPT, the reference: --set mpc.backend=ipopt). No upper layer: runs in seconds.
 #   vlmmpc run --config configs/paper/gap_cost_mpc.yaml
 base: ../mpc.yaml
 name: paper_gap_cost_mpc

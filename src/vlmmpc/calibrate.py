@@ -103,7 +103,7 @@ class BuildMemoryConfig(_Model):
 
     name: str = "memory"
     scenes: ScenesConfig = ScenesConfig()
-    mpc: MPCSection = MPCSection(backend="qpoases")
+    mpc: MPCSection = MPCSection(backend="daqp")
     sim: SimSection = SimSection()
     calibration: CalibrationSection = CalibrationSection()
     statistics: StatisticsSection = StatisticsSection()

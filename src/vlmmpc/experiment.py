@@ -41,12 +41,13 @@ from vlmmpc.types import Scene
 
 
 class MPCSection(_Model):
-    """Lower layer (SPEC §3): SI units; ``backend`` ipopt (reference) | qpoases | osqp | daqp.
+    """Lower layer (SPEC §3): SI units; ``backend`` daqp (the default: the condensed QP, the
+    fastest, agrees with ipopt to 1e-6) | ipopt (the reference) | qpoases | osqp.
     ``gap_cost``: two_sided (eq. 15 as written, the default) | one_sided (only a gap shorter
     than h_d·v + d0 costs). ``min_time_headway`` (s, null/0 = off): soft gap ≥ T·v, slack weight
     ``rho_headway`` below ``rho``. ``soft_min_gap``: soft gap ≥ ``d_min``, weight ``rho_gap``."""
 
-    backend: Literal["ipopt", "qpoases", "osqp", "daqp"] = "ipopt"
+    backend: Literal["ipopt", "qpoases", "osqp", "daqp"] = "daqp"
     tau: float = Field(0.5, gt=0)
     d0: float = Field(2.0, ge=0)
     v_min: float = 0.0
