@@ -9,7 +9,7 @@ scenes:
 controllers:
   - {name: real_world}
   - {name: mpc}
-memory: memory/paper_table2.yaml   # the paper's TABLE 2 (relative to this folder)
+memory: package:memory/paper_table2.yaml   # the paper's TABLE 2, shipped with the package; or a path to your own
 mpc:
   backend: daqp                # daqp (condensed QP, the fastest) | ipopt (the reference) | qpoases | osqp
   tau: 0.5                     # s, engine lag

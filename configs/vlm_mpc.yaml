@@ -24,7 +24,7 @@ controllers:
   - {name: vlm_mpc}                                      # image + E_t + memory, every sim.upper_dt
   - {name: vlm_mpc_no_memory, vlm: {fixed_latency_s: 1.5}}  # ablation: without M
   - {name: vlm_mpc_no_env}                               # ablation: without E_t
-memory: memory/paper_table2.yaml  # the paper's TABLE 2 (relative to this folder)
+memory: package:memory/paper_table2.yaml   # the paper's TABLE 2, shipped with the package; or a path to your own
 memory_key: ground_truth         # ground_truth | perceived (rain/night from E_t)
 vlm:
   backend: llamacpp              # llamacpp | openai | ollama

@@ -3,7 +3,7 @@
 # Any OpenAI-compatible server works the same way (vLLM, SGLang, llama.cpp server, Ollama /v1):
 # set base_url and model.
 name: vlm_mpc_gpt4o
-scenes: {source: synthetic, dataroot: data/synthetic}
+scenes: {source: synthetic}
 controllers:
   - {name: real_world}
   - {name: mpc}

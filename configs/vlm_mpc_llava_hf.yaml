@@ -5,7 +5,7 @@
 # internet (`hf download llava-hf/llava-v1.6-mistral-7b-hf`) and found in the HF cache, or saved
 # to a directory named by `model_path` below.
 name: vlm_mpc_llava_hf
-scenes: {source: synthetic, dataroot: data/synthetic}
+scenes: {source: synthetic}
 controllers:
   - {name: real_world}
   - {name: mpc}

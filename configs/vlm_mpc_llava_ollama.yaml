@@ -1,7 +1,7 @@
 # VLM-MPC with LLaVA 1.6 served by Ollama's native API (images in the `images` field, `format`
 # schema). Not run here: start `ollama serve` and `ollama pull llava:7b` first.
 name: vlm_mpc_llava
-scenes: {source: synthetic, dataroot: data/synthetic}
+scenes: {source: synthetic}
 controllers:
   - {name: real_world}
   - {name: mpc}

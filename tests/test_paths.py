@@ -65,7 +65,13 @@ def test_a_path_only_found_from_the_current_directory_is_used_with_a_warning(tmp
 def test_shipped_configs_read_their_files_from_any_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = load_config(MPC_CONFIG, RunConfig)
-    assert cfg.memory.is_file() and cfg.memory == ROOT / "configs" / "memory" / "paper_table2.yaml"
+    assert str(cfg.memory) == "package:memory/paper_table2.yaml"  # shipped with the package
+    from vlmmpc.memory import ReferenceMemory
+
+    assert len(ReferenceMemory.load(cfg.memory).cells) == 8
+    for rel in ("scenes_authors.yaml", "paper/gap_cost_authors.yaml"):  # their folders, from any directory
+        c = load_config(ROOT / "configs" / rel, RunConfig if "/" in rel else ScenesFileConfig).scenes
+        assert c.dataroot == ROOT.parent / "shared" / "data" / "authors-example-scenes"
     scenes = load_config(ROOT / "configs" / "scenes.yaml", ScenesFileConfig).scenes
     assert scenes.dataroot is None  # generated on first use, into the cache
 
@@ -79,7 +85,7 @@ def test_run_from_another_directory(small_synth, tmp_path, monkeypatch):
                               "--set", "mpc.backend=qpoases"])
     assert res.exit_code == 0, res.output
     man = json.loads((work / "out" / "manifest.json").read_text())
-    assert Path(man["memory"]) == ROOT / "configs" / "memory" / "paper_table2.yaml"
+    assert man["memory"] == "package:memory/paper_table2.yaml"
     assert sorted(p.name for p in work.iterdir()) == ["out"]  # no dataset, nothing else, written here
 
 

@@ -27,14 +27,13 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from vlmmpc import resources
 from vlmmpc.data.scene_build import SceneBuildParams
+from vlmmpc.resources import PACKAGE_PREFIX  # ``package:NAME``: a file shipped in the package
 from vlmmpc.types import EgoGeometry
 
 
 log = logging.getLogger(__name__)
-
-#: a path that names a file shipped inside the package (``package:memory/paper_table2.yaml``)
-PACKAGE_PREFIX = "package:"
 
 
 class ConfigError(ValueError):
@@ -201,9 +200,10 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
 
 
 def read_yaml(path: Path) -> dict:
-    path = Path(path)
+    path = resources.resolve(path)  # package:configs/mpc.yaml: a shipped example
     if not path.is_file():
-        raise ConfigError(f"config file {path} does not exist — see configs/ for examples")
+        raise ConfigError(f"config file {path} does not exist — pass an existing YAML; examples ship with "
+                          f"the package (e.g. --config package:configs/mpc.yaml, in {resources.path('configs')})")
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
@@ -291,7 +291,7 @@ def read_config_yaml(path: Path, _seen: tuple[Path, ...] = (), *, model: type[Ba
     the file) is read first and this file's keys are merged over it (mappings key by key,
     lists such as ``controllers`` replaced). With ``model``, each file's relative paths are
     resolved from that file's folder first (:func:`resolve_config_paths`)."""
-    path = Path(path)
+    path = resources.resolve(path)
     data = read_yaml(path)
     base = data.pop("base", None)
     if model is not None:
@@ -300,7 +300,7 @@ def read_config_yaml(path: Path, _seen: tuple[Path, ...] = (), *, model: type[Ba
         return data
     if not isinstance(base, str):
         raise ConfigError(f"config file {path}: base must be a file name, got {base!r}")
-    bpath = (path.parent / base).resolve()
+    bpath = resources.resolve(base).resolve() if base.startswith(PACKAGE_PREFIX) else (path.parent / base).resolve()
     if bpath in _seen or bpath == path.resolve():
         raise ConfigError(f"config file {path}: base {base} makes a cycle "
                           f"({' -> '.join(str(p) for p in (*_seen, path.resolve(), bpath))})")

@@ -1,6 +1,7 @@
 """Reference memory M(E_t): scenario cell (rain, night, intersection) → θ̄ with provenance.
 
-Stored as YAML (``configs/memory/paper_table2.yaml`` is the paper's TABLE 2, the default;
+Stored as YAML (the paper's TABLE 2, the default, ships inside the package as
+``package:memory/paper_table2.yaml`` — ``configs/memory/`` in a checkout links there;
 ``vlmmpc build-memory`` writes the same format with counts, spreads and p-values).
 """
 
@@ -12,11 +13,13 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from vlmmpc import resources
 from vlmmpc.config import ConfigError
 from vlmmpc.types import DrivingParams, SceneTags
 
 Cell = tuple[bool, bool, bool]
-DEFAULT_MEMORY = Path(__file__).resolve().parents[2] / "configs" / "memory" / "paper_table2.yaml"
+#: the paper's TABLE 2, shipped with the package
+DEFAULT_MEMORY = resources.path("memory/paper_table2.yaml")
 
 
 class _CellModel(BaseModel):
@@ -53,8 +56,8 @@ class ReferenceMemory:
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> "ReferenceMemory":
-        """Read a memory YAML (default: the paper's TABLE 2)."""
-        path = Path(path) if path is not None else DEFAULT_MEMORY
+        """Read a memory YAML (default: the paper's TABLE 2; ``package:NAME``: a shipped file)."""
+        path = resources.resolve(path) if path is not None else DEFAULT_MEMORY
         if not path.is_file():
             raise ConfigError(f"memory file {path} does not exist — set `memory:` to an existing memory "
                               f"YAML (a relative path is read from the config file's folder), leave it "

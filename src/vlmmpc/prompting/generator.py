@@ -1,6 +1,7 @@
 """Prompt generator (paper §2.2.4, eq. 7–8; SPEC §4) over editable Jinja2 templates.
 
-``configs/prompts/`` holds the templates a researcher edits:
+The templates ship inside the package (``package:prompts``; ``configs/prompts/`` in a checkout
+links there). To edit them, copy them out (``vlmmpc prompts --out DIR``) and set ``prompts: DIR``:
 
 - ``system.j2``  — the role, the MPC cost and the meaning and bounds of θ;
 - ``initial.j2`` — eq. 7, the first call: memory M(E₀), "an image is attached", E₀, S₀;
@@ -34,9 +35,11 @@ from typing import Any, Protocol, runtime_checkable
 
 import jinja2
 
+from vlmmpc import resources
 from vlmmpc.types import DrivingParams
 
-DEFAULT_TEMPLATE_DIR = Path(__file__).resolve().parents[3] / "configs" / "prompts"
+#: the shipped templates
+DEFAULT_TEMPLATE_DIR = resources.path("prompts")
 REQUIRED_TEMPLATES = ("system.j2", "initial.j2", "update.j2", "cot.j2")
 ACTION_TEMPLATES = ("action_system.j2", "action.j2")
 ACTION_HORIZONS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
@@ -91,7 +94,8 @@ def _text(obj: Any) -> str | None:
 
 
 class PromptGenerator:
-    """Renders the prompts from ``template_dir`` (default ``configs/prompts``).
+    """Renders the prompts from ``template_dir`` (default: the shipped templates; ``package:NAME``
+    names a folder shipped in the package).
 
     ``v_max``, ``upper_dt``, ``d0``, ``u_min``, ``u_max`` are stated to the model (they should
     match the MPC and simulator configuration). ``reasoning``: the answer format (and the JSON
@@ -101,10 +105,11 @@ class PromptGenerator:
     def __init__(self, template_dir: str | Path | None = None, *, include_memory: bool = True,
                  include_environment: bool = True, v_max: float = 20.0, upper_dt: float = 5.0,
                  d0: float = 2.0, u_min: float = -3.5, u_max: float = 3.0, reasoning: bool = True):
-        self.template_dir = Path(template_dir) if template_dir is not None else DEFAULT_TEMPLATE_DIR
+        self.template_dir = resources.resolve(template_dir) if template_dir is not None else DEFAULT_TEMPLATE_DIR
         if not self.template_dir.is_dir():
-            raise PromptTemplateError(f"prompt template directory {self.template_dir} does not exist "
-                                      f"(the shipped templates are in {DEFAULT_TEMPLATE_DIR})")
+            raise PromptTemplateError(f"prompt template directory {self.template_dir} does not exist — "
+                                      f"leave `prompts:` unset for the shipped templates, or copy them "
+                                      f"there with `vlmmpc prompts --out {self.template_dir}` to edit them")
         missing = [f for f in REQUIRED_TEMPLATES if not (self.template_dir / f).is_file()]
         if missing:
             raise PromptTemplateError(f"prompt template directory {self.template_dir} lacks "
