@@ -247,4 +247,4 @@ class DaqpMPC:
                              solve_time=time.perf_counter() - t0)
         ns = self.n_slack
         return MPCResult(u0=float(z[ns]), plan=z[ns:].copy(), status=status, success=True,
-                         solve_time=time.perf_counter() - t0, slack=float(np.max(z[:self.n_eps])))
+                         solve_time=time.perf_counter() - t0, slack=float(z[:self.n_eps].max()))
