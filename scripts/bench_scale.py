@@ -284,7 +284,7 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=Path("configs/mpc.yaml"))
     ap.add_argument("--scenes", type=int, default=64,
                     help="distinct synthetic scenes to run (0 = the config's own scenes)")
-    ap.add_argument("--backend", choices=("ipopt", "qpoases", "osqp"), default=None,
+    ap.add_argument("--backend", choices=("daqp", "ipopt", "qpoases", "osqp"), default=None,
                     help="override mpc.backend (default: the config's)")
     ap.add_argument("--rows", default=ROWS, help=f"executor:workers list (default {ROWS})")
     ap.add_argument("--project", default="303,850", help="scene counts to project the wall time for")
@@ -364,6 +364,16 @@ def main() -> None:
         cells = [name, str(r["workers"]), f"{wall:.1f}", f"{r['results'] / wall:.2f}", f"{n / wall:.2f}",
                  f"{su:.1f}", _fmt(report), worker, f"{r['driver_peak_mb']:.0f}"] + [f"{p:.1f}" for p in proj]
         print("| " + " | ".join(cells) + " |")
+    print()
+    # the scene phase (start-up to the last result): what the workers share; its speed-up over the
+    # in-process row is the executor's scaling without the fixed start-up and report
+    phase = {(r["executor"], r["workers"]): r["last_result_s"] - r["startup_s"] for r in rows
+             if r["last_result_s"] is not None}
+    ref = phase.get(("serial", 1))
+    for (kind, w), sec in phase.items():
+        if ref and (kind, w) != ("serial", 1):
+            print(f"scene phase {kind}({w}): {sec:.1f} s vs serial(1) {ref:.1f} s = {ref / sec:.2f}× "
+                  f"({len(scenes) / sec:.1f} vs {len(scenes) / ref:.1f} scenes/s)")
     print()
     notes = [
         "wall = one `run_experiment` (executor start, every result written, metrics.csv, tables, Fig. 7, "
