@@ -256,6 +256,7 @@ class RunConfig(_Model):
                              f"controller a distinct `label:`")
         for i, spec in enumerate(self.controllers):
             self._check_mpc_override(i, spec)
+            self._check_sim_override(i, spec)
             if spec.vlm is None:
                 continue
             if spec.name in BASELINES:
