@@ -26,9 +26,9 @@ controllers:
   - {name: vlm_mpc_no_memory, vlm: {fixed_latency_s: 1.5}}
   - {name: vlm_mpc_no_env}
 # Reproducibility first: llama.cpp's prefix reuse gave answers that differ from a fresh evaluation
-# of the same prompt, and so did another thread count (README, "Upper layer"), so the paper run
+# of the same prompt, and so did another thread count (docs/upper-layer.md), so the paper run
 # evaluates every prompt whole on one thread per worker.
 # Answers take effect after the paper's response times (sim.latency: fixed, from vlm_mpc.yaml).
 vlm:
   prefix_reuse: false
-  threads: 1                     # the whole evaluation also depends on the thread split (README)
+  threads: 1                     # the whole evaluation also depends on the thread split (docs/upper-layer.md)

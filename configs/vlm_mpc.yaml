@@ -38,7 +38,7 @@ vlm:
   reasoning: false               # no "reasoning" string: a 135M model fills it up to max_tokens
   cache: default                 # SQLite response cache; a re-run replays answers and latencies
   threads: null                  # llama.cpp threads per worker; null = cores // executor workers
-  prefix_reuse: true             # reuse the evaluated fixed prefix (system, instructions); see the README:
+  prefix_reuse: true             # reuse the evaluated fixed prefix (system, instructions); see docs/upper-layer.md:
                                  # answers can differ from a fresh evaluation, configs/paper.yaml turns it off
   slots: 2                       # llama.cpp slots: the θ prompts and the LLM-to-Action prompts keep their own prefix
   mmproj: null                   # a vision GGUF's projector file: then the camera frame is sent (not verified with real weights)

@@ -126,7 +126,7 @@ def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Datase
           version: str = typer.Option("v1.0-mini", "--version", help="Table folder name."),
           noise: float = typer.Option(1.0, "--noise", min=0.0, help="Driver/annotation noise scale (0 = none)."),
           no_images: bool = typer.Option(False, "--no-images", help="Skip the CAM_FRONT JPEGs."),
-          mix: Optional[Path] = typer.Option(None, "--mix", help="YAML with the cell/scenario mix (see README, Data)."),
+          mix: Optional[Path] = typer.Option(None, "--mix", help="YAML with the cell/scenario mix (see docs/data.md)."),
           cells: Optional[str] = typer.Option(None, "--cells", help="Cell weights, e.g. '---=1,r--=1,rni=2' (r rain, n night, i intersection)."),
           kinds: Optional[str] = typer.Option(None, "--scenarios", help="Scenario weights, e.g. 'leader_brake_accel=3,late_crossing=1'."),
           parking_lots: Optional[float] = typer.Option(None, "--parking-lots", min=0.0, max=1.0, help="Fraction of road scenes beside a parking lot."),

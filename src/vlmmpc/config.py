@@ -72,7 +72,7 @@ class EgoConfig(_Model):
 class SyntheticConfig(_Model):
     """How the synthetic set is generated when it is absent. ``mix``: the cell and scenario mix
     of the scenes beyond the default 16 (the keys of ``vlmmpc synth --mix``: ``cells``,
-    ``scenarios``, ``parking_lot``, ``curved``; see README, Data); checked when the config loads."""
+    ``scenarios``, ``parking_lot``, ``curved``; see docs/data.md); checked when the config loads."""
 
     n_scenes: int = Field(16, ge=1)
     seed: int = 0

@@ -20,7 +20,7 @@ like every other backend's.
   (the prompts put the fixed text first). ``slots`` slots (``n_parallel``) let the θ prompts
   and the LLM-to-Action prompts each keep their own prefix. Reused and freshly evaluated
   prefixes need not give the same logits (llama.cpp's batches differ), so answers may differ
-  from those without reuse: the README says what was measured. :meth:`reset_state` erases the
+  from those without reuse: docs/upper-layer.md says what was measured. :meth:`reset_state` erases the
   slots, so with reuse a scene's answers depend only on that scene's calls.
 - **Images**: only with ``mmproj`` (a vision GGUF's projector file): ``supports_images`` is then
   true and the frame is sent as a data URL; without it the image is never sent (the call log
@@ -106,7 +106,7 @@ class LlamaCppClient:
             raise VLMConfigError(f"vlm.slots must be >= 1, got {slots}")
         self.supports_images = self.mmproj is not None
         # the backend name keys the response cache: answers given with a reused prefix are stored
-        # apart from answers to the prompt evaluated whole (they may differ; see the README)
+        # apart from answers to the prompt evaluated whole (they may differ; see docs/upper-layer.md)
         self.name = "llamacpp+prefix_reuse" if prefix_reuse else "llamacpp"
         self.model = self.model_path.stem
         self.n_ctx, self.seed, self.slots = int(n_ctx), int(seed), int(slots)
