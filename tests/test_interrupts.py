@@ -81,3 +81,25 @@ def test_a_solver_that_caught_sigterm_still_exits_143(monkeypatch):
     err = I.solver_interrupted("x")
     assert isinstance(err, I.Terminated) and I.exit_status(err) == 143
     assert I.exit_status(KeyboardInterrupt()) == 130
+
+
+def test_a_swallowed_signal_is_raised_again_after_the_solve(monkeypatch):
+    """A native solver that catches the interrupt and returns normally cannot lose the stop: the
+    next MPC solve raises it again (inside `vlmmpc run`, where the handlers are installed)."""
+    import numpy as np
+
+    import vlmmpc.interrupts as I
+    from vlmmpc.control.mpc import LongitudinalMPC, MPCConfig
+    from vlmmpc.types import DrivingParams
+
+    mpc = LongitudinalMPC(10, MPCConfig(backend="ipopt"))
+    th = DrivingParams(N=10, Q=1, R=1, Q_h=1, v_d=5, h_d=2)
+    with I.stop_on_signals():
+        assert mpc.solve(np.array([0.0, 5.0, 0.0]), th, None).success
+        try:
+            I._raise_interrupt(signal.SIGINT, None)
+        except KeyboardInterrupt:
+            pass  # swallowed, as a library might
+        with pytest.raises(KeyboardInterrupt):
+            mpc.solve(np.array([0.0, 5.0, 0.0]), th, None)
+    assert mpc.solve(np.array([0.0, 5.0, 0.0]), th, None).success  # outside: forgotten

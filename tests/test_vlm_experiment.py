@@ -106,7 +106,8 @@ def test_llm_to_action_follows_its_plan_without_the_mpc(synth_root, tmp_path, mo
     monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([plan], latency_s=0.5, cycle=True))
     res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
                               "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0796]",
-                              "--set", "controllers=[{name: llm_to_action}]", "--set", "environment.kind=scene_tags"])
+                              "--set", "controllers=[{name: llm_to_action}]", "--set", "environment.kind=scene_tags",
+                              "--set", "sim.latency=measured"])  # the scripted 0.5 s, not the paper's 1.5 s
     assert res.exit_code == 0, res.output
     tr = pd.read_parquet(next((tmp_path / "trajectories").glob("*__llm_to_action.parquet")))
     assert (tr.loc[tr.t < 0.5 - 1e-9, "solver_status"] != "plan").all()  # MPC with θ̄ until it arrives

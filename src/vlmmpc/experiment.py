@@ -746,8 +746,6 @@ def _remove_partial_files(out: Path) -> None:
                 pass
 
 
-
-
 def _write_manifest(out: Path, manifest: dict) -> None:
     atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1, default=_json_default))
 
@@ -767,6 +765,7 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     out.mkdir(parents=True, exist_ok=True)
     h = cfg.config_hash()
     check_same_experiment(out, cfg.name, force=force)
+    _remove_partial_files(out)  # left by a run that was killed (SIGKILL) mid-write; never read
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)

@@ -34,6 +34,19 @@ def _raise_terminated(signum, frame):  # noqa: ARG001 - signal handler signature
     raise Terminated("terminated (SIGTERM)")
 
 
+def _raise_interrupt(signum, frame):  # noqa: ARG001 - signal handler signature
+    _received.append(signal.SIGINT)
+    raise KeyboardInterrupt
+
+
+def check_stop() -> None:
+    """Raise again a stop signal received inside :func:`stop_on_signals` whose exception a native
+    library may have swallowed (a solver that catches the interrupt and carries on): a signal is
+    never lost. Cheap: called after every MPC solve."""
+    if _received:
+        raise solver_interrupted("stopped by a signal")
+
+
 def solver_interrupted(what: str) -> KeyboardInterrupt:
     """The exception for a solve that a stop signal interrupted (IPOPT and OSQP catch the signal
     and report a status): :class:`Terminated` when SIGTERM was received, else KeyboardInterrupt."""
@@ -42,15 +55,17 @@ def solver_interrupted(what: str) -> KeyboardInterrupt:
 
 @contextlib.contextmanager
 def stop_on_signals():
-    """While inside, SIGTERM raises :class:`Terminated` and SIGINT KeyboardInterrupt (Python's
-    default, restored here in case a library replaced it). No-op outside the main thread."""
+    """While inside, SIGTERM raises :class:`Terminated` and SIGINT KeyboardInterrupt, and both are
+    remembered (:func:`check_stop`). No-op outside the main thread."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    _received.clear()
     old_term = signal.signal(signal.SIGTERM, _raise_terminated)
-    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    old_int = signal.signal(signal.SIGINT, _raise_interrupt)
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, old_term)
         signal.signal(signal.SIGINT, old_int)
+        _received.clear()

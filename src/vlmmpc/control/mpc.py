@@ -45,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from vlmmpc.control.plant import discretize
-from vlmmpc.interrupts import solver_interrupted
+from vlmmpc.interrupts import check_stop, solver_interrupted
 from vlmmpc.types import DrivingParams
 
 Backend = Literal["ipopt", "qpoases", "osqp", "daqp"]
@@ -306,6 +306,7 @@ class LongitudinalMPC:
         status = str(stats.get("return_status", "unknown"))
         if is_interrupted_status(status):  # Ctrl-C caught inside the solver: stop, never a result
             raise solver_interrupted(f"MPC solve interrupted ({self.cfg.backend}: {status})")
+        check_stop()  # a signal whose exception the solver swallowed
         z = np.asarray(sol["x"], dtype=float).ravel()
         success = bool(stats.get("success", False)) and np.all(np.isfinite(z))
         if success:
