@@ -208,8 +208,9 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
               "metrics.csv is the authors' centre time-headway, kept for comparison only.",
               "- RMS^a of simulated runs is over the 10 Hz control samples; of the real-world "
               "trajectory, from its smoothed speed (the authors' code reported half the true value).",
-              "", "Scenes per cell: " + ", ".join(
-                  f"S{k + 1}={int(v)}" for k, v in enumerate(counts.iloc[0].to_numpy())), ""]
+              "", "Scenes per cell (r rain, n night, i intersection; S1–S8 in the paper's tables): " + ", ".join(
+                  f"S{k + 1} `{cell_code(*c)}` {int(v)}" for k, (c, v) in enumerate(zip(T.CELLS, counts.iloc[0].to_numpy()))),
+              ""]
     published = {"table4_min_pet": "TABLE 4 as published (paper; their PET was a centre "
                                    "time-headway, not comparable with ours)",
                  "table5_rms_acc": "TABLE 5 as published (paper; their RMS was half the true value)",
@@ -303,6 +304,11 @@ def headline_lines(df, out: Path, manifest: dict) -> list[str]:
     for name, note in noted:
         lines.append(f"> **Data**: scene `{name}`: {note}")
     return lines + [""] if lines else []
+
+
+def cell_code(rain: bool, night: bool, intersection: bool) -> str:
+    """A cell written one way everywhere: ``rni`` with ``-`` for an unset tag (``---`` … ``rni``)."""
+    return ("r" if rain else "-") + ("n" if night else "-") + ("i" if intersection else "-")
 
 
 def _contact_line(df, manifest: dict) -> str:
