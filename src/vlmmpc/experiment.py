@@ -94,13 +94,13 @@ class IDMSection(_Model):
     """Reactive lane vehicles under ``sim.agents: idm`` (:mod:`vlmmpc.sim.agents`; IDM values of
     Treiber et al. 2000): accelerations in m/s², ``T`` in s, ``s0`` in m."""
 
-    a: float = Field(1.0, gt=0)
-    b: float = Field(1.5, gt=0)
-    T: float = Field(1.5, ge=0)
-    s0: float = Field(2.0, ge=0)
-    b_max: float = Field(8.0, gt=0)
-    k_s: float = Field(0.25, ge=0)
-    k_v: float = Field(1.0, ge=0)
+    a: float = Field(IDMParams.a, gt=0)  # the defaults live once, in IDMParams
+    b: float = Field(IDMParams.b, gt=0)
+    T: float = Field(IDMParams.T, ge=0)
+    s0: float = Field(IDMParams.s0, ge=0)
+    b_max: float = Field(IDMParams.b_max, gt=0)
+    k_s: float = Field(IDMParams.k_s, ge=0)
+    k_v: float = Field(IDMParams.k_v, ge=0)
 
 
 SimSection.model_rebuild()
