@@ -248,8 +248,8 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
     set_ = list(set_)
     if dataroot is not None:
         set_.append(f"scenes.dataroot={dataroot.expanduser().resolve()}")  # absolute: `vlmmpc report` from anywhere
-        # a folder of the authors' CSV scenes, else a nuScenes-format copy (real or synthetic)
-        set_.append("scenes.source=authors" if _looks_like_authors(dataroot) else "scenes.source=nuscenes")
+        if _looks_like_authors(dataroot):  # else read as a nuScenes-format copy (a set dataroot is never generated)
+            set_.append("scenes.source=authors")
     try:
         cfg = load_config(config, RunConfig, list(set_))
         out_dir = out or cfg.out_dir or Path("runs") / cfg.name
