@@ -72,7 +72,7 @@ def boxes_overlap(ego: tuple[float, float, float, float, float], x: np.ndarray, 
     ou = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)  # (M, 2)
     ov = np.stack([-ou[:, 1], ou[:, 0]], axis=-1)
     sep = np.zeros(len(x), dtype=bool)
-    for axis_is_ego, a in ((True, eu), (True, ev), (False, ou), (False, ov)):
+    for a in (eu, ev, ou, ov):
         a = np.broadcast_to(a, ou.shape)
         dist = np.abs(dx * a[:, 0] + dy * a[:, 1])
         r_ego = el / 2 * np.abs(a @ eu) + ew / 2 * np.abs(a @ ev)
@@ -132,8 +132,8 @@ class Contact:
 class ContactMonitor:
     """Collects contact events step by step (call :meth:`check` once per control step)."""
 
-    def __init__(self, scene: Scene, tracks: SceneTracks, dt: float, *, from_behind: np.ndarray | None = None):
-        self.scene, self.tracks, self.dt = scene, tracks, dt
+    def __init__(self, scene: Scene, tracks: SceneTracks, *, from_behind: np.ndarray | None = None):
+        self.scene, self.tracks = scene, tracks
         #: (n_objects,) bool, shared with the run's SelectionMemory: objects that came from behind
         self.from_behind = from_behind
         self.events: list[Contact] = []
@@ -143,16 +143,15 @@ class ContactMonitor:
         obj_reach = 0.5 * np.hypot(tracks.length, tracks.width) if len(tracks) else np.zeros(0)
         # bounding-circle prefilter, step-major: lateral part precomputed, longitudinal per step
         self._band = reach + obj_reach + 0.5
-        self._lat = np.ascontiguousarray((tracks.seen & tracks.valid[:, None]
-                                          & (np.abs(tracks.d) < self._band[:, None])).T)
         self._s = tracks.s_major  # shared: reactive agents move objects during a run
         # per step, plain Python: the objects inside the lateral band (usually none or a few), so
         # the longitudinal prefilter is a few scalar comparisons (cached on the tracks: the band
         # depends only on the ego's size)
         key = (g.length, g.width)
         cache = tracks.__dict__.setdefault("_contact_lat", {})
-        if key not in cache:
-            cache[key] = [row.nonzero()[0].tolist() for row in self._lat]
+        if key not in cache:  # built once per scene grid, not per run (calibration replays it often)
+            lat = (tracks.seen & tracks.valid[:, None] & (np.abs(tracks.d) < self._band[:, None])).T
+            cache[key] = [row.nonzero()[0].tolist() for row in lat]
         self._lat_idx = cache[key]
         self._band_list = self._band.tolist()
 

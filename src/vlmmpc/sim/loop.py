@@ -191,7 +191,7 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     coll = np.zeros(n, dtype=bool)
     rears: list[float] = [math.nan] * n
     seen_before = SelectionMemory.empty(len(tracks))
-    contacts = ContactMonitor(scene, tracks, cfg.dt, from_behind=seen_before.from_behind)
+    contacts = ContactMonitor(scene, tracks, from_behind=seen_before.from_behind)
     next_call = 0
     n_calls = len(call_times)
     last = n - 1
@@ -416,7 +416,7 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None
     coll = np.zeros(n, dtype=bool)
     front_s = s + scene.ego.rear_axle_to_front
     seen_before = SelectionMemory.empty(len(tracks))
-    contacts = ContactMonitor(scene, tracks, cfg.dt, from_behind=seen_before.from_behind)
+    contacts = ContactMonitor(scene, tracks, from_behind=seen_before.from_behind)
     for k, t in enumerate(grid):
         obs = obstacles_at(tracks, k, float(t), float(front_s[k]), float(v[k]), scene, cfg, mpc, seen_before)
         if obs:
