@@ -89,6 +89,23 @@ def test_cards_for_every_scene_and_controller(card_run):
         assert f"id='{anchor}'" in page
 
 
+def test_cards_drawn_in_worker_processes_are_the_same_pictures(card_run, tmp_path):
+    from vlmmpc.cards import write_cards
+
+    man = json.loads((card_run / "manifest.json").read_text())
+    df = pd.read_csv(card_run / "metrics.csv")
+    drawn = {}
+    for w in (1, 2):
+        out = tmp_path / f"run{w}"
+        shutil.copytree(card_run, out, ignore=shutil.ignore_patterns("cards"))
+        seen = []
+        cs = write_cards(out, df, CONTROLLERS, None, man, workers=w,
+                         progress=lambda i, n, what: seen.append((i, n)))
+        assert len(cs.cards) == len(SCENES) * len(CONTROLLERS) and seen[-1] == (6, 6)
+        drawn[w] = {k: p.read_bytes() for k, p in cs.cards.items()}
+    assert drawn[1] == drawn[2]
+
+
 def test_report_scenes_option_keeps_the_worst_and_flagged(card_run, tmp_path):
     run = tmp_path / "copy"
     shutil.copytree(card_run, run)

@@ -220,6 +220,12 @@ def test_deterministic_bytes(tmp_path):
     assert files_a == files_b and len(files_a) > 80
     _, mismatch, errors = filecmp.cmpfiles(a, b, [str(f) for f in files_a], shallow=False)
     assert not mismatch and not errors
+    w = tmp_path / "w"  # camera frames rendered in one process instead of a pool: the same bytes
+    seen = []
+    generate(w, n_scenes=2, seed=3, workers=1, progress=lambda i, n, name: seen.append((i, n, name)))
+    assert [i for i, n, _ in seen] == [1, 2] and seen[-1][1] == 2
+    _, mismatch, errors = filecmp.cmpfiles(a, w, [str(f) for f in files_a], shallow=False)
+    assert not mismatch and not errors
     c = tmp_path / "c"
     generate(c, n_scenes=2, seed=4, images=False)
     assert (a / "v1.0-mini" / "ego_pose.json").read_bytes() != (c / "v1.0-mini" / "ego_pose.json").read_bytes()

@@ -622,14 +622,37 @@ def _reload_scenes(manifest: dict, names: list[str]) -> tuple[dict, str]:
         return {}, f"{type(exc).__name__}: {exc}"
 
 
+def _draw_one(job) -> tuple:
+    key, kwargs = job
+    try:
+        return key, draw_card(**kwargs)
+    except Exception as exc:  # noqa: BLE001 - one bad card must not lose the report
+        log.warning("scene card %s × %s failed: %s", key[0], key[1], exc)
+        return key, None
+
+
+def _draw_all(jobs: list, workers: int | None):
+    """(key, path or None) per job, in the jobs' order; in ``workers`` processes when there is
+    more than a card or two to draw (matplotlib's rendering is most of a card's cost)."""
+    from vlmmpc.procs import default_workers, process_pool
+
+    n = default_workers(len(jobs)) if workers is None else max(1, min(int(workers), len(jobs) or 1))
+    if n < 2 or len(jobs) < 4:
+        yield from map(_draw_one, jobs)
+        return
+    with process_pool(n) as pool:
+        yield from pool.map(_draw_one, jobs)
+
+
 def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "Iterable[Scene] | None" = None,
                 manifest: dict | None = None, *, max_scenes: int | None = DEFAULT_CARD_SCENES,
-                progress=None) -> CardSet:
+                progress=None, workers: int | None = None) -> CardSet:
     """Draw the cards of the worst ``max_scenes`` scenes (all when None) plus every flagged one
     into ``out/cards/<scene>__<controller>.png`` from what the run wrote (``df``: its
     metrics.csv rows; ``results/*.json``; ``trajectories/*.parquet``). ``scenes``: the run's
     scenes when at hand, else they are reloaded from the manifest's dataset (and the cards
-    drawn without them if that fails, saying so in :attr:`CardSet.note`)."""
+    drawn without them if that fails, saying so in :attr:`CardSet.note`). ``workers``:
+    processes drawing the cards (default: the CPUs this process may use, at most 8)."""
     import pandas as pd
 
     out = Path(out)
@@ -652,8 +675,7 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
     mpc = cfg.get("mpc") or {}
     corridor = ((cfg.get("scenes") or {}).get("build") or {}).get("corridor_half_width", 1.5)
     card_dir = out / "cards"
-    total = len(chosen) * len(order)
-    done = 0
+    jobs = []  # (key, draw_card's keyword arguments)
     for name in chosen:
         logged = None
         rw = out / "trajectories" / f"{_stem(name, 'real_world')}.parquet"
@@ -667,14 +689,13 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
             traj = logged if c == "real_world" and logged is not None else pd.read_parquet(tp)
             if not len(traj):
                 continue
-            try:
-                cs.cards[(name, c)] = draw_card(
-                    card_dir / f"{_stem(name, c)}.png", scene_name=name, controller=c, traj=traj, row=row,
-                    calls=list(row.get("calls") or []), events=row.get("events"), scene=by_name.get(name),
-                    mpc=mpc, logged=logged, corridor_half_width=float(corridor))
-            except Exception as exc:  # noqa: BLE001 - one bad card must not lose the report
-                log.warning("scene card %s × %s failed: %s", name, c, exc)
-            done += 1
-            if progress is not None:
-                progress(done, total, f"{name} · {c}")
+            jobs.append(((name, c), dict(
+                path=card_dir / f"{_stem(name, c)}.png", scene_name=name, controller=c, traj=traj, row=row,
+                calls=list(row.get("calls") or []), events=row.get("events"), scene=by_name.get(name),
+                mpc=mpc, logged=logged, corridor_half_width=float(corridor))))
+    for done, (key, path) in enumerate(_draw_all(jobs, workers), start=1):
+        if path is not None:
+            cs.cards[key] = path
+        if progress is not None:
+            progress(done, len(jobs), f"{key[0]} · {key[1]}")
     return cs
