@@ -32,6 +32,10 @@ def test_units_in_the_help_of_metric_commands():
         text = " ".join(_help(*cmd).split())
         assert "min_pet (s)" in text and "rms_acc (m/s²)" in text, cmd
     assert "m/s" in _help("scenes") and "--scenes" in _help("report")
+    # the commands that print θ, shares or closed-loop differences say their units too
+    assert "ΔPET s" in " ".join(_help("influence").split()) and "v_d m/s" in " ".join(_help("influence").split())
+    assert "std, IQR" in " ".join(_help("stability").split()) and "min PET s" in " ".join(_help("stability").split())
+    assert "in [0, 1]" in " ".join(_help("explain").split())
 
 
 def test_verbose_anywhere(small_synth, monkeypatch):

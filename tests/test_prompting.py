@@ -136,8 +136,12 @@ def test_scene_encoder_takes_the_last_samples_and_renders_units():
     assert st.leader.gap == pytest.approx(12.345) and st.leader.a == pytest.approx(-0.2)
     assert st.leader.a_estimated and st.stop_line_gap == pytest.approx(23.456)
     txt = st.text()
-    assert "12.35 m" in txt and "4.00 m/s" in txt and "-0.20 m/s²" in txt and "23.46 m" in txt
-    assert "t-2.0 s" in txt and "now" in txt and "+0.30 m/s²" in txt
+    assert "gap 12.3 m" in txt and "speed 4.0 m/s" in txt and "-0.2 m/s²" in txt and "23.5 m" in txt
+    assert "at t-2.0, t-1.5, t-1.0, t-0.5 s and now:" in txt
+    assert "acceleration (m/s²): +0.3, +0.3, +0.3, +0.3, +0.3" in txt
+    pos = [float(x) for x in txt.split("position (m, along the lane from now): ")[1].split("\n")[0].split(", ")]
+    assert pos[-1] == 0.0 and pos == sorted(pos) and pos[2] == pytest.approx(st.ego[2].s - st.ego[-1].s, abs=0.05)
+    assert "-0.0" not in txt
     d = st.as_dict()
     assert len(d["ego"]) == 5 and d["leader"]["v"] == 4.0 and d["stop_line_gap"] == pytest.approx(23.456)
 
@@ -197,9 +201,9 @@ def test_fixed_text_comes_first_for_prefix_reuse():
     cot = gen._render("cot.j2", gen._common(State(), Env(), None)).strip()
     assert a.user.startswith(cot) and b.user.startswith(cot) and a.system == b.system
     for p in (a, b):
-        assert p.user.index("Scene state at t") > p.user.index("Answer format")
+        assert p.user.index("Scene state") > p.user.index("Answer format")
         assert p.user.rstrip().endswith("Reply with the JSON object for this situation.")
-    assert a.user.index("first decision") < a.user.index("Reference memory") < a.user.index("Scene state at t")
-    assert b.user.index("Environment description") < b.user.index("Parameters in force") < b.user.index("Scene state at t")
+    assert a.user.index("first decision") < a.user.index("Reference memory") < a.user.index("Scene state")
+    assert b.user.index("Environment description") < b.user.index("Parameters in force") < b.user.index("Scene state")
     act = gen.action(MEM, Env(), State()).user
-    assert act.index("Answer format") < act.index("Reference memory") < act.index("Scene state at t")
+    assert act.index("Answer format") < act.index("Reference memory") < act.index("Scene state")

@@ -354,7 +354,7 @@ def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmm
     console.print(f"{len(df)} results → {run_dir / 'report.md'} and {run_dir / 'report.html'}")
 
 
-@app.command()
+@app.command(epilog="Units: the per-token CSV's image, prompt_text, generated and text columns are shares of a generated token's attention in [0, 1] (image + text = 1; text = prompt_text + generated), tokens in generation order; an overlay maps a phrase's attention over the image tokens (summing to 1, or relative to a generic prompt) onto the camera frame, scaled from its minimum to its maximum. See docs/explain.md.")
 def explain(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmmpc run` (hf backend, vlm.attention: true)."),
             call: Optional[int] = typer.Option(None, "--call", help="Call K: its row (0-based) among the calls made in "
                                                "calls.csv; default every call that has a record."),
@@ -392,7 +392,7 @@ def explain(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlm
                           highlight=False)
 
 
-@app.command()
+@app.command(epilog="Units: answers = calls with a valid θ / all answered calls; θ ≠ θ̄ and took effect are shares of those answers; mean |Δθ| in the component's unit (N steps of 0.1 s, v_d m/s, h_d s, R and Q_h weights); max |Δv| m/s, ΔPET s, ΔRMS a m/s² against the mpc baseline on the same scene; a scene is = mpc when max |Δv| ≤ 1e-6 m/s. See docs/explain.md.")
 def influence(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmmpc run`.")) -> None:
     """Did the model change anything? Per upper-layer controller: answers whose θ differs from the
     memory θ̄, answers that took effect, trajectories equal to mpc's (max |Δv|, ΔPET, ΔRMS^a).
@@ -418,7 +418,7 @@ def influence(run_dir: Path = typer.Argument(..., help="The --out folder of a `v
             console.print(line.lstrip("> ").replace("**", ""), highlight=False, soft_wrap=True)
 
 
-@app.command()
+@app.command(epilog="Units: θ spread (mean, std, IQR) in the component's unit (N steps of 0.1 s, v_d m/s, h_d s, R and Q_h weights); out of bounds and no valid θ are shares of calls; closed loop: min PET s, RMS a m/s², min headway s (std over the repeats, per scene, mean over scenes). See docs/explain.md.")
 def stability(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g. configs/stability.yaml."),
               repeats: int = typer.Option(5, "--repeats", min=1, help="K: how many times each prompt is asked."),
               temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature (> 0; "

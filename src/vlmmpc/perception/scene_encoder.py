@@ -68,17 +68,20 @@ class SceneState:
                 "stop_line_gap": self.stop_line_gap, "notes": list(self.notes)}
 
     def text(self) -> str:
-        """The scene state as prompt text (SI units, 1–2 decimals)."""
+        """The scene state as prompt text: SI units, one decimal, the ego history as three
+        rows (position, speed, acceleration) over its samples — the same content as a line per
+        sample at about half the tokens, which is what an embedded model pays per call."""
         lines = []
         if self.ego:
-            span = self.now.t - self.ego[0].t
-            lines.append(f"Ego vehicle, last {span:.1f} s (position along the lane relative to now):"
-                         if len(self.ego) > 1 else "Ego vehicle (no earlier history):")
-            for e in self.ego:
-                dt = e.t - self.now.t
-                when = "now" if abs(dt) < 1e-6 else f"t{dt:+.1f} s"
-                lines.append(f"  {when}: position {e.s - self.now.s:+.2f} m, speed {e.v:.2f} m/s, "
-                             f"acceleration {e.a:+.2f} m/s²")
+            if len(self.ego) > 1:
+                past = ", ".join(f"t{e.t - self.now.t:+.1f}" for e in self.ego[:-1])
+                lines.append(f"Ego vehicle at {past} s and now:")
+            else:
+                lines.append("Ego vehicle now (no earlier history):")
+            lines.append("  position (m, along the lane from now): "
+                         + ", ".join(_n(e.s - self.now.s, "+.1f") for e in self.ego))
+            lines.append("  speed (m/s): " + ", ".join(_n(e.v, ".1f") for e in self.ego))
+            lines.append("  acceleration (m/s²): " + ", ".join(_n(e.a, "+.1f") for e in self.ego))
         if self.leader is None:
             lines.append("Preceding vehicle: none in the lane ahead.")
         else:
@@ -86,14 +89,20 @@ class SceneState:
             what = {"vehicle": "Preceding vehicle", "pedestrian": "Pedestrian ahead in the lane",
                     "crossing": "Crossing traffic ahead (treated as stationary until it has left)"
                     }.get(ld.kind, f"Obstacle ahead ({ld.kind})")
-            acc = (f"acceleration {ld.a:+.2f} m/s²" if ld.a_estimated
-                   else "acceleration unknown (assumed 0.00 m/s²)")
-            lines.append(f"{what}: gap {ld.gap:.2f} m (bumper to bumper), speed {ld.v:.2f} m/s, {acc}.")
+            acc = (f"acceleration {_n(ld.a, '+.1f')} m/s²" if ld.a_estimated
+                   else "acceleration unknown (assumed 0 m/s²)")
+            lines.append(f"{what}: gap {_n(ld.gap, '.1f')} m (bumper to bumper), speed {_n(ld.v, '.1f')} m/s, {acc}.")
         if self.stop_line_gap is None:
             lines.append("Stop line: none binding ahead.")
         else:
-            lines.append(f"Stop line ahead (must stop): {self.stop_line_gap:.2f} m from the front bumper.")
+            lines.append(f"Stop line ahead (must stop): {_n(self.stop_line_gap, '.1f')} m from the front bumper.")
         return "\n".join(lines)
+
+
+def _n(x: float, fmt: str) -> str:
+    """``x`` in ``fmt``, without a negative zero ("-0.0" → "0.0", "+0.0" stays)."""
+    out = format(x, fmt)
+    return out.replace("-0.0", "+0.0" if fmt.startswith("+") else "0.0") if out.lstrip("+-") == "0.0" else out
 
 
 def _lead_accel(ctx: "UpperLayerContext", window: float = 0.5) -> float | None:
