@@ -8,12 +8,13 @@ from __future__ import annotations
 import importlib.util
 import json
 import pickle
+from types import SimpleNamespace
 
 import pytest
 
 from vlmmpc.experiment import RunConfig, UpperLayerFactory, VLMSection, build_controllers
 from vlmmpc.vlm import llamacpp as L
-from vlmmpc.vlm.base import THETA_SCHEMA, VLMConfigError, VLMRequest, VLMTimeout
+from vlmmpc.vlm.base import THETA_SCHEMA, VLMConfigError, VLMRequest, VLMTimeout, theta_schema
 
 
 def _smollm2():
@@ -197,6 +198,41 @@ def test_embedded_smollm2_answers_the_schema_deterministically(smollm2):
         assert set(json.loads(r1.text)) >= {"N", "Q", "R", "Q_h", "v_d", "h_d"}
     smollm2.reset_state()  # erases the slots (needs the loopback listener)
     assert smollm2.complete(REQ).text == r1.text
+
+
+def test_fixed_prefix_is_evaluated_once_and_restored_at_every_scene(smollm2):
+    """A scene's first call starts from the saved fixed prefix (not from nothing), and the
+    answers do not depend on which scene ran before."""
+    from vlmmpc.prompting.generator import PromptGenerator
+    from vlmmpc.types import DrivingParams
+
+    gen = PromptGenerator(reasoning=False)
+    mem = DrivingParams(N=12, R=1.5, Q_h=2.0, v_d=8.0, h_d=2.0)
+
+    def state(v):
+        return SimpleNamespace(t=5.0, text=lambda: f"Ego speed {v:.1f} m/s; preceding vehicle 20 m ahead.")
+
+    scenes = {k: [gen.initial(mem, None, state(v)), gen.update(None, state(v + 1), mem)] for k, v in (("a", 5.0), ("b", 9.0))}
+    assert all(p.fixed_prefix and p.user.startswith(p.fixed_prefix) for ps in scenes.values() for p in ps)
+    schema = theta_schema(20.0, reasoning=False)
+
+    def ask(p):
+        return smollm2.complete(VLMRequest(system=p.system, user=p.user, json_schema=schema, max_tokens=48,
+                                           fixed_prefix=p.fixed_prefix)).text
+
+    answers = {}
+    for order in (("a", "b"), ("b", "a")):
+        got = {}
+        for k in order:
+            smollm2.reset_state()
+            got[k] = [ask(p) for p in scenes[k]]
+            assert smollm2.last_timings.get("cache_n", 0) > 0  # even the scene's first call reused the prefix
+        answers[order] = got
+    assert answers[("a", "b")] == answers[("b", "a")]
+    smollm2.reset_state()
+    ask(scenes["b"][0])
+    n_prefix = smollm2.last_timings["cache_n"]
+    assert n_prefix > 100  # the system prompt and the chain-of-thought steps, not re-evaluated
 
 
 def test_embedded_timeout_and_errors(smollm2):

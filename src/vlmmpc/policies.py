@@ -134,7 +134,8 @@ class _PolicyBase:
     def _request(self, prompt: Prompt, schema: dict | None) -> VLMRequest:
         return VLMRequest(system=prompt.system, user=prompt.user, image=prompt.image,
                           json_schema=schema if self.structured else None, temperature=self.temperature,
-                          seed=self.seed, max_tokens=self.max_tokens, timeout_s=self.timeout_s)
+                          seed=self.seed, max_tokens=self.max_tokens, timeout_s=self.timeout_s,
+                          fixed_prefix=prompt.fixed_prefix)
 
     def _row(self, ctx: UpperLayerContext, prompt: Prompt, ans: Answer, env: EnvironmentLike | None,
              cell: str, note: str) -> dict:

@@ -62,13 +62,16 @@ class EnvironmentLike(Protocol):
 @dataclass(frozen=True)
 class Prompt:
     """A rendered prompt. ``sha256``: of the system and user text (the image is hashed
-    separately by the caller). ``kind``: initial | update | action."""
+    separately by the caller). ``kind``: initial | update | action. ``fixed_prefix``: the start
+    of ``user`` that does not depend on the call (``cot.j2`` rendered where ``user`` begins with
+    it; None otherwise)."""
 
     system: str
     user: str
     image: str | None
     sha256: str
     kind: str
+    fixed_prefix: str | None = None
 
 
 def num(x: Any) -> str:
@@ -158,7 +161,11 @@ class PromptGenerator:
     def _prompt(self, kind: str, system_t: str, user_t: str, ctx: dict, image: str | None) -> Prompt:
         system, user = self._render(system_t, ctx), self._render(user_t, ctx)
         h = hashlib.sha256((system + "\x00" + user).encode("utf-8")).hexdigest()
-        return Prompt(system=system, user=user, image=image, sha256=h, kind=kind)
+        fixed = None
+        if (self.template_dir / "cot.j2").is_file():  # the action templates need not include it
+            cot = self._render("cot.j2", ctx).rstrip()
+            fixed = cot if cot and user.startswith(cot) else None
+        return Prompt(system=system, user=user, image=image, sha256=h, kind=kind, fixed_prefix=fixed)
 
     # -----------------------------------------------------------------------------------------
 

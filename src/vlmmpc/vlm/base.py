@@ -82,7 +82,9 @@ class VLMRequest:
     """One chat call: a system and a user message, an optional image file (sent only by
     clients with ``supports_images``), an optional JSON schema for structured output, sampling
     parameters (temperature 0 and a seed by default: SPEC §4) and a timeout in seconds
-    (``None``: the client's default)."""
+    (``None``: the client's default). ``fixed_prefix``: the start of ``user`` that is the same
+    in every call of its controller (the chain-of-thought steps and answer format), which a
+    client with prefix reuse evaluates once (None: not known)."""
 
     system: str
     user: str
@@ -92,6 +94,7 @@ class VLMRequest:
     seed: int = 0
     max_tokens: int = 1024
     timeout_s: float | None = None
+    fixed_prefix: str | None = None
 
     def with_user(self, user: str) -> "VLMRequest":
         return replace(self, user=user)

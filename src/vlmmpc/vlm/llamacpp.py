@@ -21,7 +21,11 @@ like every other backend's.
   and the LLM-to-Action prompts each keep their own prefix. Reused and freshly evaluated
   prefixes need not give the same logits (llama.cpp's batches differ), so answers may differ
   from those without reuse: docs/upper-layer.md says what was measured. :meth:`reset_state` erases the
-  slots, so with reuse a scene's answers depend only on that scene's calls.
+  slots, so with reuse a scene's answers depend only on that scene's calls. The fixed start of
+  the prompts (the system prompt and the request's ``fixed_prefix``: the chain-of-thought steps
+  and answer format, ≈ 660 tokens) is evaluated once per process from an empty slot, saved
+  (llama.cpp's slot save) and restored into the slots at the first call of every scene, so a
+  scene's first call evaluates only the rest — from the same state whatever ran before.
 - **Images**: only with ``mmproj`` (a vision GGUF's projector file): ``supports_images`` is then
   true and the frame is sent as a data URL; without it the image is never sent (the call log
   says so).
@@ -34,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import hashlib
 import importlib.util
 import json
 import tempfile
@@ -108,10 +113,14 @@ class LlamaCppClient:
         self._slot_dir: tempfile.TemporaryDirectory | None = None
         self._busy: threading.Thread | None = None  # a call abandoned at its timeout, still running
         self._lock = threading.Lock()
+        self._bases: dict[str, str] = {}  # fixed-prefix key -> saved slot file (in _slot_dir)
+        self._slot_base: dict[int, str | None] = {}  # what each slot started from: a base key, or None
+        self._last_base: str | None = None  # the base key of the last call
+        self.last_timings: dict = {}  # llama.cpp's timings of the last call (cache_n, prompt_n, ...)
 
     def __getstate__(self):  # picklable for process workers: the model is loaded where it runs
         state = dict(self.__dict__)
-        state.update(_server=None, _slot_dir=None, _busy=None, _lock=None)
+        state.update(_server=None, _slot_dir=None, _busy=None, _lock=None, _bases={}, _slot_base={}, _last_base=None)
         return state
 
     def __setstate__(self, state):
@@ -162,13 +171,43 @@ class LlamaCppClient:
         if self._server is None:
             return
         self._wait_idle()
-        addr = self._server.listening_address
-        opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # loopback: no proxy
         for i in range(self.slots):
-            req = urllib.request.Request(f"{addr}/slots/{i}?action=erase", data=b"{}", method="POST",
-                                         headers={"Content-Type": "application/json"})
-            with opener.open(req, timeout=30) as r:
-                r.read()
+            self._post(f"/slots/{i}?action=erase", {})
+            self._slot_base[i] = None
+        self._last_base = None
+
+    def _post(self, path: str, body: dict) -> dict:
+        """POST to the server's own HTTP listener on 127.0.0.1 (slot actions, templates)."""
+        opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # loopback: no proxy
+        req = urllib.request.Request(f"{self._server.listening_address}{path}", data=json.dumps(body).encode(),
+                                     method="POST", headers={"Content-Type": "application/json"})
+        with opener.open(req, timeout=120) as r:
+            return json.loads(r.read() or b"{}")
+
+    def _base_key(self, request: VLMRequest) -> str | None:
+        if not (self.prefix_reuse and request.fixed_prefix and request.user.startswith(request.fixed_prefix)):
+            return None
+        return hashlib.sha256(f"{request.system}\x00{request.fixed_prefix}".encode()).hexdigest()[:32]
+
+    def _restore_base(self, request: VLMRequest, key: str) -> None:
+        """Start every slot from the evaluated fixed prefix of ``request`` (see the module notes):
+        evaluated once from an erased slot and saved, then restored (≈ 10 ms) at the first call
+        of each scene and whenever the fixed prefix changes (another controller's prompts)."""
+        if key not in self._bases:
+            msgs = [{"role": "system", "content": request.system}, {"role": "user", "content": request.user}]
+            text = self._post("/apply-template", {"messages": msgs}).get("prompt", "")
+            end = text.find(request.fixed_prefix)
+            if end < 0:  # a chat template that rewrites the user text: no base, reuse as before
+                return
+            self._post("/slots/0?action=erase", {})
+            self._server.handle_completions({"prompt": text[:end + len(request.fixed_prefix)], "n_predict": 0,
+                                             "cache_prompt": True, "id_slot": 0, "temperature": 0.0})
+            fname = f"base-{key}.bin"
+            self._post("/slots/0?action=save", {"filename": fname})
+            self._bases[key] = fname
+        for i in range(self.slots):
+            self._post(f"/slots/{i}?action=restore", {"filename": self._bases[key]})
+            self._slot_base[i] = key
 
     def _wait_idle(self) -> None:
         busy = self._busy
@@ -200,6 +239,11 @@ class LlamaCppClient:
         with self._lock:
             self._wait_idle()  # an abandoned call still holds the model
             server = self._load()
+            key = self._base_key(request)
+            if key is not None and (key != self._last_base or any(self._slot_base.get(i) is None
+                                                                  for i in range(self.slots))):
+                self._restore_base(request, key)  # a scene's (or a controller's) first call
+            self._last_base = key
             body = self.body(request, timeout)
             out: dict = {}
 
@@ -233,6 +277,7 @@ class LlamaCppClient:
             raise err
         choice = data["choices"][0]
         usage = data.get("usage") or {}
+        self.last_timings = dict(data.get("timings") or {})
         return VLMResponse(text=(choice.get("message") or {}).get("content") or "", latency_s=latency,
                            prompt_tokens=usage.get("prompt_tokens"),
                            completion_tokens=usage.get("completion_tokens"), model=self.model,
