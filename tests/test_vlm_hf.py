@@ -337,3 +337,18 @@ def test_explain_cli_on_a_recorded_call(att_client, frame, tmp_path):
     assert res.exit_code == 2 and "no attention record" in res.output
     res = CliRunner().invoke(app, ["explain", str(run)])
     assert res.exit_code == 0 and "1 of 2 calls" in res.output
+
+    # the run report's Fig. 10 section (only for a run that recorded attention)
+    from vlmmpc.explain import attention_section
+
+    man = {"config": {"vlm": {"backend": "hf", "attention": True, "attention_dir": str(att_client.attention_dir)}}}
+    assert attention_section(run, {"config": {"vlm": {"backend": "openai"}}}) == []
+    lines = attention_section(run, man)
+    text = "\n".join(lines)
+    assert lines[0] == "## Attention to the image (Fig. 10)" and "1 of 2 calls have an attention record" in text
+    row = next(ln for ln in lines if ln.startswith("| 0 | s | vlm_mpc |"))
+    share = float(row.split("|")[6])
+    assert 0.0 <= share <= 1.0
+    tab = pd.read_csv(out / "call0_shares.csv")
+    assert share == pytest.approx(tab["image"].head(50).mean(), abs=5e-4)
+    assert "![Fig. 10, call 0](attention/call0_fig10.png)" in text

@@ -466,3 +466,53 @@ def explain_all(run_dir: Path, *, out_dir: Path | None = None, extra: Sequence[P
         except FileNotFoundError as exc:
             out.append({"call": k, "error": str(exc)})
     return out
+
+
+def attention_wanted(manifest: dict) -> bool:
+    """Whether the run recorded attention (``vlm.attention`` in its config or a controller's)."""
+    cfg = (manifest or {}).get("config") or {}
+    sections = [cfg.get("vlm") or {}] + [(c.get("vlm") or {}) for c in cfg.get("controllers") or [] if isinstance(c, dict)]
+    return any(bool(v.get("attention") or v.get("attention_relative")) for v in sections if isinstance(v, dict))
+
+
+def attention_section(run_dir: Path, manifest: dict, *, max_figures: int = 4, head_tokens: int = 50) -> list[str]:
+    """The report's "Attention to the image (Fig. 10)" lines for a run with ``vlm.attention``:
+    every recorded call's shares CSV and Fig. 10 plot (``RUN_DIR/attention/``), a table of the
+    image share over the first ``head_tokens`` generated tokens and after them (the paper: ≈ 14 %
+    in the first 50–60 tokens, less later), and the first ``max_figures`` plots. [] for a run
+    without attention."""
+    if not attention_wanted(manifest):
+        return []
+    run_dir = Path(run_dir)
+    lines = ["## Attention to the image (Fig. 10)", ""]
+    try:
+        done = explain_all(run_dir)
+    except FileNotFoundError as exc:
+        return lines + [f"No attention records: {exc}", ""]
+    got = [d for d in done if "error" not in d]
+    lines.append(f"{len(got)} of {len(done)} calls have an attention record (looked in "
+                 f"{', '.join(f'`{d}`' for d in search_dirs(run_dir))}); per call `attention/call<K>_shares.csv` "
+                 f"(per generated token: image, prompt_text, generated, text shares) and `attention/call<K>_fig10.png`; "
+                 f"`vlmmpc explain {run_dir.name} --call K --phrase \"...\"` maps a phrase onto the frame.")
+    if not got:
+        return lines + [""]
+    calls = _made_calls(run_dir)
+    lines += ["", f"| call | scene | controller | t (s) | tokens | image share, first {head_tokens} | after | mean |",
+              "|---|---|---|---|---|---|---|---|"]
+    for d in got:
+        import pandas as pd
+
+        tab = pd.read_csv(d["shares_csv"])
+        row = calls.iloc[d["call"]]
+        img = tab["image"].to_numpy(float)
+        head, tail = img[:head_tokens], img[head_tokens:]
+        lines.append(f"| {d['call']} | {row.get('scene_name', '')} | {row.get('controller', '')} | "
+                     f"{float(row.get('t', float('nan')) or 0):.1f} | {len(img)} | {head.mean():.3f} | "
+                     f"{(f'{tail.mean():.3f}' if len(tail) else '—')} | {img.mean():.3f} |")
+    lines.append("")
+    for d in got[:max_figures]:
+        fig = Path(d["fig10"])
+        lines += [f"![Fig. 10, call {d['call']}]({fig.relative_to(run_dir) if fig.is_relative_to(run_dir) else fig})", ""]
+    lines += ["Raw attention localises poorly (a known limitation of attention maps); `--relative` divides a "
+              "phrase's attention by that of a generic prompt. See docs/explain.md.", ""]
+    return lines

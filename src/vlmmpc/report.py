@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -9,6 +10,8 @@ import numpy as np
 
 from vlmmpc.fileio import save_figure
 from vlmmpc.types import Scene
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -226,6 +229,13 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     from vlmmpc.sweep import update_interval_section
 
     lines += update_interval_section(out, df, manifest)
+    from vlmmpc.explain import attention_section  # Fig. 10, when the run recorded attention
+
+    try:
+        lines += attention_section(out, manifest)
+    except Exception as exc:  # noqa: BLE001 - the attention plots must not cost the report
+        log.warning("attention section not written: %s", exc)
+        lines += ["## Attention to the image (Fig. 10)", "", f"Not written: {type(exc).__name__}: {exc}", ""]
     from vlmmpc.cards import DEFAULT_CARD_SCENES, write_cards  # scene cards (issue #13)
 
     cards = write_cards(out, df, order, scenes, manifest,
