@@ -151,6 +151,10 @@ def test_prefix_reuse_answers_are_cached_apart(gguf, tmp_path):
     on, off = (CachedClient(L.LlamaCppClient(gguf, prefix_reuse=r), cache) for r in (True, False))
     assert on.name == "llamacpp+prefix_reuse" and off.name == "llamacpp" and on.model == off.model
     assert on.key(REQ) != off.key(REQ)
+    # the thread count changes llama.cpp's numbers, so it keys the cache too
+    one, two = (CachedClient(L.LlamaCppClient(gguf, n_threads=n), cache) for n in (1, 2))
+    assert one.key(REQ) != two.key(REQ)
+    assert one.key(REQ) == CachedClient(L.LlamaCppClient(gguf, n_threads=1), cache).key(REQ)
 
 
 def test_client_pickles_without_its_model(gguf):

@@ -170,8 +170,10 @@ class CachedClient:
             reset()
 
     def key(self, request: VLMRequest) -> str:
-        return request_key(self.name, self.model, request, send_image=self.supports_images,
-                           server=str(getattr(self.client, "base_url", "") or ""))
+        # where the answer comes from: a server's URL, or what else decides an embedded model's
+        # numbers (llama.cpp's thread count changes its kernels' summation order)
+        where = getattr(self.client, "base_url", "") or getattr(self.client, "cache_identity", "") or ""
+        return request_key(self.name, self.model, request, send_image=self.supports_images, server=str(where))
 
     def complete(self, request: VLMRequest) -> VLMResponse:
         key = self.key(request)

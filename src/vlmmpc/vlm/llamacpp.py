@@ -118,6 +118,14 @@ class LlamaCppClient:
         self._last_base: str | None = None  # the base key of the last call
         self.last_timings: dict = {}  # llama.cpp's timings of the last call (cache_n, prompt_n, ...)
 
+    @property
+    def cache_identity(self) -> str:
+        """What besides the model and the request decides an answer here (part of the response
+        cache key): the thread count (llama.cpp's kernels split sums by thread), the projector,
+        and with prefix reuse the scheme that evaluates the fixed prefix once."""
+        mm = self.mmproj.name if self.mmproj is not None else ""
+        return f"embedded;threads={self.n_threads};mmproj={mm}" + (";prefix=fixed-base" if self.prefix_reuse else "")
+
     def __getstate__(self):  # picklable for process workers: the model is loaded where it runs
         state = dict(self.__dict__)
         state.update(_server=None, _slot_dir=None, _busy=None, _lock=None, _bases={}, _slot_base={}, _last_base=None)
