@@ -117,7 +117,9 @@ def test_markdown_layout_is_the_papers():
                      row_label="Minimum PET (s) of different controller")
     lines = md.splitlines()
     assert lines[0] == "TABLE 4 Minimum PET (s)" and lines[1] == ""
-    assert lines[2:7] == PAPER_HEADER
+    # the paper's layout, the header naming the cells by their rni code (S1-S8 in order)
+    assert lines[2] == "| | Cell | `---` | `--i` | `-n-` | `-ni` | `r--` | `r-i` | `rn-` | `rni` |"
+    assert lines[3:7] == PAPER_HEADER[1:]
     assert lines[7] == ("| Minimum PET (s) of different controller | VLM-MPC | 1.20 | — | — "
                         "| 3.00 | — | — | — | 1.80 |")
     assert lines[8] == "| | MPC | 1.50 | — | — | 0.00 | — | — | — | 2.20 |"
@@ -150,7 +152,7 @@ def test_write_table_roundtrip(tmp_path):
     back = pd.read_csv(csv_path, header=[0, 1, 2, 3], index_col=0)
     np.testing.assert_allclose(back.to_numpy(), t.to_numpy(), equal_nan=True)
     assert [tuple(int(x) for x in c) for c in back.columns] == list(CELL_COLUMNS)
-    assert md_path.read_text().startswith("TABLE 4\n\n| | Scenario Number |")
+    assert md_path.read_text().startswith("TABLE 4\n\n| | Cell | `---` |")
 
 
 def test_paper_numbers_spot_values():
@@ -181,7 +183,7 @@ def _parse_paper_table(lines: list[str], start: str) -> dict[str, list[float]]:
                 break
             continue
         cells = [c.strip().replace("*", "") for c in ln.strip().strip("|").split("|")]
-        if cells[1] in ("Scenario Number", "Rain", "Night", "Intersection", "---"):
+        if cells[1] in ("Scenario Number", "Cell", "Rain", "Night", "Intersection", "---"):
             continue
         if len(cells) == 10 and all(re.fullmatch(r"[\d.]+", c) for c in cells[2:]):
             out[cells[1]] = [float(c) for c in cells[2:]]

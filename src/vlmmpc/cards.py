@@ -471,7 +471,7 @@ class CardSet:
             d = self._info(name)
             links = ", ".join(f"[{c}]({self.cards[(name, c)].relative_to(self.out)})"
                               for c in self.controllers if (name, c) in self.cards)
-            lines.append(f"- {name} (S{d['cell']}){_flag_text(d)}: {links}")
+            lines.append(f"- {name} (`{_cell_code(d['cell'])}`){_flag_text(d)}: {links}")
         return lines + [""]
 
     def _info(self, name: str) -> dict:
@@ -512,7 +512,7 @@ class CardSet:
         for k, d in enumerate(shown, 1):
             name = d["scene"]
             rows.append(f"<tr><td class='l'>{k}</td><td class='l'><a href='#scene-{safe_id(name)}'>{e(name)}</a></td>"
-                        f"<td><a href='#cell-S{d['cell']}'>S{d['cell']}</a></td>"
+                        f"<td><a href='#cell-S{d['cell']}'><code>{_cell_code(d['cell'])}</code></a></td>"
                         + "".join(self._pet_cell(name, c) for c in ctls)
                         + f"<td class='l flag'>{e(_flag_text(d).strip(' —'))}</td></tr>")
         out += ["<h3>Worst scenes</h3>", "<table>" + "".join(rows) + "</table>"]
@@ -522,7 +522,8 @@ class CardSet:
         out.append("<h3>Scenes per cell</h3>")
         for k, (r, n, i) in enumerate(CELLS, 1):
             sc = [d for d in self.ranked if d["cell"] == k]
-            head = f"S{k}: rain {int(r)} · night {int(n)} · intersection {int(i)} — {len(sc)} scene(s)"
+            head = (f"{_cell_code(k)} — rain {int(r)} · night {int(n)} · intersection {int(i)} (the paper's "
+                    f"scenario {k}) — {len(sc)} scene(s)")
             items = []
             for d in sc:
                 name = d["scene"]
@@ -542,7 +543,8 @@ class CardSet:
         for name in self.chosen:
             d = self._info(name)
             out.append(f"<section class='scene' id='scene-{safe_id(name)}'><h4>{e(name)} — "
-                       f"<a href='#cell-S{d['cell']}'>S{d['cell']}</a><span class='flag'>{e(_flag_text(d))}</span></h4>")
+                       f"<a href='#cell-S{d['cell']}'><code>{_cell_code(d['cell'])}</code></a>"
+                       f"<span class='flag'>{e(_flag_text(d))}</span></h4>")
             for c in ctls:
                 p = self.cards.get((name, c))
                 if p is None or not p.is_file():
@@ -561,6 +563,14 @@ class CardSet:
         return f"<td>{val}</td>"
 
 
+def _cell_code(k: int) -> str:
+    """The ``rni`` code of the paper's scenario ``k`` (1–8), the one name of a cell in reports."""
+    from vlmmpc.tables import CELLS
+
+    r, n, i = CELLS[int(k) - 1]
+    return ("r" if r else "-") + ("n" if n else "-") + ("i" if i else "-")
+
+
 def _fmt_pet(x) -> str:
     return "—" if x is None or not np.isfinite(x) else f"{x:.2f}"
 
@@ -577,7 +587,7 @@ _CELL_TABLE = re.compile(r"(<h3>(?:TABLE [458]|Minimum bumper time headway)[^<]*
 
 def link_cell_tables(page: str) -> str:
     """Link the value cells of the run's cell tables (TABLES 4, 5, 8 and the minimum headway)
-    and their scenario numbers to the scene lists of their cell (``#cell-S<k>``)."""
+    and their cell codes to the scene lists of their cell (``#cell-S<k>``, k the paper's scenario number)."""
 
     def rows(m: re.Match) -> str:
         body = m.group(2)

@@ -211,8 +211,9 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
               "metrics.csv is the authors' centre time-headway, kept for comparison only.",
               "- RMS^a of simulated runs is over the 10 Hz control samples; of the real-world "
               "trajectory, from its smoothed speed (the authors' code reported half the true value).",
-              "", "Scenes per cell (r rain, n night, i intersection; S1–S8 in the paper's tables): " + ", ".join(
-                  f"S{k + 1} `{cell_code(*c)}` {int(v)}" for k, (c, v) in enumerate(zip(T.CELLS, counts.iloc[0].to_numpy()))),
+              "", "Scenes per cell (`rni`: r rain, n night, i intersection, - not; the paper's Scenario 1–8 "
+              "are S1 `---` … S8 `rni`, the tables' columns in order): " + ", ".join(
+                  f"`{cell_code(*c)}` (S{k + 1}) {int(v)}" for k, (c, v) in enumerate(zip(T.CELLS, counts.iloc[0].to_numpy()))),
               ""]
     published = {"table4_min_pet": "TABLE 4 as published (paper; their PET was a centre "
                                    "time-headway, not comparable with ours)",

@@ -165,7 +165,7 @@ def to_markdown(table: pd.DataFrame, *, title: str, floatfmt: str = ".2f",
     """A pipe table (no ``tabulate`` needed), NaN printed as "—".
 
     A :func:`cell_table` is printed in the paper's TABLE 4 layout: a header row with the
-    scenario numbers, the three property rows (Rain/Night/Intersection as 0/1), then one row
+    cells (``rni`` codes: the paper's scenario numbers 1–8 in order), the three property rows (Rain/Night/Intersection as 0/1), then one row
     per controller, the first one labelled ``row_label`` (default ``"<agg> <value>"`` from the
     table's ``attrs``). Any other DataFrame is printed as a plain table with its index as the
     first column. ``title`` comes first, ``caption`` (if any) after the table.
@@ -175,8 +175,11 @@ def to_markdown(table: pd.DataFrame, *, title: str, floatfmt: str = ".2f",
         cols = table.columns
         label = row_label or " ".join(
             str(table.attrs[k]) for k in ("agg", "value") if k in table.attrs) or "Value"
-        lines.append(_row(["", "Scenario Number",
-                           *[str(x) for x in cols.get_level_values("Scenario")]]))
+        # the cells named one way everywhere (`rni`, `-` for an unset tag); the paper's
+        # Scenario 1-8 are the same columns in the same order (S1 `---` ... S8 `rni`)
+        codes = ["".join(ch if int(v) else "-" for ch, v in zip("rni", vals))
+                 for vals in zip(*(cols.get_level_values(k) for k in ("Rain", "Night", "Intersection")))]
+        lines.append(_row(["", "Cell", *[f"`{c}`" for c in codes]]))
         lines.append(_rule(2 + len(cols)))
         for k, prop in enumerate(("Rain", "Night", "Intersection")):
             lines.append(_row(["Scenario property" if k == 0 else "", prop,
@@ -376,7 +379,7 @@ def plot_va_distribution(trajectories: Mapping[str, pd.DataFrame], path: str | P
             out = int(np.sum((v < v_lim[0]) | (v > v_lim[1]) | (a < a_lim[0]) | (a > a_lim[1])))
             text = (f"n = {len(a):,}\nmean |a| = {np.mean(np.abs(a)):.2f} m/s²\n"
                     f"RMS a = {np.sqrt(np.mean(a**2)):.2f} m/s²\n"
-                    f"a ∈ [{a.min():.2f}, {a.max():.2f}] m/s²")
+                    f"a in [{a.min():.2f}, {a.max():.2f}] m/s²")
             if out:
                 text += f"\n{out:,} outside axes"
         else:
