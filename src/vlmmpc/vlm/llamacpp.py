@@ -25,7 +25,8 @@ like every other backend's.
   the prompts (the system prompt and the request's ``fixed_prefix``: the chain-of-thought steps
   and answer format, ≈ 660 tokens) is evaluated once per process from an empty slot, saved
   (llama.cpp's slot save) and restored into the slots at the first call of every scene, so a
-  scene's first call evaluates only the rest — from the same state whatever ran before.
+  scene's first call evaluates only the rest — from the same state whatever ran before. That
+  one-off evaluation is a warm-up: it counts neither in a call's latency nor in its timeout.
 - **Images**: only with ``mmproj`` (a vision GGUF's projector file): ``supports_images`` is then
   true and the frame is sent as a data URL; without it the image is never sent (the call log
   says so).
@@ -250,7 +251,11 @@ class LlamaCppClient:
             key = self._base_key(request)
             if key is not None and (key != self._last_base or any(self._slot_base.get(i) is None
                                                                   for i in range(self.slots))):
+                tp = time.perf_counter()
                 self._restore_base(request, key)  # a scene's (or a controller's) first call
+                # a warm-up, not part of this call: the one-off evaluation of the fixed prefix
+                # (seconds, once per process and prefix) counts neither in its latency nor its timeout
+                t0 += time.perf_counter() - tp
             self._last_base = key
             body = self.body(request, timeout)
             out: dict = {}
