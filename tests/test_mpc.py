@@ -276,17 +276,22 @@ def test_an_interrupted_solve_raises_keyboard_interrupt_and_is_not_a_failure(sta
 @pytest.mark.parametrize("backend", ["ipopt", "osqp"])
 def test_ctrl_c_during_real_solves_stops_the_loop(backend):
     """A real SIGINT while IPOPT / OSQP solve in a loop (both catch it themselves) ends the
-    process with KeyboardInterrupt instead of a stream of 'failed' steps."""
+    process with KeyboardInterrupt instead of a stream of 'failed' steps — inside
+    ``stop_on_signals`` (as every run, calibration and sweep is), which remembers the signal: on
+    a loaded machine the signal can land where CasADi checks it and then carries on with a
+    converged solve, and only the remembered signal brings it back (CI, 2026-12-18)."""
     code = textwrap.dedent(f"""
         import os, signal, threading, numpy as np
         from vlmmpc.control.mpc import MPCBank, MPCConfig
+        from vlmmpc.interrupts import stop_on_signals
         from vlmmpc.types import DrivingParams
         th = DrivingParams(N=15, Q=1.0, R=1.68, Q_h=2.75, v_d=6.44, h_d=2.60)
         bank = MPCBank(MPCConfig(backend="{backend}"))
         bank.control(np.array([0.0, 10.0, 0.0]), th, np.full(15, 40.0))
         threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
-        for i in range(200000):
-            bank.control(np.array([0.0, 10.0, 0.0]), th, np.full(15, 40.0 + (i % 7)))
+        with stop_on_signals():
+            for i in range(200000):
+                bank.control(np.array([0.0, 10.0, 0.0]), th, np.full(15, 40.0 + (i % 7)))
         print("finished, failures:", bank.failures)
     """)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
