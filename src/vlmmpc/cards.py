@@ -565,10 +565,10 @@ class CardSet:
 
 def _cell_code(k: int) -> str:
     """The ``rni`` code of the paper's scenario ``k`` (1–8), the one name of a cell in reports."""
+    from vlmmpc.report import cell_code
     from vlmmpc.tables import CELLS
 
-    r, n, i = CELLS[int(k) - 1]
-    return ("r" if r else "-") + ("n" if n else "-") + ("i" if i else "-")
+    return cell_code(*CELLS[int(k) - 1])
 
 
 def _fmt_pet(x) -> str:

@@ -499,9 +499,9 @@ def attention_section(run_dir: Path, manifest: dict, *, max_figures: int = 4, he
     calls = _made_calls(run_dir)
     lines += ["", f"| call | scene | controller | t (s) | tokens | image share, first {head_tokens} | after | mean |",
               "|---|---|---|---|---|---|---|---|"]
-    for d in got:
-        import pandas as pd
+    import pandas as pd
 
+    for d in got:
         tab = pd.read_csv(d["shares_csv"])
         row = calls.iloc[d["call"]]
         img = tab["image"].to_numpy(float)

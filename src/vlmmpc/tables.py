@@ -177,7 +177,9 @@ def to_markdown(table: pd.DataFrame, *, title: str, floatfmt: str = ".2f",
             str(table.attrs[k]) for k in ("agg", "value") if k in table.attrs) or "Value"
         # the cells named one way everywhere (`rni`, `-` for an unset tag); the paper's
         # Scenario 1-8 are the same columns in the same order (S1 `---` ... S8 `rni`)
-        codes = ["".join(ch if int(v) else "-" for ch, v in zip("rni", vals))
+        from vlmmpc.report import cell_code  # (report imports this module only inside its functions)
+
+        codes = [cell_code(*map(int, vals))
                  for vals in zip(*(cols.get_level_values(k) for k in ("Rain", "Night", "Intersection")))]
         lines.append(_row(["", "Cell", *[f"`{c}`" for c in codes]]))
         lines.append(_rule(2 + len(cols)))

@@ -114,7 +114,7 @@ class LlamaCppClient:
         self._slot_dir: tempfile.TemporaryDirectory | None = None
         self._busy: threading.Thread | None = None  # a call abandoned at its timeout, still running
         self._lock = threading.Lock()
-        self._bases: dict[str, str] = {}  # fixed-prefix key -> saved slot file (in _slot_dir)
+        self._bases: dict[str, str | None] = {}  # fixed-prefix key -> saved slot file (in _slot_dir); None: no base
         self._slot_base: dict[int, str | None] = {}  # what each slot started from: a base key, or None
         self._last_base: str | None = None  # the base key of the last call
         self.last_timings: dict = {}  # llama.cpp's timings of the last call (cache_n, prompt_n, ...)
@@ -202,11 +202,14 @@ class LlamaCppClient:
         """Start every slot from the evaluated fixed prefix of ``request`` (see the module notes):
         evaluated once from an erased slot and saved, then restored (≈ 10 ms) at the first call
         of each scene and whenever the fixed prefix changes (another controller's prompts)."""
+        if self._bases.get(key, "") is None:
+            return
         if key not in self._bases:
             msgs = [{"role": "system", "content": request.system}, {"role": "user", "content": request.user}]
             text = self._post("/apply-template", {"messages": msgs}).get("prompt", "")
             end = text.find(request.fixed_prefix)
             if end < 0:  # a chat template that rewrites the user text: no base, reuse as before
+                self._bases[key] = None  # (remembered: not asked again at every call)
                 return
             self._post("/slots/0?action=erase", {})
             self._server.handle_completions({"prompt": text[:end + len(request.fixed_prefix)], "n_predict": 0,
