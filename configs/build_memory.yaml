@@ -7,7 +7,7 @@ scenes:
   source: synthetic            # synthetic (no dataroot: generated on first use) | nuscenes | authors (set dataroot)
   version: v1.0-mini
 mpc:
-  backend: daqp                # the condensed QP: ~12 µs a step, agrees with ipopt to 1e-6
+  backend: daqp                # the condensed QP, agrees with ipopt to 1e-6 (and the batched replays need it)
 sim:
   crossing_yield: true
 calibration:
@@ -15,8 +15,10 @@ calibration:
   Q: 1.0                       # fixed, as in the paper
   weight_s: 1.0                # loss = weight_s * RMSE(s) [m] + weight_v * RMSE(v) [m/s]
   weight_v: 1.0
-  popsize: 8                   # differential evolution; budget = popsize * 5 * (maxiter + 1)
-  maxiter: 8
+  popsize: 4                   # differential evolution; budget = popsize * 5 * (maxiter + 1) = 360 replays
+  maxiter: 17
+  updating: deferred           # deferred: a generation's replays run batched (fast) | immediate: one at a
+                               # time (memories built before 2026-12-18 used immediate, popsize 8, maxiter 8)
   seed: 0
   max_rmse: 1.5                # quality filter (weighted m + m/s): worse fits are dropped and listed
   ident_delta: 0.15            # identifiability probe: ± this share of each parameter's range

@@ -3,6 +3,7 @@ wall time for all 850 nuScenes trainval scenes on 2 cores.
 
     .venv/bin/python scripts/bench_calibration.py [--scenes 4] [--workers 1] [--backend daqp]
         [--compare-backend qpoases --compare-scenes 2] [--config configs/build_memory.yaml]
+        [--set calibration.early_stop=false] [--baseline]
 
 ``--scenes N`` ≤ 16: the first N scenes of ``data/synthetic``; N > 16: N *distinct* synthetic
 scenes generated once into ``data/synthetic-scale-N`` (the same set as scripts/bench_scale.py).
@@ -59,8 +60,14 @@ def main() -> None:
     ap.add_argument("--compare-backend", default=None, help="also fit with this backend and compare")
     ap.add_argument("--compare-scenes", type=int, default=2)
     ap.add_argument("--config", type=Path, default=Path("configs/build_memory.yaml"))
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config value (as vlmmpc's --set), repeatable")
+    ap.add_argument("--baseline", action="store_true",
+                    help="(one worker) also fit every scene, right after, with the scheme of memories built "
+                         "before 2026-12-18 (calibration.updating=immediate, popsize 8, maxiter 8: the same "
+                         "360-replay budget, one replay at a time) and compare CPU time and loss")
     args = ap.parse_args()
-    sets = [f"mpc.backend={args.backend}"] if args.backend else []
+    sets = ([f"mpc.backend={args.backend}"] if args.backend else []) + args.sets
     cfg = load_config(args.config, BuildMemoryConfig, sets)
     scenes = _scenes(args.scenes)
     load = os.getloadavg()
@@ -68,8 +75,10 @@ def main() -> None:
           f"(maxiter {cfg.calibration.maxiter} + 1) DE evaluations (+ probes), {args.workers} worker(s); "
           f"load average {load[0]:.1f}", flush=True)
     fits: dict[str, dict] = {}
+    base_cfg = load_config(args.config, BuildMemoryConfig, sets + [
+        "calibration.updating=immediate", "calibration.popsize=8", "calibration.maxiter=8"])
     if args.workers <= 1:
-        secs, cpus, evals = [], [], []
+        secs, cpus, evals, base_cpus, base_loss = [], [], [], [], []
         for sc in scenes:
             t0, c0 = time.perf_counter(), time.process_time()
             row = fit_scene(sc, cfg)
@@ -77,11 +86,29 @@ def main() -> None:
             cpus.append(time.process_time() - c0)
             evals.append(row["evaluations"])
             fits[sc.name] = row
-            print(f"{sc.name}: {secs[-1]:.2f} s wall, {cpus[-1]:.2f} s CPU, {row['evaluations']} closed-loop "
-                  f"evaluations, rmse {row['rmse']:.3f}", flush=True)
+            line = (f"{sc.name}: {secs[-1]:.2f} s wall, {cpus[-1]:.2f} s CPU, {row['evaluations']} closed-loop "
+                    f"evaluations ({row.get('stopped_early', 0)} stopped early, "
+                    f"{100 * row.get('replay_steps_skipped', 0):.0f} % of the steps), rmse {row['rmse']:.3f}")
+            if args.baseline:
+                c0 = time.process_time()
+                b = fit_scene(sc, base_cfg)
+                base_cpus.append(time.process_time() - c0)
+                base_loss.append(b["rmse"])
+                line += f" | baseline {base_cpus[-1]:.2f} s CPU, rmse {b['rmse']:.3f}"
+            print(line, flush=True)
         per, per_cpu = float(np.mean(secs)), float(np.mean(cpus))
         print(f"per scene on one core: {per:.2f} s wall, {per_cpu:.2f} s CPU "
               f"({per_cpu / np.mean(evals) * 1e3:.1f} ms CPU per evaluation)")
+        if args.baseline:
+            new_loss = np.array([fits[sc.name]["rmse"] for sc in scenes])
+            old = np.array(base_loss)
+            print(f"baseline (immediate, popsize 8, maxiter 8): {np.mean(base_cpus):.2f} s CPU per scene — "
+                  f"{np.mean(base_cpus) / per_cpu:.2f}× the CPU of {cfg.calibration.updating}; loss mean "
+                  f"{old.mean():.4f} vs {new_loss.mean():.4f}, median ratio new/old "
+                  f"{np.median(new_loss / old):.4f}, new lower on {(new_loss < old - 1e-12).sum()} and higher on "
+                  f"{(new_loss > old + 1e-12).sum()} of {len(old)} scenes; above max_rmse "
+                  f"{cfg.calibration.max_rmse}: {(old > cfg.calibration.max_rmse).sum()} vs "
+                  f"{(new_loss > cfg.calibration.max_rmse).sum()}")
         per_pair, per_pair_cpu = per / 2, per_cpu / 2
     else:
         cfg = cfg.model_copy(update={"executor": cfg.executor.model_copy(update={"kind": "process",

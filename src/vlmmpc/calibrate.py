@@ -34,6 +34,7 @@ from vlmmpc.executors import TaskError, run_tasks
 from vlmmpc.fileio import atomic_write_text
 from vlmmpc.experiment import ExecutorSection, MPCSection, SimSection, _json_default, git_sha, versions
 from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
+from vlmmpc.sim.batch import KeyframeLoss, batch_supported, simulate_states_batch
 from vlmmpc.types import DrivingParams, InvalidParamsError, Scene
 
 FIT_PARAMS = ("N", "R", "Q_h", "v_d", "h_d")
@@ -62,8 +63,16 @@ class CalibrationSection(_Model):
     Q: float = Field(1.0, gt=0)
     weight_s: float = Field(1.0, ge=0)
     weight_v: float = Field(1.0, ge=0)
-    popsize: int = Field(8, ge=2)
-    maxiter: int = Field(8, ge=1)
+    popsize: int = Field(4, ge=2)
+    maxiter: int = Field(17, ge=1)
+    #: SciPy's DE update scheme. ``deferred`` (default): each generation's trial vectors are
+    #: scored together, their replays batched (several times faster); ``immediate``: one trial
+    #: at a time, the population updated after each (the scheme of memories built before
+    #: 2026-12-18: the same seed gives those fits again). Same budget either way.
+    updating: Literal["deferred", "immediate"] = "deferred"
+    #: (deferred only) stop a trial's replay once its loss is surely above the population
+    #: member it competes with: the same fit, fewer replay steps (tested equal)
+    early_stop: bool = True
     seed: int = 0
     max_rmse: float = Field(1.5, gt=0)
     ident_delta: float = Field(0.15, gt=0, le=0.5)
@@ -133,6 +142,10 @@ class SceneObjective:
         self.tracks = SceneTracks(scene, self.grid)
         self.keep = scene.t <= self.grid[-1] + 1e-9
         self.evaluations = 0
+        #: replays stopped once surely worse than their DE target, and the control steps skipped
+        self.stopped_early = self.steps_skipped = self.steps_total = 0
+        #: why the replays cannot run batched ("" when they can)
+        self.batch_reason = batch_supported(mpc, sim)
 
     def theta(self, x: np.ndarray) -> DrivingParams:
         return DrivingParams(N=int(round(x[0])), Q=self.cal.Q, R=float(x[1]), Q_h=float(x[2]),
@@ -151,10 +164,50 @@ class SceneObjective:
         rv = float(np.sqrt(np.mean((v - self.scene.ego_v[self.keep]) ** 2)))
         return rs, rv, len(res.collisions)
 
+    def _loss(self, s_traj: np.ndarray, v_traj: np.ndarray) -> float:
+        t = self.scene.t[self.keep]
+        s = np.interp(t, self.grid, s_traj)
+        v = np.interp(t, self.grid, v_traj)
+        rs = float(np.sqrt(np.mean((s - self.scene.ego_s[self.keep]) ** 2)))
+        rv = float(np.sqrt(np.mean((v - self.scene.ego_v[self.keep]) ** 2)))
+        return self.cal.weight_s * rs + self.cal.weight_v * rv
+
     def __call__(self, x: np.ndarray) -> float:
         self.evaluations += 1
         rs, rv, _ = self.errors(self.theta(x), states_only=True)
         return self.cal.weight_s * rs + self.cal.weight_v * rv
+
+    def many(self, xs: np.ndarray, targets: np.ndarray | None = None) -> np.ndarray:
+        """The loss of each column of ``xs`` (5, S) — SciPy's vectorised call — or each row of a
+        (S, 5) list: the S replays run in lock step (:func:`~vlmmpc.sim.batch.simulate_states_batch`,
+        the same numbers as :meth:`__call__` one by one) where the setup allows, else one by one.
+
+        ``targets`` (S,): the loss each trial must not exceed to be kept (its DE population
+        member's). A replay whose loss is surely above its target is stopped early and reported
+        with the lower bound reached (still above the target, so rejected just the same)."""
+        xs = np.asarray(xs, dtype=float)
+        cols = xs.T if xs.ndim == 2 and xs.shape[0] == len(FIT_PARAMS) else np.atleast_2d(xs)
+        if self.batch_reason:
+            return np.array([self(x) for x in cols])
+        thetas = [self.theta(x) for x in cols]
+        stop = None
+        if targets is not None:
+            k = self.keep
+            stop = KeyframeLoss(t=self.scene.t[k], s=self.scene.ego_s[k], v=self.scene.ego_v[k],
+                                w_s=self.cal.weight_s, w_v=self.cal.weight_v, targets=np.asarray(targets, float))
+        states = simulate_states_batch(self.scene, thetas, mpc=self.bank.cfg, cfg=self.sim, tracks=self.tracks,
+                                       early_stop=stop)
+        self.evaluations += len(thetas)
+        out = np.empty(len(thetas))
+        for i, st in enumerate(states):
+            if stop is not None and np.isfinite(stop.bounds[i]):
+                out[i] = stop.bounds[i]
+                self.stopped_early += 1
+                self.steps_skipped += int(np.isnan(st[:, 0]).sum())
+            else:
+                out[i] = self._loss(st[:, 0], st[:, 1])
+        self.steps_total += states.shape[0] * states.shape[1]
+        return out
 
 
 def fit_scene(scene: Scene, cfg: BuildMemoryConfig) -> dict:
@@ -165,25 +218,48 @@ def fit_scene(scene: Scene, cfg: BuildMemoryConfig) -> dict:
     cal = cfg.calibration
     obj = SceneObjective(scene, cfg.mpc_config(), cfg.sim_config(), cal)
     bounds = [tuple(map(float, cal.bounds[p])) for p in FIT_PARAMS]
-    res = differential_evolution(obj, bounds, integrality=[True, False, False, False, False],
-                                 seed=cal.seed, popsize=cal.popsize, maxiter=cal.maxiter, tol=0.0,
-                                 atol=0.0, polish=False, init="latinhypercube", updating="immediate")
+    kw = dict(integrality=[True, False, False, False, False], popsize=cal.popsize, maxiter=cal.maxiter,
+              tol=0.0, atol=0.0, polish=False, init="latinhypercube", updating=cal.updating)
+    if cal.updating == "immediate":
+        res = differential_evolution(obj, bounds, seed=cal.seed, **kw)
+    else:
+        # SciPy's own solver loop (what differential_evolution runs; an int rng seeds it as
+        # differential_evolution's seed does), with a callback that hands each generation's
+        # population losses to the objective as the trials' targets (early stopping, exact)
+        from scipy.optimize._differentialevolution import DifferentialEvolutionSolver
+
+        state: dict = {"targets": None}
+
+        def func(xs):
+            return obj.many(xs, targets=state["targets"])
+
+        def after_generation(intermediate_result):  # noqa: ARG001 - the name selects the new API
+            state["targets"] = solver.population_energies.copy()
+
+        with DifferentialEvolutionSolver(obj.many if not cal.early_stop else func, bounds, rng=cal.seed,
+                                         vectorized=True, callback=after_generation, **kw) as solver:
+            res = solver.solve()
     x = np.asarray(res.x, dtype=float)
     best = float(res.fun)
     n_fit = obj.evaluations
-    identified = {}
+    # probes: each parameter at ±ident_delta of its range (all replays at once)
+    probes, owner = [], []
     for i, p in enumerate(FIT_PARAMS):
         lo, hi = bounds[i]
         step = cal.ident_delta * (hi - lo)
         if p == "N":
             step = max(1.0, round(step))
-        losses = []
         for sgn in (-1, 1):
             xx = x.copy()
             xx[i] = float(np.clip(x[i] + sgn * step, lo, hi))
             if xx[i] != x[i]:
-                losses.append(obj(xx))
-        identified[p] = bool(losses) and min(losses) - best > cal.ident_tol
+                probes.append(xx)
+                owner.append(p)
+    losses = obj.many(np.array(probes)) if probes else np.zeros(0)
+    identified = {}
+    for p in FIT_PARAMS:
+        mine = [float(v) for v, o in zip(losses, owner) if o == p]
+        identified[p] = bool(mine) and min(mine) - best > cal.ident_tol
     # excitation from the log: v_d shows only while the driver is free, h_d / Q_h only while it
     # follows a moving vehicle (with an obstacle ahead the MPC's gap term and v_d trade off)
     log = replay_log(scene, obj.sim).trajectory
@@ -200,7 +276,8 @@ def fit_scene(scene: Scene, cfg: BuildMemoryConfig) -> dict:
     row = {"scene_token": scene.token, "scene_name": scene.name, "source": scene.source,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, **theta.as_dict(),
            "rmse": best, "rmse_s": rs, "rmse_v": rv, "mse_s": rs * rs, "collisions": n_coll,
-           "evaluations": obj.evaluations, "fit_evaluations": n_fit,
+           "evaluations": obj.evaluations, "fit_evaluations": n_fit, "stopped_early": obj.stopped_early,
+           "replay_steps_skipped": round(obj.steps_skipped / max(obj.steps_total, 1), 4),
            **{f"identified_{p}": identified[p] for p in FIT_PARAMS},
            **{f"sensitive_{p}": sensitive[p] for p in FIT_PARAMS},
            "identified_any": any(identified.values()), "free_time": free_time,

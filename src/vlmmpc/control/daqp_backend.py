@@ -70,6 +70,41 @@ class _Parts:
         self.H, self.A, self.M, self.c, self.nf, self.m = H, A, M, c, nf, m
 
 
+class WarmQP:
+    """One ``daqp.Model`` reused across the solves of one closed-loop run: a solve with the same
+    (θ, has_obs) ``key`` as the last one updates only f and the bounds (DAQP keeps the LDP
+    factorisation of H and starts from the previous working set); another key updates H and A
+    too. ``model`` None: the next solve sets up from scratch."""
+
+    __slots__ = ("model", "key")
+
+    def __init__(self) -> None:
+        self.model: daqp.Model | None = None
+        self.key: tuple | None = None
+
+    def run(self, parts: _Parts, key: tuple, f: np.ndarray, bl: np.ndarray,
+            bu: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """``(z, exitflag)`` of the QP ``parts`` with linear term ``f`` and bounds ``bl ≤ Az ≤ bu``
+        (slack bounds first); ``(None, flag)`` when the setup itself failed."""
+        model = self.model
+        if model is None:
+            model = daqp.Model()
+            flag = model.setup(parts.H, f, parts.A, bu, bl)
+            flag = flag[0] if isinstance(flag, tuple) else flag
+            model.settings = _SETTINGS
+            self.model, self.key = model, key
+            if flag < 0:
+                self.model = None
+                return None, flag
+        elif key != self.key:
+            model.update(H=parts.H, A=parts.A, f=f, bupper=bu, blower=bl)
+            self.key = key
+        else:
+            model.update(f=f, bupper=bu, blower=bl)
+        z, _, exitflag, _ = model.solve()
+        return z, exitflag
+
+
 class DaqpMPC:
     """The parametric problem for one horizon ``N`` (interface of
     :class:`~vlmmpc.control.mpc.LongitudinalMPC`: :meth:`solve`, :meth:`reset`)."""
@@ -85,8 +120,8 @@ class DaqpMPC:
         self.nz = self.n_slack + n
         self.nq = n + 5  # x0 (3), v_d, x⁻¹ (N), 1
         self._cache: OrderedDict[tuple, _Parts] = OrderedDict()
-        self._model: daqp.Model | None = None
-        self._key: tuple | None = None
+        self._rows: dict[tuple, tuple] = {}
+        self._qp = WarmQP()
         self._q = np.zeros(self.nq)
         self._q[-1] = 1.0
         from vlmmpc.control.mpc import MPCResult  # (mpc imports this module lazily)
@@ -129,6 +164,31 @@ class DaqpMPC:
             idx = np.arange(self.n_eps, ns)
             H[idx, idx] = 2 * Qh
 
+        A, Bl, Bu, c_bounds, m = self._constraints(hd, has_obs)
+        M = np.vstack([F, Bl, Bu])
+        c = np.concatenate([np.zeros(nz), c_bounds])
+        parts = _Parts(np.ascontiguousarray(H), A, np.ascontiguousarray(M), c, nz, m)
+        self._cache[key] = parts
+        if len(self._cache) > _CACHE_SIZE:
+            self._cache.popitem(last=False)
+        return parts
+
+    def _constraints(self, hd: float, has_obs: bool) -> tuple:
+        """``(A, B_l, B_u, c_bounds, m)``: the general rows A z ∈ [b_l, b_u] with b = B q + c
+        (finite constants in B's column of 1, infinite ones in c_bounds). They do not depend on
+        θ — except the one-sided gap rows, on h_d —, so they are built once per (h_d if
+        one-sided, has_obs) and shared by every θ."""
+        ckey = (hd if self.one_sided else None, has_obs)
+        hit = self._rows.get(ckey)
+        if hit is not None:
+            return hit
+        cfg, n = self.cfg, self.N
+        Ps, Pv, Gs, Gv = self._Ps, self._Pv, self._Gs, self._Gv
+        ns, nz, nq = self.n_slack, self.nz, self.nq
+        iu = slice(ns, nz)  # u in z
+        cx, cl, c1 = slice(0, 3), slice(4, 4 + n), nq - 1  # columns of q
+        Ge = Gs + hd * Gv
+        Pe = Ps + hd * Pv
         # general rows: A z ∈ [b_l, b_u], b = Bq q + bc (infinite sides in bc only)
         rows_A, rows_l, rows_u, lc, uc = [], [], [], [], []
 
@@ -189,20 +249,18 @@ class DaqpMPC:
         Bl[finite_l, c1] += bl_c[finite_l]
         Bu[finite_u, c1] += bu_c[finite_u]
         m = ns + mA
-        M = np.vstack([F, Bl, Bu])
-        c = np.concatenate([np.zeros(nz), np.where(finite_l, 0.0, bl_c), np.where(finite_u, 0.0, bu_c)])
-        parts = _Parts(np.ascontiguousarray(H), np.ascontiguousarray(A), np.ascontiguousarray(M), c, nz, m)
-        self._cache[key] = parts
-        if len(self._cache) > _CACHE_SIZE:
-            self._cache.popitem(last=False)
-        return parts
+        hit = (np.ascontiguousarray(A), Bl, Bu,
+               np.concatenate([np.where(finite_l, 0.0, bl_c), np.where(finite_u, 0.0, bu_c)]), m)
+        if len(self._rows) >= _CACHE_SIZE:
+            self._rows.pop(next(iter(self._rows)))
+        self._rows[ckey] = hit
+        return hit
 
     # -- solving ------------------------------------------------------------------------------
 
     def reset(self) -> None:
         """Forget the warm start (new scene)."""
-        self._model = None
-        self._key = None
+        self._qp = WarmQP()
 
     def solve(self, x0: np.ndarray, theta, limit: np.ndarray | None):
         MPCResult = self._result
@@ -221,28 +279,15 @@ class DaqpMPC:
         f = vec[:nz]
         bl = vec[nz:nz + m]
         bu = vec[nz + m:]
-        model = self._model
-        if model is None:
-            model = daqp.Model()
-            flag = model.setup(parts.H, f, parts.A, bu, bl)
-            flag = flag[0] if isinstance(flag, tuple) else flag
-            model.settings = _SETTINGS
-            self._model, self._key = model, key
-            if flag < 0:
-                self._model = None
-                return MPCResult(u0=np.nan, plan=np.zeros(0), status=f"daqp setup failed ({flag})",
-                                 success=False, solve_time=time.perf_counter() - t0)
-        elif key != self._key:
-            model.update(H=parts.H, A=parts.A, f=f, bupper=bu, blower=bl)
-            self._key = key
-        else:
-            model.update(f=f, bupper=bu, blower=bl)
-        z, _, exitflag, _ = model.solve()
+        z, exitflag = self._qp.run(parts, key, f, bl, bu)
+        if z is None:
+            return MPCResult(u0=np.nan, plan=np.zeros(0), status=f"daqp setup failed ({exitflag})",
+                             success=False, solve_time=time.perf_counter() - t0)
         success = exitflag > 0
         status = EXITFLAGS.get(exitflag, f"exitflag {exitflag}")
         z = np.asarray(z, dtype=float)
         if not success or not np.isfinite(z).all():
-            self._model = None  # start the next solve from scratch
+            self._qp.model = None  # start the next solve from scratch
             return MPCResult(u0=np.nan, plan=np.zeros(0), status=status, success=False,
                              solve_time=time.perf_counter() - t0)
         ns = self.n_slack
