@@ -336,7 +336,7 @@ def test_a_skipped_scene_is_in_the_manifest_and_the_report(ds, tmp_path):
 def test_a_full_disk_during_a_run_is_a_message_and_marks_the_manifest(small_synth, tmp_path, monkeypatch):
     import errno
 
-    import vlmmpc.experiment as E
+    import vlmmpc.runstore as E  # where the run directory's files are written
 
     real = E.atomic_write
 

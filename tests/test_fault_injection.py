@@ -92,7 +92,7 @@ def test_signals_at_random_points(six_scenes, ref_ipopt, tmp_path, seed):
 def test_file_system_errors_at_random_writes(six_scenes, ref_daqp, tmp_path, seed, monkeypatch):
     """The k-th atomic write of the run fails (disk full, read-only file system, I/O error): the
     command stops with one message (exit 2), no partial file is left, the resume is clean."""
-    import vlmmpc.experiment as E
+    import vlmmpc.runstore as R  # where the run directory's files are written
     import vlmmpc.fileio as F
 
     rng = random.Random(100 + seed)
@@ -110,8 +110,8 @@ def test_file_system_errors_at_random_writes(six_scenes, ref_daqp, tmp_path, see
             return real(path, broken)
         return real(path, write)
 
-    monkeypatch.setattr(E, "atomic_write", flaky)
-    monkeypatch.setattr(E, "atomic_write_text", lambda p, text: flaky(p, lambda q: q.write_text(text)))
+    monkeypatch.setattr(R, "atomic_write", flaky)
+    monkeypatch.setattr(R, "atomic_write_text", lambda p, text: flaky(p, lambda q: q.write_text(text)))
     out = tmp_path / "run"
     res = runner.invoke(app, _args(six_scenes, out, "--set", "executor.kind=serial"))
     conftest.FAULTS["injected"] += 1

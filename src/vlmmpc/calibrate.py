@@ -32,7 +32,8 @@ from vlmmpc.config import ScenesConfig, _Model
 from vlmmpc.control.mpc import MPCBank, MPCConfig
 from vlmmpc.executors import TaskError, run_tasks
 from vlmmpc.fileio import atomic_write_text
-from vlmmpc.experiment import ExecutorSection, MPCSection, SimSection, _json_default, git_sha, versions
+from vlmmpc.experiment import ExecutorSection, MPCSection, SimSection, git_sha, versions
+from vlmmpc.runstore import _json_default
 from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
 from vlmmpc.sim.batch import KeyframeLoss, batch_supported, simulate_states_batch
 from vlmmpc.types import DrivingParams, InvalidParamsError, Scene

@@ -32,9 +32,9 @@ from vlmmpc.control.mpc import MPCConfig
 from vlmmpc.controllers import CONTROLLERS, RealWorld, UpperLayerMPC
 from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
-from vlmmpc.fileio import atomic_write, atomic_write_text
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
-from vlmmpc.runstore import KeyMaker, RunStoreError, check_same_experiment, read_result
+from vlmmpc.runstore import (KeyMaker, RunStoreError, _json_default, _safe, check_same_experiment,  # noqa: F401
+                             read_result, remove_partial_files, result_paths, write_manifest, write_result)
 from vlmmpc.sim import SimConfig, SimResult
 from vlmmpc.sim.agents import IDMParams
 from vlmmpc.types import Scene
@@ -561,15 +561,6 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     return row
 
 
-def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
-
-
-def result_paths(out: Path, scene: Scene, controller: str) -> tuple[Path, Path]:
-    stem = f"{_safe(scene.name)}__{_safe(controller)}"
-    return out / "trajectories" / f"{stem}.parquet", out / "results" / f"{stem}.json"
-
-
 def git_sha() -> str | None:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -720,34 +711,16 @@ def _scene_task(args: tuple) -> list[tuple[str, SimResult]] | list[tuple[str, di
 
 
 def _store_result(out: Path, scene: Scene, key: str, res: SimResult, h: str, result_key: str) -> dict:
-    """Write one scene × controller result (``trajectories/*.parquet``, then ``results/*.json``
-    with ``config_hash`` and ``result_key``, each atomically) and return its row."""
-    traj_path, row_path = result_paths(out, scene, key)
-    tr = res.trajectory.copy()
-    tr.insert(0, "controller", key)
-    tr.insert(0, "scene_name", scene.name)
-    atomic_write(traj_path, lambda p: tr.to_parquet(p, index=False))
+    """One scene × controller result: its metrics row (with ``config_hash``, ``result_key``, the
+    upper-layer calls and the contact/overrun events for the scene cards), written by
+    :func:`vlmmpc.runstore.write_result`; returns the row."""
     row = metrics_row(scene, key, res)
     row["config_hash"] = h
     row["result_key"] = result_key
     row["calls"] = res.calls
     row["events"] = {"contacts": res.contacts, "overruns": res.overruns}  # for the scene cards
-    atomic_write_text(row_path, json.dumps(row, default=_json_default))
+    write_result(out, scene.name, key, res.trajectory, row)
     return row
-
-
-def _remove_partial_files(out: Path) -> None:
-    """Temporary files of writes cut short (workers terminated mid-write on Ctrl-C / SIGTERM)."""
-    for sub in ("results", "trajectories"):
-        for p in (out / sub).glob(".*.tmp"):
-            try:
-                p.unlink()
-            except OSError:
-                pass
-
-
-def _write_manifest(out: Path, manifest: dict) -> None:
-    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1, default=_json_default))
 
 
 def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, str], None] | None = None,
@@ -765,7 +738,7 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     out.mkdir(parents=True, exist_ok=True)
     h = cfg.config_hash()
     check_same_experiment(out, cfg.name, force=force)
-    _remove_partial_files(out)  # left by a run that was killed (SIGKILL) mid-write; never read
+    remove_partial_files(out)  # left by a run that was killed (SIGKILL) mid-write; never read
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
@@ -794,7 +767,7 @@ def _mark_ended(out: Path, exc: BaseException) -> None:
         interrupted = isinstance(exc, (KeyboardInterrupt, SystemExit))
         man.update(status="interrupted" if interrupted else "failed", error=f"{type(exc).__name__}: {exc}"[:500],
                    finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
-        _write_manifest(out, man)
+        write_manifest(out, man)
     except (OSError, ValueError):
         pass
 
@@ -831,7 +804,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
                            for s in scenes]}
     # scenes the loader left out for bad data (NaN poses...): in the manifest and the report too
     manifest["skipped_scenes"] = [{"name": n, "reason": r} for n, r in getattr(scenes, "skipped", {}).items()]
-    _write_manifest(out, manifest)
+    write_manifest(out, manifest)
     results: dict[tuple[int, str], dict] = {}
     todo: list[tuple[int, list[str]]] = []
     specs = {s.key: s for s in cfg.controllers}
@@ -841,7 +814,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     for k, scene in enumerate(scenes):
         missing = []
         for key in controllers:
-            traj_path, row_path = result_paths(out, scene, key)
+            traj_path, row_path = result_paths(out, scene.name, key)
             row = None if force else read_result(row_path, traj_path, rkeys[(k, key)])
             if row is not None and any(bool(row.get(t)) != v for t, v in scene.tags.as_dict().items()):
                 row = None  # the scene's tags changed since (an edited tags table): its memory cell may too
@@ -880,18 +853,18 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
                     if progress is not None:
                         progress(done, total, f"{scene.name} · {key}")
     except BaseException:
-        _remove_partial_files(out)  # the workers are stopped by now
+        remove_partial_files(out)  # the workers are stopped by now
         raise
     if errors:
         manifest.update(status="failed", failures=errors, wall_s=round(time.perf_counter() - t0, 3),
                         finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
-        _write_manifest(out, manifest)
+        write_manifest(out, manifest)
         raise RuntimeError("runs failed for: " + "; ".join(errors))
     rows = [results[(k, key)] for k in range(len(scenes)) for key in controllers]
     df = _write_tables_of_rows(out, rows)
     manifest.update(status="complete", wall_s=round(time.perf_counter() - t0, 3),
                     finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
-    _write_manifest(out, manifest)
+    write_manifest(out, manifest)
     from vlmmpc.report import write_report
 
     write_report(out, df, list(controllers), scenes)
@@ -948,13 +921,3 @@ def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> p
     df = _write_tables_of_rows(out, rows)
     write_report(out, df, man["controllers"], None, incomplete=missing, card_scenes=card_scenes)
     return df
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.bool_):
-        return bool(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o)}")

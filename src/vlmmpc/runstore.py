@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vlmmpc.fileio import atomic_write, atomic_write_text
+
 if TYPE_CHECKING:  # pragma: no cover
     from vlmmpc.experiment import ControllerSpec, RunConfig
     from vlmmpc.memory import ReferenceMemory
@@ -179,3 +181,52 @@ def check_same_experiment(out: Path, name: str, *, force: bool) -> None:
         raise RunStoreError(f"{out} holds results of another experiment ({prev_name!r}; this config is "
                             f"{name!r}); use another --out, give this config the same `name:` to extend "
                             f"that run, or --force to replace them")
+
+
+# -- the files of a run directory -----------------------------------------------------------------
+
+
+def _json_default(o):
+    """JSON for the NumPy scalars and paths in result rows and manifests."""
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def result_paths(out: Path, scene_name: str, controller: str) -> tuple[Path, Path]:
+    """``(trajectories/<scene>__<controller>.parquet, results/<scene>__<controller>.json)``."""
+    stem = f"{_safe(scene_name)}__{_safe(controller)}"
+    return Path(out) / "trajectories" / f"{stem}.parquet", Path(out) / "results" / f"{stem}.json"
+
+
+def write_result(out: Path, scene_name: str, controller: str, trajectory, row: dict) -> None:
+    """Write one result: the trajectory (with ``scene_name`` and ``controller`` columns first),
+    then the row — each atomically, the row last, so a row on disk always has its trajectory."""
+    traj_path, row_path = result_paths(out, scene_name, controller)
+    tr = trajectory.copy()
+    tr.insert(0, "controller", controller)
+    tr.insert(0, "scene_name", scene_name)
+    atomic_write(traj_path, lambda p: tr.to_parquet(p, index=False))
+    atomic_write_text(row_path, json.dumps(row, default=_json_default))
+
+
+def remove_partial_files(out: Path) -> None:
+    """Temporary files of writes cut short (workers terminated mid-write on Ctrl-C / SIGTERM)."""
+    for sub in ("results", "trajectories"):
+        for p in (Path(out) / sub).glob(".*.tmp"):
+            try:
+                p.unlink()
+            except OSError:
+                pass
+
+
+def write_manifest(out: Path, manifest: dict) -> None:
+    atomic_write_text(Path(out) / "manifest.json", json.dumps(manifest, indent=1, default=_json_default))

@@ -20,7 +20,7 @@ import datetime as _dt
 import hashlib
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -357,159 +357,13 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
     n_images = 0
     (root / "can_bus").mkdir(parents=True, exist_ok=True)
     writer = _ImageWriter(workers, n_scenes, progress) if images else None  # JPEGs in worker processes
+    ctx = _SynthContext(root=root, seed=seed, noise=noise, duration=duration, tok=tok, tables=tables, maps=maps,
+                        map_logs=map_logs, cat_tok=cat_tok, attr_tok=attr_tok, writer=writer,
+                        truth_scenes=truth_scenes)
     try:
         for i, spec in enumerate(specs):
-            cell, kind, curved = spec.cell, spec.kind, spec.curved
-            rng = np.random.default_rng([seed, i])
-            law = cell_law(cell, noise)
-            sc, sim = drive(kind, curved, law, rng, duration)
-            sc.parking_lot = spec.parking_lot
-            follower = next((ob for ob in sc.objects if ob.key == "follower"), None)
-            location, x0, y0 = placements[i]
-            road = Road(x0, y0, math.pi / 2, curved, turn=spec.turn)
             name = f"scene-{numbers[i]:04d}"
-            scene_tok = tok("scene", name)
-            # ---- log / time base ----
-            boston = location.startswith("boston")
-            hour = 20 if cell[1] else (17 if (kind == "crossing_vehicle" and not cell[0]) else 11)
-            day = _dt.datetime(2018, 8 if boston else 11, 1 + i % 27, hour, 5 + i % 50, 17 + i % 40)
-            tz = _dt.timezone(_dt.timedelta(hours=-4 if boston else 8))
-            day = day.replace(tzinfo=tz)
-            logfile = ("n008-" if boston else "n015-") + day.strftime("%Y-%m-%d-%H-%M-%S") + (
-                "-0400" if boston else "+0800")
-            log_tok = tok("log", name)
-            tables["log"].append({"token": log_tok, "logfile": logfile,
-                                  "vehicle": "n008" if boston else "n015",
-                                  "date_captured": day.strftime("%Y-%m-%d"), "location": location})
-            map_logs[location].append(log_tok)
-            t0_us = int(day.timestamp() * 1e6) + 60_000_000 + int(rng.integers(0, 999_999))
-            kt = _keyframe_times(rng, duration)
-            ts_us = t0_us + np.round(kt * 1e6).astype(np.int64)
-            grid = sc.t
-            # ---- calibrated sensors ----
-            cs_cam, cs_lidar = tok("cs", name, "CAM_FRONT"), tok("cs", name, "LIDAR_TOP")
-            tables["calibrated_sensor"] += [
-                {"token": cs_cam, "sensor_token": tok("sensor", "CAM_FRONT"), "translation": CAM_TRANSLATION,
-                 "rotation": CAM_ROTATION, "camera_intrinsic": CAM_INTRINSIC},
-                {"token": cs_lidar, "sensor_token": tok("sensor", "LIDAR_TOP"),
-                 "translation": LIDAR_TRANSLATION, "rotation": LIDAR_ROTATION, "camera_intrinsic": []}]
-
-            def ego_at(tt: float) -> tuple[float, float, float, float, float]:
-                s = float(np.interp(tt, grid, sim["s"]))
-                x, y = road.to_xy(s, 0.0)
-                return s, float(x), float(y), float(road.heading(s)), float(np.interp(tt, grid, sim["v"]))
-
-            sample_toks = [tok("sample", name, k) for k in range(len(kt))]
-            inst_anns: dict[int, list[tuple[int, str]]] = {}
-            scene_anns: list[dict] = []
-            truth_leaders, truth_gaps, truth_s, truth_v, truth_a = [], [], [], [], []
-            ego_s0 = ego_at(0.0)[0]
-            jit = noise * 0.03
-            lidar_sd, cam_sd = [], []
-            for k, tk in enumerate(kt):
-                es, ex, ey, eh, ev = ego_at(tk)
-                truth_s.append(_r(es - ego_s0))
-                truth_v.append(_r(ev))
-                truth_a.append(_r(np.interp(tk, grid, sim["a"])))
-                sd_l, sd_c = tok("sd", name, "LIDAR_TOP", k), tok("sd", name, "CAM_FRONT", k)
-                tables["sample"].append({"token": sample_toks[k], "timestamp": int(ts_us[k]),
-                                         "prev": sample_toks[k - 1] if k else "",
-                                         "next": sample_toks[k + 1] if k + 1 < len(kt) else "",
-                                         "scene_token": scene_tok})
-                tables["ego_pose"].append({"token": sd_l, "translation": [_r(ex, 6), _r(ey, 6), 0.0],
-                                           "rotation": [_r(q, 8) for q in _quat_yaw(eh)],
-                                           "timestamp": int(ts_us[k])})
-                tc = tk - CAM_DELAY_US / 1e6
-                _, cx, cy, ch, _ = ego_at(tc)
-                tables["ego_pose"].append({"token": sd_c, "translation": [_r(cx, 6), _r(cy, 6), 0.0],
-                                           "rotation": [_r(q, 8) for q in _quat_yaw(ch)],
-                                           "timestamp": int(ts_us[k]) - CAM_DELAY_US})
-                cam_file = f"samples/CAM_FRONT/{logfile}__CAM_FRONT__{int(ts_us[k]) - CAM_DELAY_US}.jpg"
-                lidar_sd.append({"token": sd_l, "sample_token": sample_toks[k], "ego_pose_token": sd_l,
-                                 "calibrated_sensor_token": cs_lidar,
-                                 "filename": f"samples/LIDAR_TOP/{logfile}__LIDAR_TOP__{int(ts_us[k])}.pcd.bin",
-                                 "fileformat": "pcd", "width": 0, "height": 0, "timestamp": int(ts_us[k]),
-                                 "is_key_frame": True})
-                cam_sd.append({"token": sd_c, "sample_token": sample_toks[k], "ego_pose_token": sd_c,
-                               "calibrated_sensor_token": cs_cam, "filename": cam_file, "fileformat": "jpg",
-                               "width": 1600, "height": 900, "timestamp": int(ts_us[k]) - CAM_DELAY_US,
-                               "is_key_frame": True})
-                # annotations at the sample time
-                kg = float(np.interp(tk, grid, np.arange(len(grid))))
-                front = es + EgoGeometry().rear_axle_to_front
-                best, best_gap = None, math.inf
-                for oi, ob in enumerate(sc.objects):
-                    ks = int(round(kg))
-                    if not _annotated(ob, ks, es):
-                        continue
-                    s_o = float(np.interp(tk, grid, ob.s))
-                    d_o = float(np.interp(tk, grid, ob.d))
-                    yaw_o = float(np.interp(tk, grid, ob.yaw_rel))
-                    if ob.category.startswith("vehicle."):
-                        gap = s_o - ob.length / 2 - front
-                        if gap > 0 and abs(d_o) - ob.width / 2 < 1.5 and gap < best_gap:
-                            best, best_gap = oi, gap
-                    xo, yo = road.to_xy(s_o, d_o)
-                    xo = float(xo) + (jit * rng.standard_normal() if jit else 0.0)
-                    yo = float(yo) + (jit * rng.standard_normal() if jit else 0.0)
-                    yaw_g = float(road.heading(s_o)) + yaw_o
-                    dist = math.hypot(s_o - es, d_o)
-                    ann = tok("ann", name, ob.key, k)
-                    inst_anns.setdefault(oi, []).append((k, ann))
-                    scene_anns.append({
-                        "token": ann, "sample_token": sample_toks[k],
-                        "instance_token": tok("instance", name, ob.key),
-                        "visibility_token": "4" if dist < 40 else ("3" if dist < 55 else "2"),
-                        "attribute_tokens": [attr_tok[ob.attribute]],
-                        "translation": [_r(xo), _r(yo), _r(ob.height / 2)],
-                        "size": [ob.width, ob.length, ob.height],
-                        "rotation": [_r(q, 8) for q in _quat_yaw(yaw_g)],
-                        "prev": "", "next": "",
-                        "num_lidar_pts": int(max(1, 30000 / max(dist, 3.0) ** 2)),
-                        "num_radar_pts": int(dist < 60)})
-                truth_leaders.append(tok("instance", name, sc.objects[best].key) if best is not None else None)
-                truth_gaps.append(_r(best_gap) if best is not None else None)
-                if writer is not None:
-                    writer.add(_render_frame(sc, road, grid, tc, cx, cy, ch, cell, i, k, seed), root / cam_file)
-                    n_images += 1
-            tables["sample_annotation"] += scene_anns
-            for chain in (lidar_sd, cam_sd):
-                for k, rec in enumerate(chain):
-                    rec["prev"] = chain[k - 1]["token"] if k else ""
-                    rec["next"] = chain[k + 1]["token"] if k + 1 < len(chain) else ""
-                tables["sample_data"] += chain
-            ann_index = {a["token"]: a for a in scene_anns}
-            for oi, anns in sorted(inst_anns.items()):
-                ob = sc.objects[oi]
-                for j, (_, at) in enumerate(anns):
-                    ann_index[at]["prev"] = anns[j - 1][1] if j else ""
-                    ann_index[at]["next"] = anns[j + 1][1] if j + 1 < len(anns) else ""
-                tables["instance"].append({"token": tok("instance", name, ob.key),
-                                           "category_token": cat_tok[ob.category],
-                                           "nbr_annotations": len(anns),
-                                           "first_annotation_token": anns[0][1],
-                                           "last_annotation_token": anns[-1][1]})
-            tables["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": len(kt),
-                                    "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1],
-                                    "name": name,
-                                    "description": _description(cell, sc, after_rain=spec.after_rain)})
-            sl_truth = _write_scene_map(maps[location], sc, road, name, tok)
-            for rec in sl_truth:
-                rec["s"] = _r(rec.pop("s_road") - ego_s0)
-                if rec["binds"]:
-                    after = (grid > sc.red_until) & (sim["v"] > 0.5)
-                    rec["moved_off"] = _r(grid[np.argmax(after)]) if after.any() else None
-            _write_can_bus(root / "can_bus", name, sc, sim, road, t0_us)
-            truth_scenes.append({
-                "token": scene_tok, "name": name, "location": location, "scenario": kind,
-                "curved": curved, "rain": cell[0], "night": cell[1], "intersection": cell[2],
-                "parking_lot": sc.parking_lot, "moving_leader": kind in MOVING_LEADER,
-                "follower": follower is not None, "law": law.as_dict(),
-                "instances": {ob.key: tok("instance", name, ob.key) for ob in sc.objects},
-                "keyframes": {"timestamp_us": [int(v) for v in ts_us], "ego_s": truth_s,
-                              "ego_v": truth_v, "ego_a": truth_a, "leader": truth_leaders,
-                              "leader_gap": truth_gaps},
-                "stop_lines": sl_truth})
+            n_images += _write_scene(ctx, i, spec, name, placements[i])
             if writer is not None:
                 writer.scene_done(name)
             elif progress is not None:
@@ -535,6 +389,186 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
         "version": version, "duration": duration, "scenes": truth_scenes}, indent=1)
     return SynthSummary(root=root, version=version, scene_names=[s["name"] for s in truth_scenes],
                         n_images=n_images)
+
+
+@dataclass
+class _SynthContext:
+    """What every scene of one :func:`generate` call writes into: the tables, the maps, the
+    camera-frame writer (None without images), the ground truth; and the call's settings."""
+
+    root: Path
+    seed: int
+    noise: float
+    duration: float
+    tok: Callable[..., str]
+    tables: dict[str, list]
+    maps: dict[str, "_MapBuilder"]
+    map_logs: dict[str, list[str]]
+    cat_tok: dict[str, str]
+    attr_tok: dict[str, str]
+    writer: "_ImageWriter | None"
+    truth_scenes: list[dict] = field(default_factory=list)
+
+
+def _write_scene(ctx: _SynthContext, i: int, spec: SceneSpec, name: str, placement: tuple[str, float, float]) -> int:
+    """Drive scene ``i`` of the plan (``spec``, named ``name``, at ``placement`` on a map) and
+    write its rows into ``ctx.tables``, its map elements, CAN bus files and camera frames, and
+    its ground truth into ``ctx.truth_scenes``; returns the number of camera frames queued."""
+    seed, noise, duration, root, tok = ctx.seed, ctx.noise, ctx.duration, ctx.root, ctx.tok
+    tables, maps, map_logs, cat_tok, attr_tok = ctx.tables, ctx.maps, ctx.map_logs, ctx.cat_tok, ctx.attr_tok
+    writer, truth_scenes = ctx.writer, ctx.truth_scenes
+    n_images = 0
+    cell, kind, curved = spec.cell, spec.kind, spec.curved
+    rng = np.random.default_rng([seed, i])
+    law = cell_law(cell, noise)
+    sc, sim = drive(kind, curved, law, rng, duration)
+    sc.parking_lot = spec.parking_lot
+    follower = next((ob for ob in sc.objects if ob.key == "follower"), None)
+    location, x0, y0 = placement
+    road = Road(x0, y0, math.pi / 2, curved, turn=spec.turn)
+    scene_tok = tok("scene", name)
+    # ---- log / time base ----
+    boston = location.startswith("boston")
+    hour = 20 if cell[1] else (17 if (kind == "crossing_vehicle" and not cell[0]) else 11)
+    day = _dt.datetime(2018, 8 if boston else 11, 1 + i % 27, hour, 5 + i % 50, 17 + i % 40)
+    tz = _dt.timezone(_dt.timedelta(hours=-4 if boston else 8))
+    day = day.replace(tzinfo=tz)
+    logfile = ("n008-" if boston else "n015-") + day.strftime("%Y-%m-%d-%H-%M-%S") + (
+        "-0400" if boston else "+0800")
+    log_tok = tok("log", name)
+    tables["log"].append({"token": log_tok, "logfile": logfile,
+                          "vehicle": "n008" if boston else "n015",
+                          "date_captured": day.strftime("%Y-%m-%d"), "location": location})
+    map_logs[location].append(log_tok)
+    t0_us = int(day.timestamp() * 1e6) + 60_000_000 + int(rng.integers(0, 999_999))
+    kt = _keyframe_times(rng, duration)
+    ts_us = t0_us + np.round(kt * 1e6).astype(np.int64)
+    grid = sc.t
+    # ---- calibrated sensors ----
+    cs_cam, cs_lidar = tok("cs", name, "CAM_FRONT"), tok("cs", name, "LIDAR_TOP")
+    tables["calibrated_sensor"] += [
+        {"token": cs_cam, "sensor_token": tok("sensor", "CAM_FRONT"), "translation": CAM_TRANSLATION,
+         "rotation": CAM_ROTATION, "camera_intrinsic": CAM_INTRINSIC},
+        {"token": cs_lidar, "sensor_token": tok("sensor", "LIDAR_TOP"),
+         "translation": LIDAR_TRANSLATION, "rotation": LIDAR_ROTATION, "camera_intrinsic": []}]
+
+    def ego_at(tt: float) -> tuple[float, float, float, float, float]:
+        s = float(np.interp(tt, grid, sim["s"]))
+        x, y = road.to_xy(s, 0.0)
+        return s, float(x), float(y), float(road.heading(s)), float(np.interp(tt, grid, sim["v"]))
+
+    sample_toks = [tok("sample", name, k) for k in range(len(kt))]
+    inst_anns: dict[int, list[tuple[int, str]]] = {}
+    scene_anns: list[dict] = []
+    truth_leaders, truth_gaps, truth_s, truth_v, truth_a = [], [], [], [], []
+    ego_s0 = ego_at(0.0)[0]
+    jit = noise * 0.03
+    lidar_sd, cam_sd = [], []
+    for k, tk in enumerate(kt):
+        es, ex, ey, eh, ev = ego_at(tk)
+        truth_s.append(_r(es - ego_s0))
+        truth_v.append(_r(ev))
+        truth_a.append(_r(np.interp(tk, grid, sim["a"])))
+        sd_l, sd_c = tok("sd", name, "LIDAR_TOP", k), tok("sd", name, "CAM_FRONT", k)
+        tables["sample"].append({"token": sample_toks[k], "timestamp": int(ts_us[k]),
+                                 "prev": sample_toks[k - 1] if k else "",
+                                 "next": sample_toks[k + 1] if k + 1 < len(kt) else "",
+                                 "scene_token": scene_tok})
+        tables["ego_pose"].append({"token": sd_l, "translation": [_r(ex, 6), _r(ey, 6), 0.0],
+                                   "rotation": [_r(q, 8) for q in _quat_yaw(eh)],
+                                   "timestamp": int(ts_us[k])})
+        tc = tk - CAM_DELAY_US / 1e6
+        _, cx, cy, ch, _ = ego_at(tc)
+        tables["ego_pose"].append({"token": sd_c, "translation": [_r(cx, 6), _r(cy, 6), 0.0],
+                                   "rotation": [_r(q, 8) for q in _quat_yaw(ch)],
+                                   "timestamp": int(ts_us[k]) - CAM_DELAY_US})
+        cam_file = f"samples/CAM_FRONT/{logfile}__CAM_FRONT__{int(ts_us[k]) - CAM_DELAY_US}.jpg"
+        lidar_sd.append({"token": sd_l, "sample_token": sample_toks[k], "ego_pose_token": sd_l,
+                         "calibrated_sensor_token": cs_lidar,
+                         "filename": f"samples/LIDAR_TOP/{logfile}__LIDAR_TOP__{int(ts_us[k])}.pcd.bin",
+                         "fileformat": "pcd", "width": 0, "height": 0, "timestamp": int(ts_us[k]),
+                         "is_key_frame": True})
+        cam_sd.append({"token": sd_c, "sample_token": sample_toks[k], "ego_pose_token": sd_c,
+                       "calibrated_sensor_token": cs_cam, "filename": cam_file, "fileformat": "jpg",
+                       "width": 1600, "height": 900, "timestamp": int(ts_us[k]) - CAM_DELAY_US,
+                       "is_key_frame": True})
+        # annotations at the sample time
+        kg = float(np.interp(tk, grid, np.arange(len(grid))))
+        front = es + EgoGeometry().rear_axle_to_front
+        best, best_gap = None, math.inf
+        for oi, ob in enumerate(sc.objects):
+            ks = int(round(kg))
+            if not _annotated(ob, ks, es):
+                continue
+            s_o = float(np.interp(tk, grid, ob.s))
+            d_o = float(np.interp(tk, grid, ob.d))
+            yaw_o = float(np.interp(tk, grid, ob.yaw_rel))
+            if ob.category.startswith("vehicle."):
+                gap = s_o - ob.length / 2 - front
+                if gap > 0 and abs(d_o) - ob.width / 2 < 1.5 and gap < best_gap:
+                    best, best_gap = oi, gap
+            xo, yo = road.to_xy(s_o, d_o)
+            xo = float(xo) + (jit * rng.standard_normal() if jit else 0.0)
+            yo = float(yo) + (jit * rng.standard_normal() if jit else 0.0)
+            yaw_g = float(road.heading(s_o)) + yaw_o
+            dist = math.hypot(s_o - es, d_o)
+            ann = tok("ann", name, ob.key, k)
+            inst_anns.setdefault(oi, []).append((k, ann))
+            scene_anns.append({
+                "token": ann, "sample_token": sample_toks[k],
+                "instance_token": tok("instance", name, ob.key),
+                "visibility_token": "4" if dist < 40 else ("3" if dist < 55 else "2"),
+                "attribute_tokens": [attr_tok[ob.attribute]],
+                "translation": [_r(xo), _r(yo), _r(ob.height / 2)],
+                "size": [ob.width, ob.length, ob.height],
+                "rotation": [_r(q, 8) for q in _quat_yaw(yaw_g)],
+                "prev": "", "next": "",
+                "num_lidar_pts": int(max(1, 30000 / max(dist, 3.0) ** 2)),
+                "num_radar_pts": int(dist < 60)})
+        truth_leaders.append(tok("instance", name, sc.objects[best].key) if best is not None else None)
+        truth_gaps.append(_r(best_gap) if best is not None else None)
+        if writer is not None:
+            writer.add(_render_frame(sc, road, grid, tc, cx, cy, ch, cell, i, k, seed), root / cam_file)
+            n_images += 1
+    tables["sample_annotation"] += scene_anns
+    for chain in (lidar_sd, cam_sd):
+        for k, rec in enumerate(chain):
+            rec["prev"] = chain[k - 1]["token"] if k else ""
+            rec["next"] = chain[k + 1]["token"] if k + 1 < len(chain) else ""
+        tables["sample_data"] += chain
+    ann_index = {a["token"]: a for a in scene_anns}
+    for oi, anns in sorted(inst_anns.items()):
+        ob = sc.objects[oi]
+        for j, (_, at) in enumerate(anns):
+            ann_index[at]["prev"] = anns[j - 1][1] if j else ""
+            ann_index[at]["next"] = anns[j + 1][1] if j + 1 < len(anns) else ""
+        tables["instance"].append({"token": tok("instance", name, ob.key),
+                                   "category_token": cat_tok[ob.category],
+                                   "nbr_annotations": len(anns),
+                                   "first_annotation_token": anns[0][1],
+                                   "last_annotation_token": anns[-1][1]})
+    tables["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": len(kt),
+                            "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1],
+                            "name": name,
+                            "description": _description(cell, sc, after_rain=spec.after_rain)})
+    sl_truth = _write_scene_map(maps[location], sc, road, name, tok)
+    for rec in sl_truth:
+        rec["s"] = _r(rec.pop("s_road") - ego_s0)
+        if rec["binds"]:
+            after = (grid > sc.red_until) & (sim["v"] > 0.5)
+            rec["moved_off"] = _r(grid[np.argmax(after)]) if after.any() else None
+    _write_can_bus(root / "can_bus", name, sc, sim, road, t0_us)
+    truth_scenes.append({
+        "token": scene_tok, "name": name, "location": location, "scenario": kind,
+        "curved": curved, "rain": cell[0], "night": cell[1], "intersection": cell[2],
+        "parking_lot": sc.parking_lot, "moving_leader": kind in MOVING_LEADER,
+        "follower": follower is not None, "law": law.as_dict(),
+        "instances": {ob.key: tok("instance", name, ob.key) for ob in sc.objects},
+        "keyframes": {"timestamp_us": [int(v) for v in ts_us], "ego_s": truth_s,
+                      "ego_v": truth_v, "ego_a": truth_a, "leader": truth_leaders,
+                      "leader_gap": truth_gaps},
+        "stop_lines": sl_truth})
+    return n_images
 
 
 def _render_batch(jobs: list) -> int:
