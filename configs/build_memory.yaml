@@ -19,6 +19,7 @@ calibration:
   maxiter: 17
   updating: deferred           # deferred: a generation's replays run batched (fast) | immediate: one at a
                                # time (memories built before 2026-12-18 used immediate, popsize 8, maxiter 8)
+  early_stop: true             # deferred: stop a trial's replay once it is surely rejected (the same fit)
   seed: 0
   max_rmse: 1.5                # quality filter (weighted m + m/s): worse fits are dropped and listed
   ident_delta: 0.15            # identifiability probe: ± this share of each parameter's range

@@ -166,3 +166,21 @@ def test_deferred_fit_is_consistent_and_immediate_is_the_previous_scheme(seed5_s
         assert obj(x) == pytest.approx(row["rmse"], abs=1e-12)
     with pytest.raises(ValueError, match="updating"):
         BuildMemoryConfig(calibration={"updating": "sometimes"})
+
+
+def test_early_stopping_gives_the_same_fit(seed5_scenes):
+    """A trial stopped once surely worse than its population member is rejected, as it would have
+    been after the whole replay: θ, losses and identifiability are identical with and without."""
+    stopped = 0
+    for sc in seed5_scenes[2:6]:
+        rows = []
+        for early in (False, True):
+            cfg = BuildMemoryConfig(calibration={"popsize": 3, "maxiter": 4, "early_stop": early})
+            rows.append(fit_scene(sc, cfg))
+        a, b = rows
+        for k in ("N", "R", "Q_h", "v_d", "h_d", "rmse", "rmse_s", "rmse_v", "collisions",
+                  *(f"identified_{p}" for p in ("N", "R", "Q_h", "v_d", "h_d"))):
+            assert a[k] == b[k], (sc.name, k, a[k], b[k])
+        assert a["stopped_early"] == 0
+        stopped += b["stopped_early"]
+    assert stopped > 0  # it did stop trials
