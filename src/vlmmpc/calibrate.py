@@ -224,22 +224,7 @@ def fit_scene(scene: Scene, cfg: BuildMemoryConfig) -> dict:
     if cal.updating == "immediate":
         res = differential_evolution(obj, bounds, seed=cal.seed, **kw)
     else:
-        # SciPy's own solver loop (what differential_evolution runs; an int rng seeds it as
-        # differential_evolution's seed does), with a callback that hands each generation's
-        # population losses to the objective as the trials' targets (early stopping, exact)
-        from scipy.optimize._differentialevolution import DifferentialEvolutionSolver
-
-        state: dict = {"targets": None}
-
-        def func(xs):
-            return obj.many(xs, targets=state["targets"])
-
-        def after_generation(intermediate_result):  # noqa: ARG001 - the name selects the new API
-            state["targets"] = solver.population_energies.copy()
-
-        with DifferentialEvolutionSolver(obj.many if not cal.early_stop else func, bounds, rng=cal.seed,
-                                         vectorized=True, callback=after_generation, **kw) as solver:
-            res = solver.solve()
+        res = _deferred_fit(obj, bounds, cal, kw)
     x = np.asarray(res.x, dtype=float)
     best = float(res.fun)
     n_fit = obj.evaluations
@@ -285,6 +270,40 @@ def fit_scene(scene: Scene, cfg: BuildMemoryConfig) -> dict:
            "following_time": follow_time, "fit_seconds": time.perf_counter() - t0,
            "leaders": len(scene.leader_ids), "binding_stop_lines": sum(s.binds for s in scene.stop_lines)}
     return row
+
+
+def _deferred_fit(obj: SceneObjective, bounds: list, cal: CalibrationSection, kw: dict):
+    """Differential evolution with ``updating="deferred"``: each generation's trials scored by
+    :meth:`SceneObjective.many`. With ``early_stop``, SciPy's own solver loop (what
+    ``differential_evolution`` runs; an int seed seeds it as ``differential_evolution``'s does) with
+    a callback that hands each generation's population losses to the objective as the next trials'
+    targets; without it — or where this SciPy's solver class is not reachable — the public
+    function (the same fit, as early stopping never changes one)."""
+    from scipy.optimize import differential_evolution
+
+    try:
+        from scipy.optimize._differentialevolution import DifferentialEvolutionSolver
+    except ImportError:  # pragma: no cover - a SciPy that moved its private class
+        DifferentialEvolutionSolver = None
+    if not cal.early_stop or DifferentialEvolutionSolver is None:
+        return differential_evolution(obj.many, bounds, seed=cal.seed, vectorized=True, **kw)
+    state: dict = {"targets": None, "solver": None}
+
+    def func(xs):
+        return obj.many(xs, targets=state["targets"])
+
+    def after_generation(*_args, **_kwargs):  # called once per generation, old or new callback API
+        energies = getattr(state["solver"], "population_energies", None)
+        state["targets"] = None if energies is None else np.array(energies, dtype=float)
+
+    common = dict(vectorized=True, callback=after_generation, **kw)
+    try:
+        solver = DifferentialEvolutionSolver(func, bounds, rng=cal.seed, **common)
+    except TypeError:  # SciPy < 1.15 names it seed
+        solver = DifferentialEvolutionSolver(func, bounds, seed=cal.seed, **common)
+    state["solver"] = solver
+    with solver:
+        return solver.solve()
 
 
 def _fit_task(args: tuple[Scene, BuildMemoryConfig]) -> dict:
