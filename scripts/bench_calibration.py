@@ -76,7 +76,7 @@ def main() -> None:
           f"load average {load[0]:.1f}", flush=True)
     fits: dict[str, dict] = {}
     base_cfg = load_config(args.config, BuildMemoryConfig, sets + [
-        "calibration.updating=immediate", "calibration.popsize=8", "calibration.maxiter=8"])
+        "calibration.updating=immediate", "calibration.popsize=8", "calibration.maxiter=8"]) if args.baseline else None
     if args.workers <= 1:
         secs, cpus, evals, base_cpus, base_loss = [], [], [], [], []
         for sc in scenes:

@@ -33,7 +33,7 @@ from vlmmpc.control.mpc import MPCBank, MPCConfig
 from vlmmpc.executors import TaskError, run_tasks
 from vlmmpc.fileio import atomic_write_text
 from vlmmpc.experiment import ExecutorSection, MPCSection, SimSection, git_sha, versions
-from vlmmpc.runstore import _json_default
+from vlmmpc.runstore import _json_default, write_manifest
 from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
 from vlmmpc.sim.batch import KeyframeLoss, batch_supported, simulate_states_batch
 from vlmmpc.types import DrivingParams, InvalidParamsError, Scene
@@ -158,25 +158,25 @@ class SceneObjective:
         res = simulate(self.scene, theta, mpc=self.bank.cfg, cfg=self.sim, bank=self.bank, tracks=self.tracks,
                        states_only=states_only)
         tr = res.trajectory
-        t = self.scene.t[self.keep]
-        s = np.interp(t, tr["t"].to_numpy(), tr["s"].to_numpy())
-        v = np.interp(t, tr["t"].to_numpy(), tr["v"].to_numpy())
-        rs = float(np.sqrt(np.mean((s - self.scene.ego_s[self.keep]) ** 2)))
-        rv = float(np.sqrt(np.mean((v - self.scene.ego_v[self.keep]) ** 2)))
+        rs, rv = self._rmse(tr["t"].to_numpy(), tr["s"].to_numpy(), tr["v"].to_numpy())
         return rs, rv, len(res.collisions)
 
-    def _loss(self, s_traj: np.ndarray, v_traj: np.ndarray) -> float:
+    def _rmse(self, t_traj: np.ndarray, s_traj: np.ndarray, v_traj: np.ndarray) -> tuple[float, float]:
+        """(RMSE of s in m, RMSE of v in m/s) of a replayed trajectory against the logged keyframes."""
         t = self.scene.t[self.keep]
-        s = np.interp(t, self.grid, s_traj)
-        v = np.interp(t, self.grid, v_traj)
+        s = np.interp(t, t_traj, s_traj)
+        v = np.interp(t, t_traj, v_traj)
         rs = float(np.sqrt(np.mean((s - self.scene.ego_s[self.keep]) ** 2)))
         rv = float(np.sqrt(np.mean((v - self.scene.ego_v[self.keep]) ** 2)))
+        return rs, rv
+
+    def _loss(self, rs: float, rv: float) -> float:
         return self.cal.weight_s * rs + self.cal.weight_v * rv
 
     def __call__(self, x: np.ndarray) -> float:
         self.evaluations += 1
         rs, rv, _ = self.errors(self.theta(x), states_only=True)
-        return self.cal.weight_s * rs + self.cal.weight_v * rv
+        return self._loss(rs, rv)
 
     def many(self, xs: np.ndarray, targets: np.ndarray | None = None) -> np.ndarray:
         """The loss of each column of ``xs`` (5, S) — SciPy's vectorised call — or each row of a
@@ -206,7 +206,7 @@ class SceneObjective:
                 self.stopped_early += 1
                 self.steps_skipped += int(np.isnan(st[:, 0]).sum())
             else:
-                out[i] = self._loss(st[:, 0], st[:, 1])
+                out[i] = self._loss(*self._rmse(self.grid, st[:, 0], st[:, 1]))
         self.steps_total += states.shape[0] * states.shape[1]
         return out
 
@@ -406,7 +406,7 @@ def authors_comparison(df: pd.DataFrame, scenes_dir: Path, scenes: list[Scene] |
         elif best:
             obj = SceneObjective(by_token[r.scene_token], cfg.mpc_config(), cfg.sim_config(), cfg.calibration)
             rs, rv, coll = obj.errors(theta)
-            loss = cfg.calibration.weight_s * rs + cfg.calibration.weight_v * rv
+            loss = obj._loss(rs, rv)
             mse = rs * rs
         rows.append({"scene": r.scene_token, "theirs_theta": [round(float(v), 3) for v in best],
                      "theirs_loss": round(loss, 4), "theirs_mse_m2": round(mse, 3), "theirs_collisions": coll,
@@ -495,6 +495,6 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
                 "versions": versions(), "git_sha": git_sha(), "wall_s": round(time.perf_counter() - t0, 2),
                 "budget_per_scene": cfg.calibration.budget, "memory": str(mem_path), "n_scenes": len(scenes),
                 "dropped": dropped}
-    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=1, default=_json_default))
+    write_manifest(out, manifest)
     return {"calibration": df, "tests": tests, "memory": memory, "memory_path": mem_path,
             "dropped": dropped, "authors": comp}

@@ -33,7 +33,7 @@ from vlmmpc.controllers import CONTROLLERS, RealWorld, UpperLayerMPC
 from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
-from vlmmpc.runstore import (KeyMaker, RunStoreError, _json_default, _safe, check_same_experiment,  # noqa: F401
+from vlmmpc.runstore import (KeyMaker, RunStoreError, check_same_experiment,  # noqa: F401 - the CLI's import
                              read_result, remove_partial_files, result_paths, write_manifest, write_result)
 from vlmmpc.sim import SimConfig, SimResult
 from vlmmpc.sim.agents import IDMParams
@@ -908,7 +908,7 @@ def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> p
     rows = []
     for sc in man["scenes"]:
         for key in man["controllers"]:
-            p = out / "results" / f"{_safe(sc['name'])}__{_safe(key)}.json"
+            p = result_paths(out, sc["name"], key)[1]
             if p.is_file():
                 fix = f"re-run `vlmmpc run --config <its config> --out {out}`, which recomputes that result only"
                 row = read_json(p, fix=fix)

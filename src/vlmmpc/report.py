@@ -317,8 +317,6 @@ def headline_lines(df, out: Path, manifest: dict) -> list[str]:
     return lines + [""] if lines else []
 
 
-
-
 def cell_code(rain: bool, night: bool, intersection: bool) -> str:
     """A cell written one way everywhere: ``rni`` with ``-`` for an unset tag (``---`` … ``rni``)."""
     return ("r" if rain else "-") + ("n" if night else "-") + ("i" if intersection else "-")

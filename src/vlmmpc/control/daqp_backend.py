@@ -187,8 +187,6 @@ class DaqpMPC:
         ns, nz, nq = self.n_slack, self.nz, self.nq
         iu = slice(ns, nz)  # u in z
         cx, cl, c1 = slice(0, 3), slice(4, 4 + n), nq - 1  # columns of q
-        Ge = Gs + hd * Gv
-        Pe = Ps + hd * Pv
         # general rows: A z ∈ [b_l, b_u], b = Bq q + bc (infinite sides in bc only)
         rows_A, rows_l, rows_u, lc, uc = [], [], [], [], []
 
@@ -232,6 +230,8 @@ class DaqpMPC:
             else:
                 add(-(Gs + T * Gv), (k, 1.0))
         if self.one_sided:  # Δx_k + σ_k ≥ 0  ⇔  −G_e u + σ_k ≥ −c_e
+            Ge = Gs + hd * Gv
+            Pe = Ps + hd * Pv
             sig = slice(self.n_eps, ns)
             if has_obs:
                 add(-Ge, (sig, eye), lq=qmap(x0=Pe, lim=-1.0), lconst=cfg.front_offset + cfg.d0)

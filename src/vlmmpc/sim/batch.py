@@ -34,6 +34,7 @@ from vlmmpc.control.daqp_backend import DaqpMPC, WarmQP
 from vlmmpc.control.mpc import MPCConfig
 from vlmmpc.control.plant import discretize
 from vlmmpc.interrupts import check_stop
+from vlmmpc.sim.loop import _grid
 from vlmmpc.sim.obstacles import LOOK_AHEAD_MARGIN, SceneTracks, _step_times, _view
 from vlmmpc.types import DrivingParams, Scene
 
@@ -92,8 +93,9 @@ class _KeyframeBound:
         span = grid[np.minimum(i + 1, n - 1)] - grid[i]
         self.lo, self.w = i, (spec.t - grid[i]) / np.where(span > 0, span, 1.0)
 
-    def step(self, k: int, out: np.ndarray, live: np.ndarray) -> np.ndarray | None:
-        """Runs (mask) whose bound passed their target once the states of step ``k`` are in."""
+    def step(self, k: int, out: np.ndarray) -> np.ndarray | None:
+        """Runs (mask) whose bound passed their target once the states of step ``k`` are in
+        (runs already stopped excluded)."""
         js = self.at_step.get(k)
         if js is None:
             return None
@@ -106,7 +108,7 @@ class _KeyframeBound:
             self.ss_s += es * es
             self.ss_v += ev * ev
         bound = sp.w_s * np.sqrt(self.ss_s / self.K) + sp.w_v * np.sqrt(self.ss_v / self.K)
-        over = live & (bound > self.limit)
+        over = np.isnan(self.bound) & (bound > self.limit)
         if over.any():
             self.bound[over] = bound[over]
             return over
@@ -115,9 +117,9 @@ class _KeyframeBound:
 
 class _Run:
     """One replay's solver state: its θ's two QPs (with / without an obstacle), warm start and
-    the MPCBank fallback state (last plan, its age, failures)."""
+    the MPCBank fallback state (last plan, its age)."""
 
-    __slots__ = ("N", "parts", "keys", "qp", "ns", "plan", "plan_age", "failures", "done")
+    __slots__ = ("N", "parts", "keys", "qp", "ns", "plan", "plan_age", "done")
 
     def __init__(self, theta: DrivingParams, mpc: DaqpMPC):
         self.N = theta.N
@@ -128,7 +130,6 @@ class _Run:
         self.ns = mpc.n_slack
         self.plan: np.ndarray | None = None
         self.plan_age = 0
-        self.failures = 0
         self.done = False  # stopped early (KeyframeLoss)
 
 
@@ -173,8 +174,6 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
     ``tracks``: the scene's tracks on that grid, reused across calls. ``early_stop``: stop each
     run once its keyframe loss is surely above its target (:class:`KeyframeLoss`); the states of
     a stopped run are NaN from the step after its stop."""
-    from vlmmpc.sim.loop import _grid
-
     why = batch_supported(mpc, cfg)
     if why:
         raise ValueError(f"simulate_states_batch: {why}; use vlmmpc.sim.simulate")
@@ -221,19 +220,17 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
     u = np.zeros(P)
     inf = math.inf
     bound = _KeyframeBound(early_stop, grid, order) if early_stop is not None else None
-    live = np.ones(P, dtype=bool)
-    stopped_at: dict[int, int] = {}
+    stopped_at: dict[int, int] = {}  # run -> the step at which it stopped
     for k, t in enumerate(grid.tolist()):
         check_stop()
         out[:, k] = x
         if bound is not None:
-            over = bound.step(k, out, live)
+            over = bound.step(k, out)
             if over is not None:
-                live &= ~over
                 for p in np.flatnonzero(over).tolist():
                     runs[p].done = True
                     stopped_at[p] = k
-                if not live.any():
+                if len(stopped_at) == P:
                     break
         front = x[:, 0] + front_offset
         limit = np.full((P, n_max), inf)
@@ -266,8 +263,7 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
                         cand[rows, i] = np.any(np.abs(fut) - tracks.half_perp[i, k] < chw, axis=1)
                     else:
                         cand[rows, i] = False
-            sel_any = cand.any(axis=1)
-            if sel_any.any():
+            if cand.any():
                 speed = np.where(crossing_k, 0.0, np.maximum(tracks.v[:, k], 0.0))
                 pred = rear[:, None] + speed[:, None] * kdt[None, :]  # (n_obj, n_max)
                 limit = np.where(cand[:, :, None], pred[None], inf).min(axis=1)
@@ -303,7 +299,6 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
                 if z is not None:
                     r.qp.model = None  # as DaqpMPC.solve: the next solve starts from scratch
                 # MPCBank.control's fallbacks
-                r.failures += 1
                 r.plan_age += 1
                 if r.plan is not None and r.plan_age < len(r.plan):
                     u[p] = float(r.plan[r.plan_age])
