@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import pickle
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -237,6 +238,10 @@ def test_fixed_prefix_is_evaluated_once_and_restored_at_every_scene(smollm2):
     ask(scenes["b"][0])
     n_prefix = smollm2.last_timings["cache_n"]
     assert n_prefix > 100  # the system prompt and the chain-of-thought steps, not re-evaluated
+    # the saved prefix lies inside the client's own temp folder (removed with it), not beside it
+    slot_dir = Path(smollm2._slot_dir.name)
+    assert [f.name for f in slot_dir.iterdir()] == [f"base-{k}.bin" for k in smollm2._bases if smollm2._bases[k]]
+    assert not list(slot_dir.parent.glob(slot_dir.name + "?*"))
 
 
 def test_embedded_timeout_and_errors(smollm2):

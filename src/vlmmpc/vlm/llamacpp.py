@@ -42,6 +42,7 @@ import base64
 import hashlib
 import importlib.util
 import json
+import os
 import tempfile
 import threading
 import time
@@ -161,7 +162,10 @@ class LlamaCppClient:
             p.model_alias = {alias}
         if self._slot_dir is None:
             self._slot_dir = tempfile.TemporaryDirectory(prefix="vlmmpc-slots-")
-        p.slot_save_path = self._slot_dir.name  # llama.cpp answers slot actions (erase) only with one
+        # llama.cpp answers slot actions (erase) only with a save path, and joins it to a file name
+        # without a separator: without the trailing one, the saved prefixes (≈ 15 MB each) landed
+        # beside the folder, in the system temp dir, and were never removed
+        p.slot_save_path = os.path.join(self._slot_dir.name, "")
         return p
 
     def _load(self):
