@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from test_contacts import EGO, QP, SLOW, car, straight_scene
+from test_contacts import EGO, QP, car, straight_scene
 from vlmmpc.sim import SimConfig, simulate
 from vlmmpc.sim.agents import lane_vehicles
 from vlmmpc.sim.obstacles import SceneTracks

@@ -9,7 +9,6 @@ import copy
 import json
 import shutil
 import warnings
-from pathlib import Path
 
 import pytest
 

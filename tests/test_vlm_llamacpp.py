@@ -13,7 +13,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from vlmmpc.experiment import RunConfig, UpperLayerFactory, VLMSection, build_controllers
+from vlmmpc.experiment import RunConfig, UpperLayerFactory
 from vlmmpc.vlm import llamacpp as L
 from vlmmpc.vlm.base import THETA_SCHEMA, VLMConfigError, VLMRequest, VLMTimeout, theta_schema
 
