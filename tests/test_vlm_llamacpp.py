@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import pickle
 from pathlib import Path
 from types import SimpleNamespace
@@ -260,3 +261,47 @@ def test_embedded_timeout_and_errors(smollm2):
             smollm2.complete(VLMRequest(system="s", user="u", image=__file__, max_tokens=8))
         finally:
             smollm2.supports_images = False
+
+
+def test_stale_slot_folders_of_dead_processes_are_removed(tmp_path):
+    """A killed worker cannot remove its slot folder (≈ 15 MB per saved prefix): the next
+    client removes folders whose process is gone, and the saved prefixes that versions before
+    the fix left beside their folder — nothing of a live process."""
+    import subprocess
+    import sys
+
+    if os.name != "posix":
+        pytest.skip("the clean-up runs on POSIX only")
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(done.stdout)  # exited: its pid is free (reused only after the pid space wraps)
+    pre = L.SLOT_PREFIX
+
+    def folder(name):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "base-x.bin").write_bytes(b"kv")
+        return d
+
+    stale = folder(f"{pre}{dead}-ab_12")
+    mine = folder(f"{pre}{os.getpid()}-cd34")
+    parent = folder(f"{pre}{os.getppid()}-ef56")
+    old_style = folder(f"{pre}k7xyq2dl")  # an old folder (no pid): left alone
+    orphan = tmp_path / f"{pre}07cr_lk4base-4fc5.bin"  # an old leak whose folder is gone
+    orphan2 = tmp_path / f"{pre}vx3kd746base.bin"  # an older name of the same leak
+    kept = tmp_path / f"{pre}k7xyq2dlbase-4fc5.bin"  # its folder still exists: maybe in use
+    other = tmp_path / "unrelated-base-1.bin"
+    for f in (orphan, orphan2, kept, other):
+        f.write_bytes(b"kv")
+    removed = L.remove_stale_slot_folders(tmp_path)
+    assert sorted(removed) == sorted([stale, orphan, orphan2])
+    assert not stale.exists() and not orphan.exists() and not orphan2.exists()
+    assert all(p.exists() for p in (mine, parent, old_style, kept, other))
+    assert L.remove_stale_slot_folders(tmp_path) == []  # idempotent
+
+
+def test_the_slot_folder_is_named_with_the_pid():
+    d = L.slot_folder()
+    try:
+        assert Path(d.name).name.startswith(f"{L.SLOT_PREFIX}{os.getpid()}-")
+    finally:
+        d.cleanup()

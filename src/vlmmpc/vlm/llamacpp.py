@@ -43,6 +43,7 @@ import hashlib
 import importlib.util
 import json
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -70,6 +71,54 @@ def default_threads(workers: int | None = 1) -> int:
     """llama.cpp threads for one of ``workers`` processes sharing this machine: the cores
     divided among them, at least 1."""
     return max(1, available_cpus() // max(1, int(workers or 1)))
+
+
+SLOT_PREFIX = "vlmmpc-slots-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # e.g. another user's process: alive
+        return True
+    return True
+
+
+def remove_stale_slot_folders(root: str | Path | None = None) -> list[Path]:
+    """Remove what killed processes left in the temp dir ``root``: their slot folders
+    (``vlmmpc-slots-<pid>-*``, each with ≈ 15 MB per saved prefix; a folder is removed with its
+    process only when that process exits normally) and the saved prefixes that versions before
+    4414207 wrote beside their folder (``vlmmpc-slots-XXXXXXXXbase*.bin``, stale once that folder is
+    gone). POSIX only (elsewhere nothing is removed). Returns what was removed."""
+    if os.name != "posix":
+        return []
+    root = Path(root or tempfile.gettempdir())
+    removed = []
+    for d in root.glob(SLOT_PREFIX + "*"):
+        rest = d.name[len(SLOT_PREFIX):]
+        pid, sep, _ = rest.partition("-")
+        if d.is_dir() and sep and pid.isdigit():
+            if int(pid) != os.getpid() and not _pid_alive(int(pid)):
+                shutil.rmtree(d, ignore_errors=True)
+                removed.append(d)
+        elif d.is_file() and rest[8:].startswith("base") and d.suffix == ".bin":  # 8: tempfile's random part
+            folder = root / (SLOT_PREFIX + rest[:8])
+            if not folder.exists():
+                d.unlink(missing_ok=True)
+                removed.append(d)
+    return removed
+
+
+def slot_folder() -> tempfile.TemporaryDirectory:
+    """A fresh temp folder for this process's saved slots (named with its pid, so a later
+    process can tell a dead owner's folder from a live one); first removes stale ones."""
+    try:
+        remove_stale_slot_folders()
+    except OSError:  # a temp dir that cannot be listed: nothing to clean up
+        pass
+    return tempfile.TemporaryDirectory(prefix=f"{SLOT_PREFIX}{os.getpid()}-")
 
 
 def _import_xllamacpp():
@@ -161,7 +210,7 @@ class LlamaCppClient:
         if alias:
             p.model_alias = {alias}
         if self._slot_dir is None:
-            self._slot_dir = tempfile.TemporaryDirectory(prefix="vlmmpc-slots-")
+            self._slot_dir = slot_folder()
         # llama.cpp answers slot actions (erase) only with a save path, and joins it to a file name
         # without a separator: without the trailing one, the saved prefixes (≈ 15 MB each) landed
         # beside the folder, in the system temp dir, and were never removed
