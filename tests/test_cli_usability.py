@@ -60,3 +60,29 @@ def test_run_dataroot(small_synth, tmp_path):
     man = json.loads((tmp_path / "manifest.json").read_text())
     assert man["config"]["scenes"]["dataroot"] == str(small_synth.resolve()) and man["config"]["scenes"]["source"] == "synthetic"
     assert [s["name"] for s in man["scenes"]] == [name]
+
+
+def test_progress_in_a_log_file_is_printed_as_lines(monkeypatch):
+    """Without a terminal (nohup, a batch job) rich would draw the bar once at the end: the
+    CLI prints a line per task at its start, then at most every 30 s, and its final state."""
+    import io
+
+    from rich.console import Console
+
+    from vlmmpc import cli
+
+    buf = io.StringIO()
+    monkeypatch.setattr(cli, "console", Console(file=buf, width=200))
+    assert isinstance(cli._progress(), cli._LogProgress)  # a StringIO is not a terminal
+    now = [0.0]
+    with cli._LogProgress(every_s=30.0, clock=lambda: now[0]) as prog:
+        task = prog.add_task("scene × controller", total=10, item="")
+        prog.reset(task, total=10, completed=4, item="")  # a resumed run: 4 results already there
+        for i in range(5, 9):
+            now[0] += 10.0
+            prog.update(task, completed=i, item=f"scene-{i}")
+    lines = buf.getvalue().splitlines()
+    # at t=0 (the start), t=30 (throttled: 10 and 20 s are skipped), and the final state at exit
+    assert lines == ["scene × controller: 4/10 — 0 s",
+                     "scene × controller: 7/10 scene-7 — 30 s, ≈ 30 s left",
+                     "scene × controller: 8/10 scene-8 — 40 s, ≈ 20 s left"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Optional
@@ -76,7 +77,69 @@ def _fail(msg: str) -> None:
     raise typer.Exit(code=2)
 
 
-def _progress() -> Progress:
+class _LogProgress:
+    """The progress of long work when stderr is not a terminal (a log file, nohup, a batch
+    job), where rich draws its bar only once, at the end: a line per task when it starts, then
+    at most every ``every_s`` seconds, and its final state (done/total, the current item,
+    elapsed time and the time left at this run's rate)."""
+
+    def __init__(self, every_s: float = 30.0, clock=time.monotonic):
+        self.every_s, self._clock = float(every_s), clock
+        self._tasks: list[dict] = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for t in self._tasks:
+            self._line(t, force=True)
+
+    def add_task(self, description: str, total=None, item: str = "", **_) -> int:
+        now = self._clock()
+        self._tasks.append({"desc": description, "total": total, "done": 0, "item": item, "t0": now,
+                            "base": 0, "last": None, "shown": None})
+        return len(self._tasks) - 1
+
+    def update(self, task: int, *, total=None, completed=None, item=None, advance=None, **_) -> None:
+        t = self._tasks[task]
+        if total is not None:
+            t["total"] = total
+        if completed is not None:
+            t["done"] = completed
+        if advance:
+            t["done"] += advance
+        if item is not None:
+            t["item"] = item
+        self._line(t)
+
+    def reset(self, task: int, *, total=None, completed: int = 0, item=None, **_) -> None:
+        """Restart the task's clock at ``completed`` (a resumed run: the time left is timed on
+        this run's work only)."""
+        t = self._tasks[task]
+        t.update(t0=self._clock(), base=completed)
+        self.update(task, total=total, completed=completed, item=item)
+
+    def _line(self, t: dict, force: bool = False) -> None:
+        now = self._clock()
+        state = (t["done"], t["total"])
+        if state == t["shown"] or not (force or t["last"] is None or now - t["last"] >= self.every_s):
+            return
+        el = now - t["t0"]
+        msg = f"{t['desc']}: {t['done']}" + (f"/{t['total']}" if t["total"] else "")
+        if t["item"]:
+            msg += f" {t['item']}"
+        msg += f" — {el:.0f} s"
+        rate = (t["done"] - t["base"]) / el if el > 0 else 0.0
+        if t["total"] and rate > 0 and t["done"] < t["total"]:
+            msg += f", ≈ {(t['total'] - t['done']) / rate:.0f} s left"
+        console.print(msg, highlight=False, markup=False, soft_wrap=True)
+        t["last"], t["shown"] = now, state
+
+
+def _progress():
+    """A rich progress bar on a terminal; plain lines every 30 s otherwise (:class:`_LogProgress`)."""
+    if not console.is_terminal:
+        return _LogProgress()
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TextColumn("{task.fields[item]}"), TimeRemainingColumn(), console=console,
                     transient=False)
