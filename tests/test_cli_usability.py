@@ -81,8 +81,13 @@ def test_progress_in_a_log_file_is_printed_as_lines(monkeypatch):
         for i in range(5, 9):
             now[0] += 10.0
             prog.update(task, completed=i, item=f"scene-{i}")
+        other = prog.add_task("loading scenes", total=2, item="")
+        prog.update(other, completed=2)  # done: a line at once, timed then (not at exit)
+        now[0] += 100.0
     lines = buf.getvalue().splitlines()
-    # at t=0 (the start), t=30 (throttled: 10 and 20 s are skipped), and the final state at exit
+    # at t=0 (the start), t=30 (throttled: 10 and 20 s are skipped), a finished task at once,
+    # and the final state of the unfinished one at exit
     assert lines == ["scene × controller: 4/10 — 0 s",
                      "scene × controller: 7/10 scene-7 — 30 s, ≈ 30 s left",
-                     "scene × controller: 8/10 scene-8 — 40 s, ≈ 20 s left"]
+                     "loading scenes: 2/2 — 0 s",
+                     "scene × controller: 8/10 scene-8 — 140 s, ≈ 70 s left"]

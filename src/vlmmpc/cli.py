@@ -122,7 +122,8 @@ class _LogProgress:
     def _line(self, t: dict, force: bool = False) -> None:
         now = self._clock()
         state = (t["done"], t["total"])
-        if state == t["shown"] or not (force or t["last"] is None or now - t["last"] >= self.every_s):
+        finished = bool(t["total"]) and t["done"] >= t["total"]  # a line as soon as it is done
+        if state == t["shown"] or not (force or finished or t["last"] is None or now - t["last"] >= self.every_s):
             return
         el = now - t["t0"]
         msg = f"{t['desc']}: {t['done']}" + (f"/{t['total']}" if t["total"] else "")

@@ -48,6 +48,7 @@ import tempfile
 import threading
 import time
 import urllib.request
+import weakref
 from pathlib import Path
 
 from vlmmpc.procs import available_cpus
@@ -111,14 +112,27 @@ def remove_stale_slot_folders(root: str | Path | None = None) -> list[Path]:
     return removed
 
 
-def slot_folder() -> tempfile.TemporaryDirectory:
+class SlotFolder:
+    """A temp folder removed with this object (or at exit): ``name``, ``cleanup()`` — as
+    ``tempfile.TemporaryDirectory``, without its ResourceWarning when collected (which the CLI
+    would print as a warning)."""
+
+    def __init__(self, prefix: str):
+        self.name = tempfile.mkdtemp(prefix=prefix)
+        self._finalizer = weakref.finalize(self, shutil.rmtree, self.name, True)
+
+    def cleanup(self) -> None:
+        self._finalizer()
+
+
+def slot_folder() -> SlotFolder:
     """A fresh temp folder for this process's saved slots (named with its pid, so a later
     process can tell a dead owner's folder from a live one); first removes stale ones."""
     try:
         remove_stale_slot_folders()
     except OSError:  # a temp dir that cannot be listed: nothing to clean up
         pass
-    return tempfile.TemporaryDirectory(prefix=f"{SLOT_PREFIX}{os.getpid()}-")
+    return SlotFolder(prefix=f"{SLOT_PREFIX}{os.getpid()}-")
 
 
 def _import_xllamacpp():
@@ -161,7 +175,7 @@ class LlamaCppClient:
         self.n_threads = int(n_threads) if n_threads else default_threads(1)
         self.prefix_reuse, self.timeout_s = bool(prefix_reuse), float(timeout_s)
         self._server = None
-        self._slot_dir: tempfile.TemporaryDirectory | None = None
+        self._slot_dir: SlotFolder | None = None
         self._busy: threading.Thread | None = None  # a call abandoned at its timeout, still running
         self._lock = threading.Lock()
         self._bases: dict[str, str | None] = {}  # fixed-prefix key -> saved slot file (in _slot_dir); None: no base
