@@ -114,15 +114,16 @@ def embedded_latency(cfg, prompts, n_warm: int, threads: int | None = None, pref
     t0 = time.perf_counter()
     first = client.complete(reqs[0])
     first_wall = time.perf_counter() - t0
-    warm, toks, ptoks = [], [], []
+    warm, toks, ptoks, timings = [], [], [], []
     for r in (reqs * (1 + n_warm // max(len(reqs), 1)))[1:n_warm + 1]:
         resp = client.complete(r)
         warm.append(resp.latency_s)
         toks.append(resp.completion_tokens or 0)
         ptoks.append(resp.prompt_tokens or 0)
+        timings.append(dict(client.last_timings))
     return {"model": client.model, "first_call_s": first_wall, "first_call_tokens": first.completion_tokens,
             "warm_s": warm, "completion_tokens": toks, "prompt_tokens": ptoks, "threads": client.n_threads,
-            "prefix_reuse": client.prefix_reuse}
+            "prefix_reuse": client.prefix_reuse, "timings": timings}
 
 
 def cached_rerun(cfg, scenes, out: Path) -> dict:
@@ -236,6 +237,13 @@ def main() -> None:
               f"p95 {np.percentile(w, 95):.2f} s (n={len(w)}); prompt {statistics.median(r['prompt_tokens']):.0f} "
               f"tokens, answer {statistics.median(r['completion_tokens']):.0f} tokens, "
               f"{sum(r['completion_tokens']) / sum(w):.1f} answer tokens/s")
+        tm = [t for t in r["timings"] if t.get("predicted_ms")]
+        if tm:  # llama.cpp's own split of a call: the prompt tail it evaluated, the answer it wrote
+            med = lambda k: statistics.median(t.get(k, 0) for t in tm)  # noqa: E731
+            print(f"   llama.cpp timings (median)             prompt: {med('cache_n'):.0f} tokens reused, "
+                  f"{med('prompt_n'):.0f} evaluated in {med('prompt_ms') / 1e3:.2f} s "
+                  f"({med('prompt_per_second'):.0f} tokens/s); answer: {med('predicted_n'):.0f} tokens in "
+                  f"{med('predicted_ms') / 1e3:.2f} s ({med('predicted_per_second'):.0f} tokens/s)")
     if "rerun" not in args.skip:
         with tempfile.TemporaryDirectory(prefix="vlmmpc-bench-") as d:
             r = cached_rerun(cfg, scenes, Path(d))
