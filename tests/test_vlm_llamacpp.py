@@ -305,3 +305,66 @@ def test_the_slot_folder_is_named_with_the_pid():
         assert Path(d.name).name.startswith(f"{L.SLOT_PREFIX}{os.getpid()}-")
     finally:
         d.cleanup()
+
+
+# ---------------------------------------------------------------------------------------------
+# answer_decoding: fill_in
+# ---------------------------------------------------------------------------------------------
+
+
+def test_fill_in_skeleton_applies_to_theta_answers_only():
+    from vlmmpc.policies import plan_schema
+
+    fields = L.fill_in_fields(theta_schema(20.0, reasoning=False))
+    assert [f[2] for f in fields] == ["N", "Q", "R", "Q_h", "v_d", "h_d"]
+    skeleton = "".join(before + "{}" + sep for before, sep, _k, _s in fields)
+    assert skeleton == '{"N": {}, "Q": {}, "R": {}, "Q_h": {}, "v_d": {}, "h_d": {}}'
+    assert fields[0][3] == {"type": "integer", "minimum": 5, "maximum": 30}
+    # a string (its commas would end the value), a list, a free object: the grammar path
+    assert L.fill_in_fields(theta_schema(20.0, reasoning=True)) is None
+    assert L.fill_in_fields(plan_schema(reasoning=False)) is None
+    assert L.fill_in_fields({"type": "object", "properties": {"N": {"type": "integer"}}}) is None  # extra keys allowed
+    assert L.fill_in_fields(None) is None
+    g = L.fill_in_grammar({"type": "number", "minimum": 0}, ",")
+    assert g.startswith("%llguidance") and 'start: val ","' in g and '"minimum": 0' in g
+
+
+def test_fill_in_is_a_config_choice_keyed_apart_in_the_cache(gguf, tmp_path):
+    from pydantic import ValidationError
+
+    from vlmmpc.experiment import VLMSection
+    from vlmmpc.vlm.cache import CachedClient, ResponseCache
+
+    with pytest.raises(VLMConfigError, match="answer_decoding"):
+        L.LlamaCppClient(gguf, answer_decoding="fast")
+    with pytest.raises(ValidationError, match="llama.cpp backend only"):
+        VLMSection(backend="openai", answer_decoding="fill_in")
+    cache = ResponseCache(tmp_path / "r.sqlite")
+    g, f = (CachedClient(L.LlamaCppClient(gguf, answer_decoding=d, n_threads=1), cache) for d in ("grammar", "fill_in"))
+    assert g.key(REQ) != f.key(REQ)
+    assert pickle.loads(pickle.dumps(L.LlamaCppClient(gguf, answer_decoding="fill_in"))).answer_decoding == "fill_in"
+
+
+def test_fill_in_answers_follow_the_schema_and_count_their_tokens():
+    _smollm2()
+    schema = theta_schema(20.0, reasoning=False)
+    req = VLMRequest(system=REQ.system, user=REQ.user, json_schema=schema, max_tokens=64)
+    c = L.LlamaCppClient(n_threads=1, n_ctx=2048, answer_decoding="fill_in")
+    r1, r2 = c.complete(req), c.complete(req)
+    assert r1.text == r2.text and r1.finish_reason == "stop"
+    theta = json.loads(r1.text)
+    assert list(theta) == ["N", "Q", "R", "Q_h", "v_d", "h_d"] and isinstance(theta["N"], int)
+    assert 5 <= theta["N"] <= 30 and 0 <= theta["v_d"] <= 20 and 0.5 <= theta["h_d"] <= 5  # llguidance's bounds
+    t = c.last_timings
+    assert t["fill_in_decoded_n"] >= 6 and t["fill_in_forced_n"] > 0
+    assert r1.completion_tokens == t["fill_in_decoded_n"] + t["fill_in_forced_n"] == t["predicted_n"]
+    assert t["cache_n"] > 0  # the second call reused the first one's prompt
+    # a schema it does not apply to goes through the grammar, and the budget is respected
+    plan = c.complete(VLMRequest(system="s", user="Give s as a list of 6 numbers.",
+                                 json_schema={"type": "object", "properties": {"s": {"type": "array", "items": {"type": "number"}}},
+                                              "required": ["s"]}, max_tokens=40))
+    assert plan.text.lstrip().startswith("{") and "fill_in_decoded_n" not in c.last_timings
+    short = c.complete(VLMRequest(system=REQ.system, user=REQ.user, json_schema=schema, max_tokens=16))
+    assert short.finish_reason == "length" and short.completion_tokens <= 16 + 8  # + the last key's skeleton
+    with pytest.raises(ValueError):
+        json.loads(short.text)  # cut short: the policy re-asks or keeps the θ in force

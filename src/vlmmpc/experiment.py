@@ -141,7 +141,10 @@ class VLMSection(_Model):
     small models, which ramble in it to ``max_tokens``). ``cache``: SQLite response cache (``default`` = under $VLMMPC_CACHE or
     ~/.cache/vlmmpc; ``none`` to disable). llamacpp only: ``mmproj`` (a vision GGUF's projector:
     the image is sent only then), ``threads`` (default: the cores divided among the executor's
-    workers), ``prefix_reuse`` (llama.cpp's ``cache_prompt``) over ``slots`` slots.
+    workers), ``prefix_reuse`` (llama.cpp's ``cache_prompt``) over ``slots`` slots,
+    ``answer_decoding`` (``grammar``: the whole answer decoded under the JSON grammar;
+    ``fill_in``: the JSON skeleton written by the client, only the values decoded — faster, and
+    answers may differ: :mod:`vlmmpc.vlm.llamacpp`).
     ``fixed_latency_s``: this model's response time under ``sim.latency: fixed`` (default
     ``sim.fixed_latency``)."""
 
@@ -165,6 +168,7 @@ class VLMSection(_Model):
     threads: int | None = Field(None, ge=1)
     prefix_reuse: bool = True
     slots: int = Field(2, ge=1)
+    answer_decoding: Literal["grammar", "fill_in"] = "grammar"
     fixed_latency_s: float | None = Field(None, ge=0)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
@@ -172,6 +176,13 @@ class VLMSection(_Model):
     attention: bool = False
     attention_relative: bool = False  # also the generic prompt's attention ("relative attention")
     attention_dir: str = Field("default", json_schema_extra={"path_except": ["default"]})  # default: next to the cache
+
+    @model_validator(mode="after")
+    def _fill_in_needs_llamacpp(self) -> "VLMSection":
+        if self.answer_decoding == "fill_in" and self.backend != "llamacpp":
+            raise ValueError(f"vlm.answer_decoding: fill_in is done by the embedded llama.cpp backend only, not "
+                             f"{self.backend}; set answer_decoding: grammar (the default) or vlm.backend: llamacpp")
+        return self
 
     @model_validator(mode="after")
     def _attention_needs_hf(self) -> "VLMSection":
@@ -451,7 +462,7 @@ def make_client(v: VLMSection):
 
         client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed, mmproj=v.mmproj,
                                 n_threads=v.threads, prefix_reuse=v.prefix_reuse,
-                                slots=v.slots, timeout_s=v.timeout_s)
+                                slots=v.slots, timeout_s=v.timeout_s, answer_decoding=v.answer_decoding)
     elif v.backend == "openai":
         from vlmmpc.vlm.openai_compat import OpenAICompatClient
 

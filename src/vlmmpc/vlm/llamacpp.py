@@ -27,6 +27,17 @@ like every other backend's.
   (llama.cpp's slot save) and restored into the slots at the first call of every scene, so a
   scene's first call evaluates only the rest — from the same state whatever ran before. That
   one-off evaluation is a warm-up: it counts neither in a call's latency nor in its timeout.
+- **Answer decoding** (``answer_decoding``): ``grammar`` (the default) decodes the whole answer
+  token by token under the JSON-schema grammar. ``fill_in`` writes the JSON skeleton itself
+  (``{"N": ``, ``, "Q": ``, …, ``}``, the keys in schema order with canonical spacing) and has the
+  model decode only the values, one completion per key under that key's own schema followed by
+  its separator (llguidance); the skeleton's tokens are evaluated in one batch per key instead of
+  one decode step each (≈ 36 of an answer's ≈ 52 tokens). It applies to answers whose schema is an
+  object of required integer/number keys (the θ answer without ``reasoning``); other requests
+  (LLM-to-Action plans, a ``reasoning`` string, images) take the grammar path. The answers are
+  not always those of ``grammar`` (the skeleton is evaluated in batches, so near-ties can flip,
+  and the model cannot choose another layout): docs/upper-layer.md says what was measured, and
+  answers are cached apart.
 - **Images**: only with ``mmproj`` (a vision GGUF's projector file): ``supports_images`` is then
   true and the frame is sent as a data URL; without it the image is never sent (the call log
   says so).
@@ -75,6 +86,32 @@ def default_threads(workers: int | None = 1) -> int:
 
 
 SLOT_PREFIX = "vlmmpc-slots-"
+ANSWER_DECODINGS = ("grammar", "fill_in")
+
+
+def fill_in_fields(schema: dict | None) -> list[tuple[str, str, str, dict]] | None:
+    """The skeleton of a ``fill_in`` answer: per key, the text written before its value (``{"N": ``,
+    `` "Q": ``…), the separator that ends the value (``,``; ``}`` for the last) and the key's
+    schema; ``None`` for a schema it does not apply to (not an object of required integer/number
+    keys in a fixed order, e.g. a plan's list or a ``reasoning`` string, whose commas would end
+    the value early)."""
+    if not isinstance(schema, dict) or schema.get("type") != "object" or schema.get("additionalProperties", True):
+        return None
+    props = schema.get("properties") or {}
+    keys = list(props)
+    if not keys or list(schema.get("required") or []) != keys:
+        return None
+    if any(not isinstance(props[k], dict) or props[k].get("type") not in ("integer", "number")
+           or set(props[k]) - {"type", "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum"} for k in keys):
+        return None
+    return [(("{" if i == 0 else " ") + json.dumps(k) + ": ", "}" if i == len(keys) - 1 else ",", k, props[k])
+            for i, k in enumerate(keys)]
+
+
+def fill_in_grammar(value_schema: dict, separator: str) -> str:
+    """An llguidance grammar: one JSON value of ``value_schema`` followed by ``separator``."""
+    return (f"%llguidance {{}}\nstart: val {json.dumps(separator)}\nval: %json "
+            f"{json.dumps(value_schema, sort_keys=True)}")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -151,7 +188,8 @@ class LlamaCppClient:
 
     def __init__(self, model_path: str | Path | None = None, *, n_ctx: int = 4096,
                  n_threads: int | None = None, seed: int = 0, mmproj: str | Path | None = None,
-                 prefix_reuse: bool = True, slots: int = 2, timeout_s: float = 60.0):
+                 prefix_reuse: bool = True, slots: int = 2, timeout_s: float = 60.0,
+                 answer_decoding: str = "grammar"):
         if model_path:
             self.model_path = Path(model_path).expanduser()
             if not self.model_path.is_file():
@@ -166,6 +204,9 @@ class LlamaCppClient:
             raise VLMConfigError(f"vlm.threads must be >= 1, got {n_threads}")
         if slots < 1:
             raise VLMConfigError(f"vlm.slots must be >= 1, got {slots}")
+        if answer_decoding not in ANSWER_DECODINGS:
+            raise VLMConfigError(f"vlm.answer_decoding must be one of {', '.join(ANSWER_DECODINGS)}, got {answer_decoding!r}")
+        self.answer_decoding = answer_decoding
         self.supports_images = self.mmproj is not None
         # the backend name keys the response cache: answers given with a reused prefix are stored
         # apart from answers to the prompt evaluated whole (they may differ; see docs/upper-layer.md)
@@ -187,9 +228,10 @@ class LlamaCppClient:
     def cache_identity(self) -> str:
         """What besides the model and the request decides an answer here (part of the response
         cache key): the thread count (llama.cpp's kernels split sums by thread), the projector,
-        and with prefix reuse the scheme that evaluates the fixed prefix once."""
+        with prefix reuse the scheme that evaluates the fixed prefix once, and the answer decoding."""
         mm = self.mmproj.name if self.mmproj is not None else ""
-        return f"embedded;threads={self.n_threads};mmproj={mm}" + (";prefix=fixed-base" if self.prefix_reuse else "")
+        return (f"embedded;threads={self.n_threads};mmproj={mm}" + (";prefix=fixed-base" if self.prefix_reuse else "")
+                + (";decoding=fill_in" if self.answer_decoding == "fill_in" else ""))
 
     def __getstate__(self):  # picklable for process workers: the model is loaded where it runs
         state = dict(self.__dict__)
@@ -234,6 +276,9 @@ class LlamaCppClient:
     def _load(self):
         if self._server is None:
             x = _import_xllamacpp()
+            if self.answer_decoding == "fill_in" and not str(x.json_schema_to_grammar({"type": "integer"})).startswith("%llguidance"):
+                raise VLMConfigError("vlm.answer_decoding: fill_in needs an xllamacpp build with llguidance "
+                                     "(its json_schema_to_grammar returns GBNF here); set answer_decoding: grammar")
             try:
                 self._server = x.Server(self.params())
             except Exception as exc:  # a file that is not a GGUF model, an mmproj that does not fit
@@ -312,6 +357,54 @@ class LlamaCppClient:
                                        "json_schema": {"name": "answer", "schema": request.json_schema}}
         return body
 
+    def _fill_in(self, server, request: VLMRequest, fields, timeout_s: float, t0: float) -> dict:
+        """``answer_decoding: fill_in`` (module notes): the skeleton written here, each value decoded
+        by the model under its key's schema, stopped at its separator. Returns a chat-completion
+        shaped dict (``timings`` summed over the completions: the skeleton's tokens count as
+        answer tokens; ``fill_in_decoded_n`` of them were decoded, ``fill_in_forced_n`` written)."""
+        msgs = [{"role": "system", "content": request.system}, {"role": "user", "content": request.user}]
+        prompt = self._post("/apply-template", {"messages": msgs}).get("prompt", "")
+        answer, finish = "", "stop"
+        first: dict = {}
+        decoded = forced = 0
+        pred_ms = 0.0
+        for i, (before, sep, _key, value_schema) in enumerate(fields):
+            answer += before
+            left_ms = int(1000 * (timeout_s - (time.perf_counter() - t0)))
+            budget = request.max_tokens - decoded - forced  # max_tokens counts the skeleton's tokens too
+            if left_ms <= 0 or budget <= 0:
+                finish = "length"
+                break
+            r = server.handle_completions({
+                "prompt": prompt + answer, "grammar": fill_in_grammar(value_schema, sep), "stop": [sep],
+                "n_predict": min(budget, 32), "temperature": request.temperature, "seed": request.seed,
+                # within a call the skeleton so far is always reused; across calls as configured
+                "cache_prompt": self.prefix_reuse or i > 0, "t_max_predict_ms": left_ms})
+            if not isinstance(r, dict) or "error" in r or not r.get("choices"):
+                return r if isinstance(r, dict) else {"error": r}
+            choice, tm = r["choices"][0], dict(r.get("timings") or {})
+            if i == 0:
+                first = {"usage": dict(r.get("usage") or {}), "timings": tm}
+            else:
+                forced += int(tm.get("prompt_n") or 0)
+                pred_ms += float(tm.get("prompt_ms") or 0.0)
+            decoded += int(tm.get("predicted_n") or 0)
+            pred_ms += float(tm.get("predicted_ms") or 0.0)
+            answer += choice.get("text") or ""
+            if choice.get("finish_reason") != "stop":  # the value did not end within its tokens
+                finish = choice.get("finish_reason") or "length"
+                break
+            answer += sep
+        ft = first.get("timings", {})
+        n_answer = decoded + forced
+        timings = {"cache_n": ft.get("cache_n"), "prompt_n": ft.get("prompt_n"), "prompt_ms": ft.get("prompt_ms"),
+                   "prompt_per_second": ft.get("prompt_per_second"), "predicted_n": n_answer, "predicted_ms": pred_ms,
+                   "predicted_per_second": 1000.0 * n_answer / pred_ms if pred_ms > 0 else None,
+                   "fill_in_decoded_n": decoded, "fill_in_forced_n": forced}
+        usage = {"prompt_tokens": first.get("usage", {}).get("prompt_tokens"), "completion_tokens": n_answer}
+        return {"choices": [{"message": {"content": answer}, "finish_reason": finish}], "usage": usage,
+                "timings": timings}
+
     def complete(self, request: VLMRequest) -> VLMResponse:
         timeout = float(request.timeout_s or self.timeout_s)
         t0 = time.perf_counter()
@@ -328,11 +421,14 @@ class LlamaCppClient:
                 t0 += time.perf_counter() - tp
             self._last_base = key
             body = self.body(request, timeout)
+            fields = (fill_in_fields(request.json_schema) if self.answer_decoding == "fill_in"
+                      and not (request.image is not None and self.supports_images) else None)
             out: dict = {}
 
             def run():
                 try:
-                    out["result"] = server.handle_chat_completions(body)
+                    out["result"] = (self._fill_in(server, request, fields, timeout, t0) if fields is not None
+                                     else server.handle_chat_completions(body))
                 except Exception as exc:  # noqa: BLE001 — re-raised below as a VLMError
                     out["error"] = exc
 
