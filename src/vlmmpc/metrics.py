@@ -181,15 +181,21 @@ def _overlaps(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray,
 
 def min_pet(t_ego: np.ndarray, front_s: np.ndarray,
             leaders: Iterable[tuple[np.ndarray, np.ndarray]], *, collided: bool = False,
-            step: float = PET_STEP) -> float:
+            contacts_known: bool = False, step: float = PET_STEP) -> float:
     """Scene PET: the minimum of :func:`pet_profile` over every followed leader segment, s.
 
     ``leaders`` yields ``(t_lead, rear_s)`` pairs of (K,) arrays — one per leader *segment*:
     a followed object's track restricted to the times it was followed (the same object
     followed twice gives two segments). The result is clamped at 0. It is 0 when
-    ``collided`` is true (any collision of the run, whatever it hit) and also when, within a
-    segment, the ego front bumper is at or beyond the leader's rear bumper at some common time
-    (a drive-through is never missed, even without the flag).
+    ``collided`` is true (an at-fault contact with a vehicle or road user).
+
+    ``contacts_known``: whether ``collided`` comes from a contact test of the boxes (the
+    simulator's, :mod:`vlmmpc.sim.contacts`). Then PET is 0 *only* on such a contact (SPEC §7):
+    where the bumpers overlap along the path without one — the ego reached a car it was not at
+    fault for (one that cut in against its side, one rolling back into it) — those points
+    (PET < 0) are left out, and the contact is counted in ``contacts_not_at_fault``. Without it
+    (plain arrays), the ego front bumper at or beyond a followed leader's rear bumper at some
+    common time is taken for the contact and gives 0 (a drive-through is never missed).
 
     Returns NaN — "no car-following" — when there is no leader segment or no segment overlaps
     the ego's path range (and there was no collision).
@@ -198,9 +204,11 @@ def min_pet(t_ego: np.ndarray, front_s: np.ndarray,
         return 0.0
     best = float("nan")
     for t_lead, rear_s in leaders:
-        if _overlaps(t_ego, front_s, t_lead, rear_s):
+        if not contacts_known and _overlaps(t_ego, front_s, t_lead, rear_s):
             return 0.0
         _, pet = pet_profile(t_ego, front_s, t_lead, rear_s, step=step)
+        if contacts_known:
+            pet = pet[pet >= 0.0]
         if len(pet):
             m = float(np.min(pet))
             best = m if np.isnan(best) else min(best, m)
@@ -524,8 +532,8 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
     ``max_abs_acc`` (m/s²), ``max_abs_jerk`` (m/s³), ``comfortable`` (bool, nuPlan bounds),
     ``collision`` (bool, an at-fault contact), ``collision_time`` (s, NaN exactly when there is
     no collision), ``collision_speed`` (m/s, likewise), ``progress`` (simulated over logged
-    distance). ``min_pet`` is 0 exactly when there is a collision, or when the ego front bumper
-    reached a followed leader's rear bumper (see :func:`min_pet`).
+    distance). ``min_pet`` is 0 exactly when there is a collision (without ``collision_at``: also
+    when the ego front bumper reached a followed leader's rear bumper; see :func:`min_pet`).
     """
     return {name: fn(data) for name, fn in METRICS.items()}
 
@@ -543,7 +551,7 @@ def _collided(data: RunMapping) -> bool:
 
 @register("min_pet")
 def _m_min_pet(d: RunMapping) -> float:
-    return min_pet(d["t"], d["front_s"], d["leaders"], collided=_collided(d))
+    return min_pet(d["t"], d["front_s"], d["leaders"], collided=_collided(d), contacts_known="collision_at" in d)
 
 
 @register("min_headway")

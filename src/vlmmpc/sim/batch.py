@@ -211,7 +211,8 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
     look_min, brake, tau = float(cfg.look_ahead), max(abs(mpc.u_min), 1e-6), float(mpc.tau)
     u_min, d0 = mpc.u_min, mpc.d0
     n_obj = len(tracks)
-    vw = _view(tracks, chw, cfg.crossing_angle_deg) if n_obj else None
+    vw = _view(tracks, chw, cfg.crossing_angle_deg, 0.5 * scene.ego.width) if n_obj else None
+    centre_back = 0.5 * scene.ego.length  # the ego's centre lies this far behind its front bumper
     was_ahead = np.zeros((P, n_obj), dtype=bool)
     from_behind = np.zeros((P, n_obj), dtype=bool)
     binding = [sl for sl in scene.stop_lines if sl.binds]
@@ -241,10 +242,11 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
             gt = rear[None, :] > front[:, None]
             ahead = vw.seen[k] & gt
             behind = vw.lane[k] & ~gt
-            from_behind |= behind & ~was_ahead
-            was_ahead |= ahead
-            reached = behind & was_ahead & ~from_behind & ((s_k + hp_k)[None, :] > front[:, None])
+            # as select_obstacle_tuples (vlmmpc.sim.obstacles): the same rules, per run
+            from_behind |= behind & ~was_ahead & (s_k[None, :] < (front - centre_back)[:, None])
+            reached = behind & ~from_behind & ((s_k + hp_k)[None, :] > front[:, None]) & vw.body[k]
             cand = (ahead & vw.relevant[k] & ~from_behind) | reached
+            was_ahead |= ahead
             crossing_k = vw.crossing[k]
             cross = cand & crossing_k
             if cross.any():

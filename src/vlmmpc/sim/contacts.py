@@ -13,7 +13,8 @@ first step, following nuPlan's ``no_ego_at_fault_collisions`` metric:
 ===================  ==========================================================  ========
 class                rule (checked in this order)                                at fault
 ===================  ==========================================================  ========
-``stopped_ego``      ego speed < 0.05 m/s                                        no
+``stopped_ego``      ego speed < 0.05 m/s (unless the ego creeps — faster than    no
+                     1 mm/s — into a stopped object: then ``stopped_track``)
 ``stopped_track``    the object's speed < 0.05 m/s                               yes
 ``active_rear``      the object is behind the ego (its centre more than 150° off  no
                      the ego heading, seen from the rear axle): hit from behind
@@ -21,10 +22,12 @@ class                rule (checked in this order)                               
 ``active_lateral``   anything else: the object came in from the side             no
 ===================  ==========================================================  ========
 
-An object that came from behind — in the corridor behind the ego's front bumper before ever
-being ahead of it (:class:`~vlmmpc.sim.obstacles.SelectionMemory`): a replayed follower, which
-cannot react, driving into or through a slower ego — is ``active_rear`` in every contact with
-the moving ego, even once it is past the front bumper.
+An object that came from behind — in the corridor behind the ego's front bumper, its centre
+behind the ego's, before ever being ahead of it (:class:`~vlmmpc.sim.obstacles.SelectionMemory`):
+a replayed follower, which cannot react, driving into or through a slower ego — is
+``active_rear`` in every contact with the moving ego while it moves, even once it is past the
+front bumper (it is never followed, SPEC §2). Stopped, it hits nobody: the moving ego running
+into it is ``stopped_track``, the ego's fault.
 
 nuPlan counts a lateral contact as at fault only when the ego is in several lanes or off the
 drivable area; the ego here follows its logged path (longitudinal control only), so it never is.
@@ -43,6 +46,7 @@ from vlmmpc.sim.obstacles import SceneTracks
 from vlmmpc.types import Scene
 
 STOPPED_SPEED = 0.05  # m/s, nuPlan's stopped-speed threshold
+CREEP_SPEED = 1e-3  # m/s: an ego slower than STOPPED_SPEED but faster than this still moves
 BEHIND_ANGLE_DEG = 150.0  # nuPlan's is_agent_behind tolerance
 AT_FAULT = {"stopped_ego": False, "stopped_track": True, "active_rear": False,
             "active_front": True, "active_lateral": False}
@@ -94,9 +98,9 @@ def classify(scene: Scene, s_ego: float, v_ego: float, obj_xy: tuple[float, floa
     """nuPlan class of a contact at its first step (see the module docstring)."""
     from shapely.geometry import LineString, Polygon
 
-    if v_ego < STOPPED_SPEED:
+    if v_ego < STOPPED_SPEED and (v_ego <= CREEP_SPEED or obj_speed >= STOPPED_SPEED):
         return "stopped_ego"
-    if obj_speed < STOPPED_SPEED:
+    if obj_speed < STOPPED_SPEED:  # including an ego creeping (below 0.05 m/s) into a stopped object
         return "stopped_track"
     ex, ey, eyaw, el, ew = ego_box(scene, s_ego)
     rear_axle = scene.path.point_at(s_ego)[0]
@@ -184,9 +188,11 @@ class ContactMonitor:
                 if ev is not None:
                     ev.t_end = float(t)
                     continue
-                if self.from_behind is not None and self.from_behind[i] and v_ego >= STOPPED_SPEED:
+                if (self.from_behind is not None and self.from_behind[i] and v_ego >= STOPPED_SPEED
+                        and tr.speed[i, k] >= STOPPED_SPEED):
                     # a replayed follower that drove into (or through) the ego: whatever the boxes'
                     # geometry now — it may already be past the front bumper — it hit from behind
+                    # (a stopped one hit nobody: the moving ego ran into it, ``stopped_track``)
                     cls = "active_rear"
                 else:
                     cls = classify(self.scene, s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],

@@ -5,11 +5,15 @@ Obstacles are re-selected at every step against the *simulated* ego:
 - every tracked vehicle or pedestrian in the corridor (``|d| − w⊥/2`` below the corridor
   half-width) whose **rear bumper is ahead of the simulated ego's front bumper**, predicted at
   constant speed. An object coming from behind is never taken for the leader: one that is in
-  the corridor with its rear bumper behind the ego's front bumper without ever having been
-  ahead of it (a replayed follower, which cannot react, drives into or through a slower ego) is
-  never followed in that run. An object that *was* ahead and that the ego has reached (its rear
-  bumper behind the front bumper, its front still ahead: a contact) stays an obstacle with a
-  gap ≤ 0, so the MPC brakes instead of driving on through it (:class:`SelectionMemory`);
+  the corridor with its rear bumper behind the ego's front bumper and its centre behind the
+  ego's centre, without ever having been ahead of it (a replayed follower, which cannot react,
+  drives into or through a slower ego), is never followed in that run. One level with the ego
+  or ahead of its centre (a car cutting in beside the front bumper, one already touching at the
+  start) is not a follower. An object the ego has reached (its rear bumper behind the front bumper, its
+  front still ahead) that overlaps the ego's own width (``|d| − w⊥/2`` below half the ego
+  width: a contact) stays an obstacle with a gap ≤ 0, so the MPC brakes instead of driving on
+  through it; one beside the ego's body (inside the wider corridor only) is being passed and is
+  no obstacle (:class:`SelectionMemory`);
 - binding stop lines still ahead of the front bumper (released when the logged driver moved
   off; once the front bumper is past one it is an overrun, see
   :func:`vlmmpc.metrics.stop_line_overruns`, not an obstacle any more);
@@ -113,8 +117,10 @@ class SceneTracks:
 @dataclass
 class SelectionMemory:
     """Per-run record of the selection (arrays (n_objects,) bool): ``was_ahead`` — the object's
-    rear bumper has been ahead of the ego's front bumper; ``from_behind`` — it has been in the
-    corridor behind the front bumper before ever being ahead (never followed)."""
+    rear bumper has been ahead of the ego's front bumper; ``from_behind`` — it came from behind
+    (in the corridor behind the front bumper, its centre behind the ego's, before ever being
+    ahead): never followed; its contacts with the moving ego are ``active_rear`` while it moves
+    (:class:`~vlmmpc.sim.contacts.ContactMonitor`)."""
 
     was_ahead: np.ndarray
     from_behind: np.ndarray
@@ -135,11 +141,16 @@ class _SelectionView:
     """The ego-independent part of the selection for one corridor width and crossing angle,
     step-major (arrays (n_steps, n_objects)) so one step is one contiguous row."""
 
-    def __init__(self, tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: float):
+    def __init__(self, tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: float,
+                 body_half_width: float):
         seen = (tracks.seen & tracks.valid[:, None]).T
         self.s = tracks.s_major  # shared: reactive agents move objects during a run
         self.half_par = np.ascontiguousarray(tracks.half_par.T)
-        self.inside = np.ascontiguousarray((np.abs(tracks.d) - tracks.half_perp < corridor_half_width).T)
+        lateral = np.abs(tracks.d) - tracks.half_perp
+        self.inside = np.ascontiguousarray((lateral < corridor_half_width).T)
+        # laterally overlapping the ego's own body (not only the wider corridor): an object the
+        # ego has reached is in contact only then; one beside it is being passed
+        self.body = np.ascontiguousarray((lateral < body_half_width).T)
         self.crossing = np.ascontiguousarray(
             (np.abs(np.sin(tracks.yaw)) > math.sin(math.radians(crossing_angle_deg))).T)
         self.seen = np.ascontiguousarray(seen)
@@ -153,8 +164,9 @@ class _SelectionView:
         self.kinds = [str(x) for x in tracks.kind]
 
 
-def _view(tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: float) -> _SelectionView:
-    key = (float(corridor_half_width), float(crossing_angle_deg))
+def _view(tracks: SceneTracks, corridor_half_width: float, crossing_angle_deg: float,
+          body_half_width: float) -> _SelectionView:
+    key = (float(corridor_half_width), float(crossing_angle_deg), float(body_half_width))
     cache = tracks.__dict__.setdefault("_views", {})
     if key not in cache:
         cache[key] = _SelectionView(tracks, *key)
@@ -172,7 +184,8 @@ def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, 
     path: no objects built per step). Same selection, same order, same numbers."""
     out: list[ObstacleTuple] = []
     if len(tracks):
-        vw = _view(tracks, corridor_half_width, crossing_angle_deg)
+        g = scene.ego
+        vw = _view(tracks, corridor_half_width, crossing_angle_deg, 0.5 * g.width)
         if vw.any_seen[k]:
             s_k, hp_k = vw.s[k], vw.half_par[k]
             rear = s_k - hp_k
@@ -184,13 +197,17 @@ def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, 
                 was_ahead, from_behind = memory.was_ahead, memory.from_behind
                 behind = vw.lane[k] & ~gt  # lane ⊆ seen: = lane & ~ahead
                 if behind.any():
-                    from_behind |= behind & ~was_ahead
-                    was_ahead |= ahead
-                    reached = behind & was_ahead & ~from_behind & (s_k + hp_k > front)
+                    # came from behind: in the lane behind the front bumper, never ahead, and its
+                    # centre behind the ego's (a car level with the ego or ahead of its centre —
+                    # a cut-in, a car already touching at the start — is not a follower)
+                    from_behind |= behind & ~was_ahead & (s_k < front - 0.5 * g.length)
+                    # reached: its rear behind the front bumper, its front still ahead, and beside
+                    # the ego's own body (a contact): stays an obstacle with a gap ≤ 0
+                    reached = behind & ~from_behind & (s_k + hp_k > front) & vw.body[k]
                     cand = (ahead & vw.relevant[k] & ~from_behind) | reached
                 else:
-                    was_ahead |= ahead
                     cand = ahead & vw.relevant[k] & ~from_behind
+                was_ahead |= ahead
             idx = cand.nonzero()[0]
             if len(idx):
                 crossing_k = vw.crossing[k]
