@@ -72,6 +72,8 @@ def scene_fingerprint(scene: "Scene") -> str:
             _arr(h, a)
     for sl in scene.stop_lines:
         h.update(f"{sl.token}|{sl.s!r}|{sl.stop_line_type}|{sl.bind_start!r}|{sl.bind_end!r}".encode())
+        if sl.s_overrun is not None:  # (absent before 2026-12-21: older fingerprints unchanged)
+            h.update(f"|{sl.s_overrun!r}".encode())
     for im in scene.images:
         p = Path(im) if im else None
         h.update(f"{p.name}:{p.stat().st_size}".encode() if p is not None and p.is_file() else b"-")

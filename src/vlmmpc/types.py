@@ -164,9 +164,13 @@ StopLineType = Literal["PED_CROSSING", "TURN_STOP", "TRAFFIC_LIGHT", "STOP_SIGN"
 class StopLine:
     """A stop line crossed by the ego path.
 
-    ``s``: along-path position of its entry edge, m. ``bind_start``/``bind_end``: scene-time
-    interval, s, during which it acts as a stationary obstacle (``None`` when it never binds:
-    the logged driver did not stop at it). ``bind_end`` is the time the logged driver moved off.
+    ``s``: along-path position of its entry edge, m (where the MPC must stop while it binds).
+    ``bind_start``/``bind_end``: scene-time interval, s, during which it acts as a stationary
+    obstacle (``None`` when it never binds: the logged driver did not stop at it). ``bind_end``
+    is the time the logged driver moved off. ``s_overrun``: the front bumper crossing it while the
+    line binds is an overrun, m — the polygon's exit edge, or where the logged driver stopped if
+    that was further (the binding rule counted that stop as a stop *at* the line, so the log never
+    overruns its own stop); ``None``: ``s``.
     """
 
     token: str
@@ -174,6 +178,12 @@ class StopLine:
     stop_line_type: str
     bind_start: float | None = None
     bind_end: float | None = None
+    s_overrun: float | None = None
+
+    @property
+    def overrun_s(self) -> float:
+        """Where crossing the line while it binds is an overrun, m (``s_overrun`` or ``s``)."""
+        return float(self.s if self.s_overrun is None else self.s_overrun)
 
     @property
     def binds(self) -> bool:

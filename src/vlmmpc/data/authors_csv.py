@@ -395,7 +395,7 @@ def load_authors_scene(folder: str | Path, *, tags: SceneTags | None = None,
 
     # stop lines: entry edge bracketed by the rear-axle poses (same path as the assembler)
     es = _ego_s(ex, ey)
-    first_inside = _first_inside(ego_df)
+    first_inside = _inside_runs(ego_df)
     stop_lines = _stop_line_entries(first_inside, es)
 
     def build(raw_sl: list[RawStopLine]) -> Scene:
@@ -479,11 +479,26 @@ def _first_inside(ego_df: pd.DataFrame) -> dict[str, int]:
     return out
 
 
-def _stop_line_entries(first_inside: dict[str, int], es: np.ndarray) -> list[RawStopLine]:
+def _inside_runs(ego_df: pd.DataFrame) -> dict[str, tuple[int, int]]:
+    """Per stop-line token, the first keyframe on an ego row and the last one of that first
+    stretch of consecutive rows (the pose inside the polygon)."""
+    toks = ego_df["stop_line_token"].tolist()
+    out: dict[str, tuple[int, int]] = {}
+    for tok, k in _first_inside(ego_df).items():
+        j = k
+        while j + 1 < len(toks) and toks[j + 1] == tok:
+            j += 1
+        out[tok] = (k, j)
+    return out
+
+
+def _stop_line_entries(runs: dict[str, tuple[int, int]], es: np.ndarray) -> list[RawStopLine]:
+    """Entry and exit edges bracketed by the poses (midpoints of the keyframes either side)."""
     out = []
-    for tok, k in first_inside.items():
+    for tok, (k, j) in runs.items():
         s_entry = float(es[k]) if k == 0 else 0.5 * float(es[k - 1] + es[k])
-        out.append(RawStopLine(token=tok, stop_line_type=STOP_LINE_TYPE_UNKNOWN, s=s_entry))
+        s_exit = float(es[j]) if j + 1 >= len(es) else 0.5 * float(es[j] + es[j + 1])
+        out.append(RawStopLine(token=tok, stop_line_type=STOP_LINE_TYPE_UNKNOWN, s=s_entry, s_exit=s_exit))
     return out
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from vlmmpc.fileio import atomic_write
 from vlmmpc.types import EgoGeometry, FrenetPath, ObstacleTrack, Scene, SceneTags, StopLine
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: stop lines carry s_overrun; the key sees samples/CAM_FRONT
 _TRACK_FIELDS = ("t", "s", "d", "v", "yaw_rel", "x", "y")
 _SCENE_ARRAYS = ("t", "timestamps_us", "ego_x", "ego_y", "ego_yaw", "ego_s", "ego_d", "ego_v",
                  "ego_a", "leader_gap")
@@ -43,7 +43,7 @@ def dataset_key(dataroot: Path, version: str, settings: dict) -> str:
     for f in sorted(vdir.glob("*.json")):
         st = f.stat()
         stats.append((f.name, st.st_size, st.st_mtime_ns))
-    for sub in ("maps/expansion", "can_bus"):
+    for sub in ("maps/expansion", "can_bus", "samples/CAM_FRONT"):  # a camera folder filled or emptied later
         d = Path(dataroot).resolve() / sub
         if d.is_dir():
             st = d.stat()

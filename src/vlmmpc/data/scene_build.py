@@ -23,7 +23,7 @@ class SceneBuildParams:
     ``corridor_half_width``: an object is in the ego corridor when ``|d| - w/2`` is below it, m.
     ``stop_speed``: the logged ego counts as stopped below it, m/s. ``queue_distance``: a stop
     before a stop line counts as a stop *for* that line when the front bumper is at most this far
-    before it, m. ``overshoot``: tolerance past the entry edge, m. ``track_speed_window``: window
+    before it, m. ``overshoot``: tolerance past the polygon's exit edge, m. ``track_speed_window``: window
     of the local fit that gives an object's own along-path speed, s.
     """
 
@@ -51,11 +51,13 @@ class RawTrack:
 
 @dataclass
 class RawStopLine:
-    """A stop line the path crosses, with its entry edge along the path (m)."""
+    """A stop line the path crosses, with its entry edge along the path (m) and its exit edge
+    (``s_exit``, m; ``None``: a line without depth, = ``s``)."""
 
     token: str
     stop_line_type: str
     s: float
+    s_exit: float | None = None
 
 
 def project_track(raw: RawTrack, path: FrenetPath, params: SceneBuildParams) -> ObstacleTrack:
@@ -110,13 +112,17 @@ def stop_line_binding(sl: RawStopLine, t: np.ndarray, front_s: np.ndarray, v: np
     """Binding interval of a stop line from the logged ego (SPEC §1).
 
     It binds from the scene start while the logged driver was stopped at or before it (front
-    bumper within ``queue_distance`` before the entry edge, or at most ``overshoot`` past it) and
-    is released when the driver moved off (speed back above ``stop_speed``) for the last time.
+    bumper within ``queue_distance`` before the entry edge, inside the polygon — map polygons are
+    areas, a driver often waits inside one — or at most ``overshoot`` past its exit edge) and is
+    released when the driver moved off (speed back above ``stop_speed``) for the last time. Its
+    ``s_overrun`` is the exit edge, or the front bumper's position at the release if further.
     """
+    s_exit = float(sl.s if sl.s_exit is None else max(sl.s_exit, sl.s))
     stopped = (v < params.stop_speed) & (front_s >= sl.s - params.queue_distance) & (
-        front_s <= sl.s + params.overshoot)
+        front_s <= s_exit + params.overshoot)
     if not stopped.any():
         return StopLine(token=sl.token, s=float(sl.s), stop_line_type=sl.stop_line_type)
+
     last = int(np.flatnonzero(stopped)[-1])
     if last + 1 < len(t):
         v0, v1 = v[last], v[last + 1]
@@ -124,8 +130,11 @@ def stop_line_binding(sl: RawStopLine, t: np.ndarray, front_s: np.ndarray, v: np
         release = float(t[last] + np.clip(frac, 0.0, 1.0) * (t[last + 1] - t[last]))
     else:  # still stopped at the end of the log: binds for the whole scene
         release = float(t[-1]) + 1.0
+    # the log itself never overruns: past the exit edge, the line ends where the driver's front
+    # bumper was when the line was released (it creeps on below stop_speed until then)
+    s_overrun = max(s_exit, float(np.max(front_s[stopped])), float(np.interp(release, t, front_s))) + 1e-6
     return StopLine(token=sl.token, s=float(sl.s), stop_line_type=sl.stop_line_type,
-                    bind_start=float(t[0]), bind_end=release)
+                    bind_start=float(t[0]), bind_end=release, s_overrun=s_overrun)
 
 
 def assemble_scene(*, token: str, name: str, location: str, description: str, tags: SceneTags,
@@ -170,9 +179,9 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
         gaps[i] = gap
     raw_sl = list(stop_lines or [])
     for tok, typ, poly in stop_line_polygons or []:
-        s_entry = stop_line_entry(path, poly)
-        if s_entry is not None:
-            raw_sl.append(RawStopLine(token=tok, stop_line_type=typ, s=s_entry))
+        extent = stop_line_extent(path, poly)
+        if extent is not None:
+            raw_sl.append(RawStopLine(token=tok, stop_line_type=typ, s=extent[0], s_exit=extent[1]))
     lo, hi = es[0] - 5.0, es[-1] + 60.0
     sls = tuple(sorted((stop_line_binding(sl, t, front, ev, params) for sl in raw_sl
                         if lo <= sl.s <= hi), key=lambda s_: s_.s))
@@ -183,17 +192,25 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
                  leader_gap=gaps, ego=ego, source=source)
 
 
-def stop_line_entry(path: FrenetPath, polygon) -> float | None:
-    """Arc length where the path first enters ``polygon`` (a shapely polygon), or ``None``."""
+def stop_line_extent(path: FrenetPath, polygon) -> tuple[float, float] | None:
+    """Arc lengths ``(entry, exit)`` where the path first enters ``polygon`` (a shapely polygon)
+    and leaves it again (the end of that first stretch inside), or ``None``."""
     from shapely.geometry import LineString, Point
 
     line = LineString(path.xy)
     inter = line.intersection(polygon)
     if inter.is_empty:
         return None
-    s_vals = [line.project(Point(c)) for g in getattr(inter, "geoms", [inter])
-              for c in getattr(g, "coords", [])]
-    if not s_vals:
+    pieces = [[line.project(Point(c)) for c in getattr(g, "coords", [])] for g in getattr(inter, "geoms", [inter])]
+    pieces = [p for p in pieces if p]
+    if not pieces:
         return None
+    first = min(pieces, key=min)
     # shapely's arc length starts at the path's first vertex; shift to the path's s origin
-    return float(min(s_vals) + path.s[0])
+    return float(min(first) + path.s[0]), float(max(first) + path.s[0])
+
+
+def stop_line_entry(path: FrenetPath, polygon) -> float | None:
+    """Arc length where the path first enters ``polygon`` (a shapely polygon), or ``None``."""
+    extent = stop_line_extent(path, polygon)
+    return None if extent is None else extent[0]

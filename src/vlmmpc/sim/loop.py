@@ -322,7 +322,8 @@ def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.
     """Overruns of a run (SPEC §7), with the front bumper at ``front_s`` (T,) m at times ``t``
     (T,) s and the speed ``v`` (T,) m/s:
 
-    - ``stop_line``: the front bumper crossed a stop line while it bound;
+    - ``stop_line``: the front bumper crossed a stop line while it bound (its ``overrun_s``: the
+      polygon's exit edge, or the logged driver's stop past it);
     - ``crossing``: the front bumper passed the near edge of a crossing road user (more than
       ``crossing_angle_deg`` off the path heading) that was in the corridor at some moment while
       the ego box still overlapped its along-path extent — the ego took the crossing point of a
@@ -336,7 +337,7 @@ def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.
     for sl in scene.stop_lines:
         if not sl.binds:
             continue
-        for tc, k in line_crossings(t, front_s, np.full(m, sl.s)):
+        for tc, k in line_crossings(t, front_s, np.full(m, sl.overrun_s)):
             if sl.binding_at(tc):
                 out.append({"kind": "stop_line", "object": sl.token, "t": tc, "speed": float(v[k])})
     if len(tracks) and m:
