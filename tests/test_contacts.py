@@ -258,3 +258,115 @@ def test_a_late_crossing_car_is_yielded_to(monkeypatch):
                 old = simulate(sc, theta, mpc=QP, cfg=SimConfig(look_ahead=2.0))
             failures_old += bool(old.contacts or old.overruns)
     assert failures_old >= 3
+
+
+# --- regressions found by the 2026-12-21 audit on hand-built scenes ---------------------------
+
+
+@pytest.mark.parametrize("y", [2.2, 2.35])
+def test_passing_a_car_beside_the_body_gives_no_zero_pet_headway_or_ttc(y):
+    """A parked car inside the 1.5 m corridor but clear of the ego's own width (0.35–0.5 m of
+    side clearance): the logged drive passes it without contact. It is no obstacle once reached,
+    so no gap ≤ 0, and PET, headway and TTC are not 0 (SPEC §7: PET 0 only on an at-fault contact)."""
+    t = np.arange(0.0, 20.01, 0.5)
+    sc = straight_scene(8.0, [car("parked", t, 80.0, y)])
+    res = replay_log(sc)
+    row = metrics_row(sc, "real_world", res)
+    assert res.contacts == [] and not row["collision"]
+    assert not (res.trajectory["gap"] <= 0).any()
+    for k in ("min_pet", "min_headway", "min_ttc"):
+        assert math.isnan(row[k]) or row[k] > 0, (k, row[k])
+    # the MPC ego passing a slower car in the next lane does not brake for it once beside it
+    slow = straight_scene(10.0, [car("slow", t, 30.0 + 5.0 * t, y)])
+    res = loop.simulate(slow, DrivingParams(N=10, Q=1, R=1, Q_h=1, v_d=10.0, h_d=1.0),
+                        mpc=MPCConfig(backend="daqp", gap_cost="one_sided"))
+    assert res.contacts == [] and not (res.trajectory["gap"] <= 0).any()
+
+
+def test_a_car_level_with_the_ego_that_cuts_in_is_followed_and_running_into_it_is_at_fault():
+    """The car enters the corridor with its rear 0.2 m behind the ego's front bumper (level with
+    it, not a follower: its centre is ahead of the ego's), then brakes to a stop ahead. It is
+    followed; the logged ego that drives on into it is at fault."""
+    t = np.arange(0.0, 20.01, 0.5)
+    ego_front = 8.0 * t + EGO.rear_axle_to_front
+    x = np.where(t < 3.3, ego_front - 0.2 + 2.25 + 1.0 * (t - 3.3), np.nan)
+    x = np.where(t >= 3.3, np.minimum(ego_front[t >= 3.3][0] + 2.05 + 9.0 * (t - 3.3), 80.0), x)
+    y = np.clip(3.5 - 0.8 * t, 0.0, 3.5)
+    sc = straight_scene(8.0, [car("cutin", t, x, y)])
+    res = replay_log(sc)
+    row = metrics_row(sc, "real_world", res)
+    assert res.contacts and res.contacts[0]["cls"] == "active_front" and all(c["at_fault"] for c in res.contacts)
+    assert row["collision"] and row["min_pet"] == 0.0 and row["contacts_not_at_fault"] == 0
+    assert "cutin" in set(res.trajectory["obstacle_id"])
+
+
+def test_a_contact_the_ego_is_not_at_fault_for_is_not_a_pet_of_zero():
+    """The stopped ego; the car ahead rolls back into it (``stopped_ego``, not at fault)."""
+    t = np.arange(0.0, 20.01, 0.5)
+    lead_rear = EGO.rear_axle_to_front + 3.0
+    x = lead_rear + 2.25 - np.clip(t - 5.0, 0.0, 4.0) * 1.0
+    sc = straight_scene(0.0, [car("lead", t, x, 0.0)])
+    res = replay_log(sc)
+    row = metrics_row(sc, "real_world", res)
+    assert [c["cls"] for c in res.contacts] == ["stopped_ego"] and not row["collision"]
+    assert row["contacts_not_at_fault"] == 1
+    assert math.isnan(row["min_pet"]) or row["min_pet"] > 0
+
+
+def test_an_ego_creeping_into_a_stopped_truck_is_at_fault():
+    """Weights whose rest point is behind a stopped truck's rear (d0 − Q·v_d/(Q_h·h_d) < 0, SPEC
+    §2): the MPC ego creeps into it below nuPlan's 0.05 m/s — still the ego's contact."""
+    t = np.arange(0.0, 20.01, 0.5)
+    sc = straight_scene(6.0, [car("truck", t, 50.0, 0.0, length=8.0, width=2.5)])
+    res = loop.simulate(sc, DrivingParams(N=10, Q=1, R=1, Q_h=2, v_d=6.0, h_d=1.5),
+                        mpc=MPCConfig(backend="daqp", gap_cost="one_sided"))
+    if res.contacts:  # a contact below 0.05 m/s: the ego crept in
+        assert [c["cls"] for c in res.contacts] == ["stopped_track"] and res.collisions
+        row = metrics_row(sc, "mpc", res)
+        assert row["collision"] and row["min_pet"] == 0.0
+    assert classify(sc, 30.0, 0.04, (60.0, 0.0), 0.0, (8.0, 2.5), 0.0) == "stopped_track"
+    assert classify(sc, 30.0, 0.0, (60.0, 0.0), 0.0, (8.0, 2.5), 0.0) == "stopped_ego"
+    assert classify(sc, 30.0, 0.04, (60.0, 0.0), 0.0, (8.0, 2.5), 1.0) == "stopped_ego"
+
+
+def test_the_logged_drive_has_a_progress_of_one():
+    t = np.arange(0.0, 19.73, 0.47)  # the 10 Hz grid ends before the last keyframe
+    ts = (1_500_000_000_000_000 + t * 1e6).astype(np.int64)
+    sc = assemble_scene(token="p", name="p", location="singapore-onenorth", description="p", tags=SceneTags(),
+                        timestamps_us=ts, ego_x=7.0 * t, ego_y=np.zeros_like(t), ego_yaw=np.zeros_like(t),
+                        tracks=[], images=[None] * len(t), can_speed=(t, np.full_like(t, 7.0)))
+    assert metrics_row(sc, "real_world", replay_log(sc))["progress"] == pytest.approx(1.0, abs=1e-9)
+
+
+def test_a_stop_line_binds_for_a_driver_waiting_inside_a_deep_polygon_and_the_log_never_overruns():
+    """Map stop-line polygons are areas (SPEC §1): a driver who waits 3 m inside one stopped *at*
+    it; the line binds, and the logged drive (which creeps on below stop_speed until it is
+    released) is not an overrun; an MPC that runs it is."""
+    from dataclasses import replace
+
+    from vlmmpc.data.scene_build import RawStopLine, SceneBuildParams, stop_line_binding
+
+    t = np.arange(0.0, 20.01, 0.5)
+    front_stop = 38.0  # the driver's front bumper while it waits (3 m inside the 5 m polygon)
+    x = np.minimum(8.0 * t, front_stop - EGO.rear_axle_to_front)
+    x = np.where(t > 12.0, x + 0.1 * (t - 12.0) + 4.0 * np.clip(t - 13.0, 0, None) ** 2, x)
+    sc = straight_scene(0.0, [])
+    ts = (1_500_000_000_000_000 + t * 1e6).astype(np.int64)
+    v = np.gradient(x, t)
+    sc = assemble_scene(token="sl", name="sl", location="singapore-onenorth", description="sl", tags=SceneTags(),
+                        timestamps_us=ts, ego_x=x, ego_y=np.zeros_like(t), ego_yaw=np.zeros_like(t), tracks=[],
+                        images=[None] * len(t), can_speed=(t, v))
+    front = sc.ego_s + EGO.rear_axle_to_front
+    deep = RawStopLine("line", "TRAFFIC_LIGHT", s=front_stop - 3.0, s_exit=front_stop + 2.0)
+    sl = stop_line_binding(deep, sc.t, front, sc.ego_v, SceneBuildParams())
+    assert sl.binds and sl.bind_end > 12.0 and sl.overrun_s >= front_stop
+    thin = stop_line_binding(RawStopLine("line", "TRAFFIC_LIGHT", s=front_stop - 3.0), sc.t, front, sc.ego_v,
+                             SceneBuildParams())
+    assert not thin.binds  # the old rule (entry edge + 1.5 m only) missed this red light
+    sc = replace(sc, stop_lines=(sl,))
+    assert find_overruns(sc, SceneTracks(sc, sc.t), sc.t, front, sc.ego_v, SimConfig()) == []
+    assert metrics_row(sc, "real_world", replay_log(sc))["stop_line_overrun"] is False
+    theta = DrivingParams(N=12, Q=1, R=1.5, Q_h=2.0, v_d=8.0, h_d=2.0)
+    res = loop.simulate(sc, theta, mpc=MPCConfig(backend="daqp"))
+    assert metrics_row(sc, "mpc", res)["stop_line_overruns"] == 0
+    assert res.trajectory["front_s"][res.trajectory["t"] < sl.bind_end].max() < sl.s  # stopped before the entry

@@ -15,3 +15,11 @@ def test_map_intersection_is_or_ed():
     assert tags_from("Following a car", map_intersection=True).intersection
     assert not tags_from("Following a car", map_intersection=False).intersection
     assert tags_from("Rain, night, intersection").cell == (True, True, True)
+
+
+def test_rain_and_night_word_forms_and_after_anywhere_in_the_phrase():
+    f = description_flags
+    assert f("Rainy, nighttime drive")["rain"] and f("Rainy, nighttime drive")["night"]
+    assert f("Raining, busy road")["rain"] and f("Nightfall, peds")["night"]
+    assert not f("After heavy rain, wet road")["rain"] and not f("after the rain, puddles")["rain"]
+    assert f("after sunset, rain")["rain"]  # "after" in another phrase does not count

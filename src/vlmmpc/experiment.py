@@ -542,7 +542,9 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     data = {"t": t, "s": tr["s"].to_numpy(), "front_s": tr["front_s"].to_numpy(),
             "v": tr["v"].to_numpy(), "a": tr["a"].to_numpy(), "gap": tr["gap"].to_numpy(),
             "lead_v": tr["obstacle_v"].to_numpy(), "leaders": res.leader_segments,
-            "s_log": scene.ego_s,
+            # the log over the simulated span (the 10 Hz grid may end up to a step before the
+            # last keyframe): the logged drive then has a progress of exactly 1
+            "s_log": np.interp(t, scene.t, scene.ego_s) if len(t) else scene.ego_s,
             "collision_at": (res.collisions[0]["t"], res.collisions[0]["speed"]) if res.collisions else None}
     row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}

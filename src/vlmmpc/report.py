@@ -416,7 +416,10 @@ def markdown_to_html(text: str, base: Path, *, title: str) -> str:
 
 def _made(calls):
     """The calls actually made (rows of slots skipped while the upper layer was busy dropped)."""
-    return calls[calls["skipped"].isna()] if "skipped" in calls else calls
+    made = calls[calls["skipped"].isna()] if "skipped" in calls else calls
+    if "model" in made:  # a server asked without a model name logs "" (read back as NaN), which
+        made = made.assign(model=made["model"].fillna("").astype(str))  # groupby would drop
+    return made
 
 
 def clamped_flags(calls):

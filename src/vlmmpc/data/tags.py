@@ -1,8 +1,10 @@
 """Scene tags from the nuScenes description text (SPEC §1).
 
 ``scene.description`` is a human-written, comma-separated list ("Night, after rain, many peds,
-..."). Word matching, case-insensitive: ``night``; ``rain`` but not ``after rain``; ``parking
-lot``; ``intersection`` (the loader also sets it from the map).
+..."). Word matching, case-insensitive, per comma-separated phrase: ``night`` (also
+``nighttime``, ``nightfall``); ``rain`` (also ``rainy``, ``raining``, ``rainfall``) but not
+after ``after`` in the same phrase (``after rain``, ``after the heavy rain``); ``parking lot``;
+``intersection`` (the loader also sets it from the map).
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import re
 from vlmmpc.types import SceneTags
 
 _WORD = re.compile(r"[a-z]+")
+RAIN_WORDS = frozenset({"rain", "rainy", "raining", "rainfall"})
+NIGHT_WORDS = frozenset({"night", "nighttime", "nightfall", "nights"})
 
 
 def _phrases(description: str) -> list[list[str]]:
@@ -23,9 +27,9 @@ def description_flags(description: str) -> dict[str, bool]:
     rain = night = inter = parking = False
     for words in _phrases(description):
         for i, w in enumerate(words):
-            if w == "night":
+            if w in NIGHT_WORDS:
                 night = True
-            elif w == "rain" and not (i > 0 and words[i - 1] == "after"):
+            elif w in RAIN_WORDS and "after" not in words[:i]:  # "after rain", "after the heavy rain"
                 rain = True
             elif w in ("intersection", "intersections"):
                 inter = True
