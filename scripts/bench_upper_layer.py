@@ -100,30 +100,41 @@ def prompt_and_env_costs(cfg, scenes) -> tuple[list, dict]:
     return prompts, results
 
 
-def embedded_latency(cfg, prompts, n_warm: int, threads: int | None = None, prefix_reuse: bool | None = None) -> dict:
+def embedded_latency(cfg, prompts, n_warm: int, threads: int | None = None, prefix_reuse: bool | None = None,
+                     decodings: tuple[str, ...] | None = None) -> dict[str, dict]:
+    """Step 2 for each answer decoding in ``decodings`` (default: the config's), one client
+    each, the calls interleaved (the same prompt to every client in turn, so a noisy machine
+    slows them alike). Returns ``{decoding: result}``; each result's ``texts`` are the answers."""
     from vlmmpc.vlm.base import VLMRequest, theta_schema
     from vlmmpc.vlm.llamacpp import LlamaCppClient
 
     v = cfg.vlm
     schema = theta_schema(cfg.mpc.v_max, reasoning=v.reasoning)
-    client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed, n_threads=threads or v.threads,
-                            prefix_reuse=v.prefix_reuse if prefix_reuse is None else prefix_reuse, slots=v.slots,
-                            mmproj=v.mmproj, timeout_s=600)  # a busy machine: time, do not give up
+    clients = {d: LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed, n_threads=threads or v.threads,
+                                 prefix_reuse=v.prefix_reuse if prefix_reuse is None else prefix_reuse,
+                                 slots=v.slots, mmproj=v.mmproj, answer_decoding=d,
+                                 timeout_s=600)  # a busy machine: time, do not give up
+               for d in (decodings or (v.answer_decoding,))}
     reqs = [VLMRequest(system=s, user=u, json_schema=schema, temperature=v.temperature, seed=v.seed,
                        max_tokens=v.max_tokens) for s, u in prompts]
-    t0 = time.perf_counter()
-    first = client.complete(reqs[0])
-    first_wall = time.perf_counter() - t0
-    warm, toks, ptoks, timings = [], [], [], []
+    out: dict[str, dict] = {}
+    for d, client in clients.items():
+        t0 = time.perf_counter()
+        first = client.complete(reqs[0])
+        out[d] = {"model": client.model, "first_call_s": time.perf_counter() - t0,
+                  "first_call_tokens": first.completion_tokens, "warm_s": [], "completion_tokens": [],
+                  "prompt_tokens": [], "threads": client.n_threads, "prefix_reuse": client.prefix_reuse,
+                  "timings": [], "texts": []}
     for r in (reqs * (1 + n_warm // max(len(reqs), 1)))[1:n_warm + 1]:
-        resp = client.complete(r)
-        warm.append(resp.latency_s)
-        toks.append(resp.completion_tokens or 0)
-        ptoks.append(resp.prompt_tokens or 0)
-        timings.append(dict(client.last_timings))
-    return {"model": client.model, "first_call_s": first_wall, "first_call_tokens": first.completion_tokens,
-            "warm_s": warm, "completion_tokens": toks, "prompt_tokens": ptoks, "threads": client.n_threads,
-            "prefix_reuse": client.prefix_reuse, "timings": timings}
+        for d, client in clients.items():
+            resp = client.complete(r)
+            o = out[d]
+            o["warm_s"].append(resp.latency_s)
+            o["completion_tokens"].append(resp.completion_tokens or 0)
+            o["prompt_tokens"].append(resp.prompt_tokens or 0)
+            o["timings"].append(dict(client.last_timings))
+            o["texts"].append(resp.text)
+    return out
 
 
 def cached_rerun(cfg, scenes, out: Path) -> dict:
@@ -195,6 +206,8 @@ def main() -> None:
     ap.add_argument("--skip", nargs="*", default=[], choices=["prompt", "embedded", "rerun"])
     ap.add_argument("--threads", type=int, default=None, help="llama.cpp threads in step 2 (default: all cores)")
     ap.add_argument("--no-reuse", action="store_true", help="step 2 without prefix reuse")
+    ap.add_argument("--answer-decoding", choices=["grammar", "fill_in", "both"], default=None,
+                    help="step 2's vlm.answer_decoding (default: the config's); both: the two interleaved")
     ap.add_argument("--compare-reuse", type=Path, default=None, metavar="RUN_DIR", help="step 4 only")
     ap.add_argument("--workers", type=int, default=2, help="processes for --compare-reuse")
     args = ap.parse_args()
@@ -227,23 +240,18 @@ def main() -> None:
         for k, xs in res.items():
             print(f"   {k:38s} {_ms(xs)}")
     if "embedded" not in args.skip:
-        r = embedded_latency(cfg, prompts, args.warm_calls, threads=args.threads,
-                             prefix_reuse=False if args.no_reuse else None)
-        w = r["warm_s"]
-        print(f"\n2. embedded llama.cpp (xllamacpp), {r['model']}, {r['threads']} thread(s), "
-              f"prefix reuse {'on' if r['prefix_reuse'] else 'off'}")
-        print(f"   first call (model load + answer)      {r['first_call_s']:.2f} s")
-        print(f"   warm calls                             median {statistics.median(w):.2f} s, "
-              f"p95 {np.percentile(w, 95):.2f} s (n={len(w)}); prompt {statistics.median(r['prompt_tokens']):.0f} "
-              f"tokens, answer {statistics.median(r['completion_tokens']):.0f} tokens, "
-              f"{sum(r['completion_tokens']) / sum(w):.1f} answer tokens/s")
-        tm = [t for t in r["timings"] if t.get("predicted_ms")]
-        if tm:  # llama.cpp's own split of a call: the prompt tail it evaluated, the answer it wrote
-            med = lambda k: statistics.median(t.get(k, 0) for t in tm)  # noqa: E731
-            print(f"   llama.cpp timings (median)             prompt: {med('cache_n'):.0f} tokens reused, "
-                  f"{med('prompt_n'):.0f} evaluated in {med('prompt_ms') / 1e3:.2f} s "
-                  f"({med('prompt_per_second'):.0f} tokens/s); answer: {med('predicted_n'):.0f} tokens in "
-                  f"{med('predicted_ms') / 1e3:.2f} s ({med('predicted_per_second'):.0f} tokens/s)")
+        decodings = ("grammar", "fill_in") if args.answer_decoding == "both" else (
+            (args.answer_decoding,) if args.answer_decoding else None)
+        results = embedded_latency(cfg, prompts, args.warm_calls, threads=args.threads,
+                                   prefix_reuse=False if args.no_reuse else None, decodings=decodings)
+        for d, r in results.items():
+            _print_embedded(d, r)
+        if len(results) == 2:
+            (da, a), (db, b) = results.items()
+            same = sum(json.loads(x) == json.loads(y) for x, y in zip(a["texts"], b["texts"]))
+            ratio = statistics.median(y / x for x, y in zip(a["warm_s"], b["warm_s"]))
+            print(f"   {db} against {da} (interleaved)      median ratio of warm calls {ratio:.2f}; "
+                  f"parsed answers equal in {same} of {len(a['texts'])}")
     if "rerun" not in args.skip:
         with tempfile.TemporaryDirectory(prefix="vlmmpc-bench-") as d:
             r = cached_rerun(cfg, scenes, Path(d))
@@ -251,6 +259,26 @@ def main() -> None:
         print(f"   first run (fresh response cache)       {r['cold_s']:.1f} s")
         print(f"   re-run from the cache                  {r['cached_s']:.1f} s  → speed-up {r['speedup']:.1f}× "
               f"(target ≥ 10×); identical metrics: {r['identical_metrics']}")
+
+
+def _print_embedded(decoding: str, r: dict) -> None:
+    """Step 2's lines for one answer decoding."""
+    w = r["warm_s"]
+    print(f"\n2. embedded llama.cpp (xllamacpp), {r['model']}, {r['threads']} thread(s), "
+          f"prefix reuse {'on' if r['prefix_reuse'] else 'off'}, answer decoding {decoding}")
+    print(f"   first call (model load + answer)      {r['first_call_s']:.2f} s")
+    print(f"   warm calls                             median {statistics.median(w):.2f} s, "
+          f"p95 {np.percentile(w, 95):.2f} s (n={len(w)}); prompt {statistics.median(r['prompt_tokens']):.0f} "
+          f"tokens, answer {statistics.median(r['completion_tokens']):.0f} tokens, "
+          f"{sum(r['completion_tokens']) / sum(w):.1f} answer tokens/s")
+    tm = [t for t in r["timings"] if t.get("predicted_ms")]
+    if tm:  # llama.cpp's own split of a call: the prompt tail it evaluated, the answer it wrote
+        med = lambda k: statistics.median(t.get(k, 0) for t in tm)  # noqa: E731
+        print(f"   llama.cpp timings (median)             prompt: {med('cache_n'):.0f} tokens reused, "
+              f"{med('prompt_n'):.0f} evaluated in {med('prompt_ms') / 1e3:.2f} s "
+              f"({med('prompt_per_second'):.0f} tokens/s); answer: {med('predicted_n'):.0f} tokens in "
+              f"{med('predicted_ms') / 1e3:.2f} s ({med('predicted_per_second'):.0f} tokens/s)"
+              + (f", of which {med('fill_in_decoded_n'):.0f} decoded" if "fill_in_decoded_n" in tm[0] else ""))
 
 
 if __name__ == "__main__":
