@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +70,7 @@ def test_empty_map_table_and_missing_map_png(copy3, cache_dir):
 
 
 def test_missing_map_expansion_names_the_file(copy3, cache_dir):
+    """No map expansion at all (not downloaded) is a layout error, not a per-scene degradation."""
     for f in (copy3 / "maps" / "expansion").glob("*.json"):
         f.unlink()
     with pytest.raises(DatasetNotFoundError, match=r"maps/expansion/.*\.json is missing.*map-expansion-v1\.3"):
@@ -92,18 +94,147 @@ def test_nan_pose_skips_the_scene_with_a_warning(copy3, cache_dir):
         load_scenes(copy3, cache_dir=cache_dir, use_cache=False, strict=True)
 
 
-def test_scene_without_cam_front_frames(copy3, cache_dir):
+def _drop_cam_front(root: Path, scene_rec: dict, every: int = 1) -> int:
+    """Remove the CAM_FRONT sample_data of every ``every``-th keyframe of a scene (the devkit
+    then gives those samples no ``data["CAM_FRONT"]``); returns how many were removed."""
+    samples = sorted((s for s in _table(root, "sample") if s["scene_token"] == scene_rec["token"]),
+                     key=lambda s: s["timestamp"])
+    drop = {s["token"] for s in samples[::every]}
+    sds = _table(root, "sample_data")
+    kept = [d for d in sds if not (d["sample_token"] in drop and "CAM_FRONT" in d["filename"])]
+    _write_table(root, "sample_data", kept)
+    return len(sds) - len(kept)
+
+
+def test_scene_without_cam_front_frames_loads_with_no_image(copy3, cache_dir, monkeypatch):
+    """SPEC §1: a scene without a CAM_FRONT keyframe is kept (the MPC-only controllers need no
+    image), with images None like a scene whose camera files are missing, and it is reported."""
+    from vlmmpc.report import relevant_notes, scene_notes
+
     scene0 = _table(copy3, "scene")[0]
-    samples = {s["token"] for s in _table(copy3, "sample") if s["scene_token"] == scene0["token"]}
-    sds = [d for d in _table(copy3, "sample_data")
-           if not (d["sample_token"] in samples and "CAM_FRONT" in d["filename"])]
-    _write_table(copy3, "sample_data", sds)
-    with pytest.warns(UserWarning, match="no CAM_FRONT keyframe"):
+    assert _drop_cam_front(copy3, scene0) > 0
+    with pytest.warns(UserWarning, match=f"{scene0['name']}: no camera image: .*no CAM_FRONT keyframe"):
         scenes = load_scenes(copy3, cache_dir=cache_dir)
-    assert len(scenes) == 2
-    # the skip is remembered by the cache and reported again, without the devkit
+    assert [s.name for s in scenes] == [r["name"] for r in _table(copy3, "scene")] and scenes.skipped == {}
+    sc = scenes[0]
+    assert sc.n_keyframes >= 35 and all(im is None for im in sc.images)
+    assert len(sc.data_notes) == 1 and "no CAM_FRONT keyframe" in sc.data_notes[0]
+    # the same kind of note as a scene whose CAM_FRONT files are missing (the other two here)
+    for other in scenes[1:]:
+        assert all(im is None for im in other.images)
+        assert len(other.data_notes) == 1 and other.data_notes[0].startswith("no camera image")
+        assert "download the camera blobs" in other.data_notes[0]
+    # reported: manifest/report notes (scene_notes), and at the end of image-based runs only
+    assert scene_notes(sc) == list(sc.data_notes)
+    assert relevant_notes(scene_notes(sc), uses_images=True) and not relevant_notes(scene_notes(sc), uses_images=False)
+    # the cache keeps the scene and its note, and warns again, without the devkit
+    monkeypatch.setattr(nus, "open_devkit", lambda *a, **k: pytest.fail("devkit opened on a cached load"))
+    with pytest.warns(UserWarning, match=f"{scene0['name']}: no camera image: .*no CAM_FRONT keyframe"):
+        again = load_scenes(copy3, cache_dir=cache_dir)
+    assert [s.name for s in again] == [s.name for s in scenes] and again[0].data_notes == sc.data_notes
+    monkeypatch.undo()
+    # strict mode is about scenes that cannot be built; this one can
     with pytest.warns(UserWarning, match="no CAM_FRONT keyframe"):
-        assert len(load_scenes(copy3, cache_dir=cache_dir)) == 2
+        assert len(load_scenes(copy3, use_cache=False, strict=True)) == 3
+
+
+def test_scene_with_some_cam_front_keyframes_missing(copy3, tmp_path):
+    """Keyframes without CAM_FRONT sample_data beside keyframes with a file: None only there,
+    and a note counting both kinds."""
+    scene0 = _table(copy3, "scene")[0]
+    n_dropped = _drop_cam_front(copy3, scene0, every=2)
+    cam_dir = copy3 / "samples" / "CAM_FRONT"
+    cam_dir.mkdir(parents=True, exist_ok=True)
+    samples = {s["token"] for s in _table(copy3, "sample") if s["scene_token"] == scene0["token"]}
+    listed = [d for d in _table(copy3, "sample_data")
+              if d["sample_token"] in samples and "CAM_FRONT" in d["filename"] and d["is_key_frame"]]
+    for d in listed[:-1]:  # all but one of the listed files exist
+        f = copy3 / d["filename"]
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_bytes(b"\xff\xd8\xff")
+    with pytest.warns(UserWarning, match=rf"{scene0['name']}: camera image missing at {n_dropped + 1} of \d+ keyframes"):
+        sc = load_scenes(copy3, scene_names=[scene0["name"]], use_cache=False)[0]
+    assert sum(im is not None for im in sc.images) == len(listed) - 1
+    assert sum(im is None for im in sc.images) == n_dropped + 1
+    note = sc.data_notes[0]
+    assert f"{n_dropped} not listed: sample_data.json has no CAM_FRONT keyframe" in note
+    assert f"1 of the {len(listed)} listed files not under {cam_dir}" in note
+
+
+def _neutral_descriptions(root: Path) -> None:
+    """No tag keyword in any description: an intersection tag can then only come from the map."""
+    scenes = _table(root, "scene")
+    for r in scenes:
+        r["description"] = "Following traffic"
+    _write_table(root, "scene", scenes)
+
+
+def _by_name(scenes) -> dict:
+    return {s.name: s for s in scenes}
+
+
+@pytest.mark.parametrize("how", ["unknown_location", "missing_file"])
+def test_scene_without_its_map_loads_without_map_layers(copy3, tmp_path, cache_dir, monkeypatch, how):
+    """One scene whose map expansion cannot be had (a location the loader has no map for, or its
+    maps/expansion/<location>.json missing) no longer aborts the load: the others load as before,
+    and it loads without stop lines and without the map's intersection flag, with a warning and a
+    data note naming the scene, the location and the file."""
+    from vlmmpc.report import relevant_notes, scene_notes
+
+    with warnings.catch_warnings(action="ignore"):
+        base = _by_name(load_scenes(copy3, use_cache=False))
+    target = next(s for s in base.values() if s.stop_lines)  # the scene to lose its map
+    scene_rec = next(r for r in _table(copy3, "scene") if r["name"] == target.name)
+    logs = _table(copy3, "log")
+    log_rec = next(r for r in logs if r["token"] == scene_rec["log_token"])
+    assert sum(r["location"] == log_rec["location"] for r in logs) == 1  # no other scene shares it
+    if how == "unknown_location":
+        location = "las-vegas-strip"
+        log_rec["location"] = location
+        _write_table(copy3, "log", logs)
+    else:
+        location = log_rec["location"]
+        (copy3 / "maps" / "expansion" / f"{location}.json").unlink()
+    missing = copy3 / "maps" / "expansion" / f"{location}.json"
+    pattern = (rf"{target.name}: no map: .*{location!r}.*{missing}.*loaded without map layers — no stop lines"
+               rf".*intersection tag from the description only")
+    with pytest.warns(UserWarning, match=pattern):
+        scenes = load_scenes(copy3, cache_dir=cache_dir)
+    assert scenes.skipped == {} and [s.name for s in scenes] == list(base)
+    got = _by_name(scenes)
+    sc = got[target.name]
+    assert sc.stop_lines == () and sc.location == location
+    assert sc.tags == target.tags and sc.tags.intersection  # "... at intersection": from the description
+    assert sc.n_keyframes == target.n_keyframes and len(sc.obstacles) == len(target.obstacles)
+    np.testing.assert_allclose(sc.ego_s, target.ego_s, atol=1e-6)
+    map_notes = [n for n in sc.data_notes if n.startswith("no map")]
+    assert len(map_notes) == 1 and str(missing) in map_notes[0]
+    # the degradation reaches the manifest/report notes and the end-of-run line of every run
+    assert map_notes[0] in scene_notes(sc)
+    assert map_notes[0] in relevant_notes(scene_notes(sc), uses_images=False)
+    for name, s in got.items():  # the other scenes are untouched
+        if name != target.name:
+            assert s.stop_lines == base[name].stop_lines and s.tags == base[name].tags
+            assert not any(n.startswith("no map") for n in s.data_notes)
+            np.testing.assert_array_equal(s.path.xy, base[name].path.xy)
+    # from the cache: same scenes, same note, warned again, no devkit
+    monkeypatch.setattr(nus, "open_devkit", lambda *a, **k: pytest.fail("devkit opened on a cached load"))
+    with pytest.warns(UserWarning, match=pattern):
+        again = _by_name(load_scenes(copy3, cache_dir=cache_dir))
+    assert again[target.name].data_notes == sc.data_notes and again[target.name].stop_lines == ()
+    monkeypatch.undo()
+    # a subset load that needs the devkit for some scenes keeps the cached notes too
+    with pytest.warns(UserWarning, match=pattern):
+        sub = load_scenes(copy3, scene_names=[target.name], cache_dir=tmp_path / "cache2")
+    assert sub[0].data_notes == sc.data_notes
+    # the map's intersection flag is not used for it: with a neutral description and a map that
+    # flags every scene an intersection, only the scenes with their map are tagged
+    _neutral_descriptions(copy3)
+    real = nus._map_layers
+    monkeypatch.setattr(nus, "_map_layers", lambda *a, **k: (real(*a, **k)[0], True))
+    with warnings.catch_warnings(action="ignore"):
+        tagged = _by_name(load_scenes(copy3, use_cache=False))
+    assert {n: s.tags.intersection for n, s in tagged.items()} == {n: n != target.name for n in base}
 
 
 def test_missing_can_bus_falls_back_to_savgol(copy3, cache_dir):

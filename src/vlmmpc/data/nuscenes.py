@@ -18,14 +18,28 @@ several GB), and extracts each scene as SPEC §1 says:
 Extracted scenes are cached (:mod:`vlmmpc.data.cache`): a second load of the same scenes
 reads the cache only and never opens the devkit tables.
 
-Per-scene problems (NaN poses, no sample, no CAM_FRONT keyframe) skip that scene with a
-warning, or raise :class:`SceneDataError` with ``strict=True``. Missing CAM_FRONT *files*
-(camera blobs not downloaded) keep the scene with ``images`` set to ``None`` and a warning.
+Per-scene problems (NaN poses, no sample, no LIDAR_TOP keyframe) skip that scene with a
+warning, or raise :class:`SceneDataError` with ``strict=True``; the result's ``skipped`` says
+which and why (the run writes it to the manifest and the report).
+
+Degraded scenes load, with a warning naming the scene and a ``Scene.data_notes`` entry (the run
+prints those, and writes them to the manifest and the report); the cache remembers the notes and
+a load from it warns again:
+
+- no CAM_FRONT image at a keyframe, because ``sample_data.json`` lists none there (no CAM_FRONT
+  keyframe) or because its file is not on disk (camera blobs not downloaded): ``images`` is
+  ``None`` there. The MPC-only controllers are unaffected; image-based ones get no frame.
+- no map expansion for the scene's location (a location that is not a nuScenes map, or its
+  ``maps/expansion/<location>.json`` missing while other locations' files are there): the scene
+  loads without map layers — no stop lines, the intersection tag from the description only, the
+  path beyond the last logged pose straight instead of along the lanes. A dataset with no map
+  expansion file at all is a layout error (:class:`DatasetNotFoundError`, how to download it).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import logging
@@ -51,12 +65,12 @@ TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", 
 MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
                  "boston-seaport")
 OBJECT_PREFIXES = ("vehicle.", "human.pedestrian.")
-LOADER_VERSION = 1
+LOADER_VERSION = 2  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes
 
 
 class SceneList(list):
     """The loaded scenes, plus ``skipped``: name → why, for each scene the loader left out for bad
-    data (NaN poses, no CAM_FRONT keyframe…), so a run can record them (manifest, report)."""
+    data (NaN poses, no LIDAR_TOP keyframe…), so a run can record them (manifest, report)."""
 
     def __init__(self, scenes: Iterable[Scene] = (), skipped: dict[str, str] | None = None):
         super().__init__(scenes)
@@ -274,23 +288,44 @@ def _kind_name(kind) -> str:
     return " or ".join(names.get(k, k.__name__) for k in kinds)
 
 
+class _NoMap(Exception):
+    """The map expansion of one location cannot be had: its scenes load without map layers."""
+
+    def __init__(self, location: str, path: Path, why: str):
+        super().__init__(why)
+        self.location, self.path, self.why = location, path, why
+
+
 class _Maps:
     """Lazily opened map expansions, one per location."""
 
     def __init__(self, dataroot: Path):
         self.dataroot = Path(dataroot)
         self._maps: dict = {}
+        self._missing: dict[str, _NoMap] = {}
 
     def get(self, location: str):
+        """The ``NuScenesMap`` of ``location``; :class:`_NoMap` when that location has none
+        (unknown location, or its file missing while other locations' files are there)."""
+        if location in self._missing:
+            raise self._missing[location]
         if location not in self._maps:
-            path = self.dataroot / "maps" / "expansion" / f"{location}.json"
+            exp = self.dataroot / "maps" / "expansion"
+            path = exp / f"{location}.json"
             if location not in MAP_LOCATIONS:
-                raise TableError(f"log location {location!r} is not a nuScenes map "
-                                 f"({', '.join(MAP_LOCATIONS)}); check log.json")
+                self._missing[location] = _NoMap(location, path, (
+                    f"location {location!r} (log.json) is not a nuScenes map ({', '.join(MAP_LOCATIONS)}), "
+                    f"so the loader has no map expansion for it (no {path} can be read)"))
+                raise self._missing[location]
             if not path.is_file():
-                raise DatasetNotFoundError(
-                    f"map expansion {path} is missing — download nuScenes-map-expansion-v1.3.zip "
-                    f"and unzip it into {self.dataroot / 'maps'}")
+                if not (exp.is_dir() and any(exp.glob("*.json"))):  # nothing downloaded: layout error
+                    raise DatasetNotFoundError(
+                        f"map expansion {path} is missing (and {exp} holds no map expansion at all) — "
+                        f"download nuScenes-map-expansion-v1.3.zip and unzip it into {self.dataroot / 'maps'}")
+                self._missing[location] = _NoMap(location, path, (
+                    f"the map expansion of location {location!r}, {path}, is missing — download "
+                    f"nuScenes-map-expansion-v1.3.zip and unzip it into {self.dataroot / 'maps'}"))
+                raise self._missing[location]
             from nuscenes.map_expansion.map_api import NuScenesMap
 
             try:
@@ -389,9 +424,6 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     name = db.field("scene", scene_rec, "name", str)
     log_rec = db.get("log", db.field("scene", scene_rec, "log_token", str), db.ref("scene", scene_rec, "log_token"))
     location = db.field("log", log_rec, "location", str)
-    if location not in MAP_LOCATIONS:
-        raise TableError(f"{db.vdir / 'log.json'} record {log_rec['token']!r}: location {location!r} is not a "
-                         f"nuScenes map ({', '.join(MAP_LOCATIONS)}) — {db.fix}")
     db.field("scene", scene_rec, "description", str)
     samples = []
     tok = db.field("scene", scene_rec, "first_sample_token", str)
@@ -409,7 +441,7 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         raise SceneDataError(f"{name} has no samples")
     ts, ex, ey, eyaw, images = [], [], [], [], []
     tracks: dict[str, dict] = {}
-    n_cam = 0
+    n_cam = 0  # keyframes with a CAM_FRONT sample_data (their file may still be missing)
     for s in samples:
         data = db.field("sample", s, "data", dict)
         if "LIDAR_TOP" not in data:
@@ -444,9 +476,6 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
             tr["x"].append(ax)
             tr["y"].append(ay)
             tr["yaw"].append(yaw_of(db.numbers("sample_annotation", ann, "rotation", 4)))
-    if n_cam == 0:
-        raise SceneDataError(f"{name} has no CAM_FRONT keyframe in sample_data.json — the upper "
-                             f"layer needs the front camera; drop the scene from the config")
     bad = [i for i in range(len(ts)) if not (math.isfinite(ex[i]) and math.isfinite(ey[i]))]
     if bad:
         raise SceneDataError(f"{name}: ego_pose.json has NaN/inf translations at keyframes {bad}")
@@ -456,11 +485,12 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     if bad_tr:
         raise SceneDataError(f"{name}: sample_annotation.json has NaN/inf translations or non-positive "
                              f"sizes for instance(s) {bad_tr[:5]}")
-    missing_files = sum(1 for im in images if im is None) - (len(samples) - n_cam)
-    if missing_files:
-        warnings.warn(f"{name}: {missing_files} of {n_cam} CAM_FRONT files are missing under "
-                      f"{Path(dataroot) / 'samples' / 'CAM_FRONT'}; images are None there "
-                      f"(download the camera blobs for image-based controllers)", stacklevel=3)
+    notes = []
+    image_note = _image_note(len(samples), len(samples) - n_cam,
+                             sum(1 for im in images if im is None) - (len(samples) - n_cam),
+                             n_cam, Path(dataroot) / "samples" / "CAM_FRONT")
+    if image_note:
+        notes.append(image_note)
     t0 = ts[0]
     raw_tracks = []
     for inst, tr in tracks.items():
@@ -475,11 +505,58 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         if can_speed is None:
             log.info("%s: CAN-bus speed unavailable (%s); using a Savitzky-Golay fit of s(t)",
                      name, reason)
-    nmap = maps.get(location)
+    try:
+        nmap = maps.get(location)
+    except _NoMap as exc:
+        nmap = None
+        notes.append(f"no map: {exc.why}; loaded without map layers — no stop lines (none binds, none "
+                     f"can be overrun), the intersection tag from the description only, and the path "
+                     f"beyond the last logged pose goes straight instead of along the lanes")
+    xs, ys = np.array(ex), np.array(ey)
+    if nmap is None:
+        sl_polys, map_inter, ahead = [], None, None
+    else:
+        sl_polys, map_inter = _map_layers(nmap, xs, ys)
+        ahead = lane_extension(nmap, xs[-1], ys[-1], eyaw[-1]) if extend_with_lanes else None
+    tags = tags_from(scene_rec["description"], map_intersection=map_inter)
+    try:
+        scene = assemble_scene(token=scene_rec["token"], name=name, location=location,
+                               description=scene_rec["description"], tags=tags,
+                               timestamps_us=np.array(ts, dtype=np.int64), ego_x=xs, ego_y=ys,
+                               ego_yaw=np.array(eyaw), tracks=raw_tracks,
+                               stop_line_polygons=sl_polys, images=images, can_speed=can_speed,
+                               ego=ego, params=params, path_ahead=ahead, source="nuscenes")
+    except PathError as exc:
+        raise SceneDataError(f"{name}: {exc}") from exc
+    return dataclasses.replace(scene, data_notes=tuple(notes)) if notes else scene
+
+
+def _image_note(n_keyframes: int, no_keyframe: int, missing_files: int, n_cam: int,
+                cam_dir: Path) -> str | None:
+    """The data note of a scene with keyframes without a CAM_FRONT image, or None: ``no_keyframe``
+    keyframes have no CAM_FRONT sample_data, ``missing_files`` of the ``n_cam`` listed files are
+    not on disk. Worded like the authors' CSV loader's notes (``report.scene_notes``)."""
+    k = no_keyframe + missing_files
+    if k == 0:
+        return None
+    why = []
+    if no_keyframe:
+        why.append(f"{no_keyframe} not listed: sample_data.json has no CAM_FRONT keyframe there")
+    if missing_files:
+        why.append(f"{missing_files} of the {n_cam} listed files not under {cam_dir}: download the camera blobs")
+    if k == n_keyframes:
+        return (f"no camera image: CAM_FRONT files are missing at all {k} keyframes ({'; '.join(why)}); "
+                f"images are None, so image-based controllers get no frame and E_t no description "
+                f"(the MPC-only controllers are unaffected)")
+    return (f"camera image missing at {k} of {n_keyframes} keyframes: CAM_FRONT files are missing there "
+            f"({'; '.join(why)}); images are None there, so image-based controllers get no frame there")
+
+
+def _map_layers(nmap, xs: np.ndarray, ys: np.ndarray) -> tuple[list, bool]:
+    """Stop-line polygons ``(token, type, polygon)`` near the logged path, and whether the path
+    crosses an intersection road segment."""
     from shapely.geometry import LineString
 
-    # stop lines and intersection flag from the map, near the logged path
-    xs, ys = np.array(ex), np.array(ey)
     pad = 60.0
     box = (xs.min() - pad, ys.min() - pad, xs.max() + pad, ys.max() + pad)
     recs = nmap.get_records_in_patch(box, ["stop_line", "road_segment"], mode="intersect")
@@ -495,17 +572,7 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
             if nmap.extract_polygon(rec["polygon_token"]).intersects(logged):
                 map_inter = True
                 break
-    tags = tags_from(scene_rec["description"], map_intersection=map_inter)
-    ahead = lane_extension(nmap, xs[-1], ys[-1], eyaw[-1]) if extend_with_lanes else None
-    try:
-        return assemble_scene(token=scene_rec["token"], name=name, location=location,
-                              description=scene_rec["description"], tags=tags,
-                              timestamps_us=np.array(ts, dtype=np.int64), ego_x=xs, ego_y=ys,
-                              ego_yaw=np.array(eyaw), tracks=raw_tracks,
-                              stop_line_polygons=sl_polys, images=images, can_speed=can_speed,
-                              ego=ego, params=params, path_ahead=ahead, source="nuscenes")
-    except PathError as exc:
-        raise SceneDataError(f"{name}: {exc}") from exc
+    return sl_polys, map_inter
 
 
 def load_scenes(dataroot: str | Path, version: str = "v1.0-mini", *,
@@ -528,12 +595,14 @@ def load_scenes(dataroot: str | Path, version: str = "v1.0-mini", *,
                 "loader": LOADER_VERSION}
     cache = SceneCache(Path(cache_dir) if cache_dir else default_cache_dir(),
                        dataset_key(dataroot, version, settings)) if use_cache else None
+    cached_notes: dict[str, list[str]] = {}
     if cache is not None:
         index = cache.index()
         if index is not None:
             scenes = _from_index(cache, index, wanted, strict)
             if scenes is not None:
                 return scenes
+            cached_notes = {e["token"]: e.get("notes") or [] for e in index.get("scenes", [])}
     nusc = open_devkit(dataroot, version)
     all_names = [s["name"] for s in nusc.scene]
     if wanted is not None:
@@ -547,6 +616,8 @@ def load_scenes(dataroot: str | Path, version: str = "v1.0-mini", *,
     recs = [s for s in nusc.scene if wanted is None or s["name"] in wanted]
     for i, rec in enumerate(recs):
         scene = cache.get(rec["token"]) if cache is not None else None
+        if scene is not None:
+            scene = _with_notes(scene, cached_notes.get(scene.token, []))
         if scene is None:
             try:
                 scene = _extract(nusc, maps, can, rec, dataroot, params, ego, use_can_bus)
@@ -560,8 +631,9 @@ def load_scenes(dataroot: str | Path, version: str = "v1.0-mini", *,
                 continue
             if cache is not None:
                 cache.put(scene)
+        _warn_notes(scene)
         out.append(scene)
-        entries.append({"token": scene.token, "name": scene.name})
+        entries.append({"token": scene.token, "name": scene.name, "notes": list(scene.data_notes)})
         if progress:
             progress(i + 1, len(recs), rec["name"])
     if cache is not None:
@@ -598,5 +670,18 @@ def _from_index(cache: SceneCache, index: dict, wanted: list[str] | None,
         sc = cache.get(e["token"])
         if sc is None:
             return None
-        out.append(sc)
+        out.append(_with_notes(sc, e.get("notes") or []))
+    for sc in out:  # warned only once the whole list came from the cache (else load_scenes does)
+        _warn_notes(sc, stacklevel=4)
     return out
+
+
+def _with_notes(scene: Scene, notes: list[str]) -> Scene:
+    """``scene`` with the data notes the cache index kept for it (the .npz does not hold them)."""
+    return dataclasses.replace(scene, data_notes=tuple(notes)) if notes else scene
+
+
+def _warn_notes(scene: Scene, stacklevel: int = 3) -> None:
+    """One warning per data note, naming the scene: the terminal hears it at every load."""
+    for note in scene.data_notes:
+        warnings.warn(f"{scene.name}: {note}", stacklevel=stacklevel)
