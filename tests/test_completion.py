@@ -14,7 +14,8 @@ def test_clamped_calls_are_not_valid_first():
     s = completion_summary([True, True, True, False], {"a": [True, True], "b": [True, True]},
                            clamped=[False, True, False, False])
     assert s["call_completion"] == 0.5 and s["clamped"] == 1
-    assert s["scene_completion"] == 1.0 and s["fallbacks"] == 0 and not s["all_failed"]
+    # a clamped answer is not valid (SPEC §7): its scene ("a") is not all valid
+    assert s["scene_completion"] == 0.5 and s["fallbacks"] == 0 and not s["all_failed"]
     with pytest.raises(ValueError, match="clamped"):
         completion_summary([True], {"a": [True]}, clamped=[True, False])
 
@@ -41,4 +42,4 @@ def test_completion_table_uses_clamping_even_from_old_calls_csv():
     t = completion_table(calls, ["vlm_mpc"])
     assert t.loc["vlm_mpc", "valid first attempt (%)"] == 75.0
     assert t.loc["vlm_mpc", "clamped"] == 1
-    assert t.loc["vlm_mpc", "scenes all valid (%)"] == 100.0
+    assert t.loc["vlm_mpc", "scenes all valid (%)"] == 0.0  # its one scene had a clamped answer

@@ -444,20 +444,25 @@ def latency_summary(latencies: Iterable[float]) -> dict[str, float]:
 
 def completion_summary(first_attempt_valid: Iterable[bool],
                        final_valid_per_scene: Mapping[str, Iterable[bool]],
-                       clamped: Iterable[bool] | None = None) -> dict[str, Any]:
+                       clamped: Iterable[bool] | Mapping[str, Iterable[bool]] | None = None
+                       ) -> dict[str, Any]:
     """Completion rates of the upper layer (paper TABLES 6–7, SPEC §7).
 
     ``first_attempt_valid``: one bool per call — did the first answer, *as answered*, parse
     into parameters inside the bounds. ``final_valid_per_scene``: scene token → one bool per
     call of that scene — valid after the retries (``False`` = the fallback parameters were
-    used). ``clamped``: optional, one bool per call — the accepted answer had to be clamped
-    into the bounds (clamp mode). Clamping is a repair: a clamped call never counts as valid on
-    the first attempt, whatever ``first_attempt_valid`` says, and is counted in ``clamped``.
-    All describe the same calls, so their lengths must agree (``ValueError`` otherwise).
+    used). The flat per-call lists are in the order of the per-scene flags concatenated (the
+    mapping's order). ``clamped``: optional — the accepted answer had to be clamped into the
+    bounds (clamp mode); either one bool per call in that same flat order, or a mapping scene
+    token → one bool per call like ``final_valid_per_scene`` (same scenes, same lengths).
+    Clamping is a repair, not a valid answer (SPEC §7): a clamped call never counts as valid on
+    the first attempt, whatever ``first_attempt_valid`` says, a scene with a clamped call is not
+    all-valid, and clamped calls are counted in ``clamped``. All describe the same calls, so
+    their lengths must agree (``ValueError`` otherwise).
 
     Returns ``call_completion`` (share of calls valid on the first attempt as answered, NaN with
-    no calls), ``scene_completion`` (share of scenes whose every call was valid after retries —
-    clamped answers included; a scene with no calls counts as complete; NaN with no scenes),
+    no calls), ``scene_completion`` (share of scenes whose every call was valid after retries
+    and none clamped; a scene with no calls counts as complete; NaN with no scenes),
     ``n_calls``, ``n_scenes``, ``fallbacks`` (calls still invalid after retries), ``clamped``
     (calls whose answer was clamped) and ``all_failed`` (there were calls and none ended
     valid: the results equal the fallback's).
@@ -468,23 +473,48 @@ def completion_summary(first_attempt_valid: Iterable[bool],
     if n_final != len(first):
         raise ValueError(f"{len(first)} first-attempt flags but {n_final} per-scene flags: "
                          "both must describe the same calls")
-    clamp = [False] * len(first) if clamped is None else [bool(x) for x in clamped]
-    if len(clamp) != len(first):
-        raise ValueError(f"{len(first)} first-attempt flags but {len(clamp)} clamped flags: "
-                         "both must describe the same calls")
+    clamp_scene = _clamped_per_scene(clamped, final)
+    clamp = [c for v in clamp_scene.values() for c in v]
     first = [f and not c for f, c in zip(first, clamp)]
     n_calls, n_scenes = len(first), len(final)
     fallbacks = sum(v.count(False) for v in final.values())
+    complete = [all(v) and not any(clamp_scene[k]) for k, v in final.items()]
     return {
         "call_completion": sum(first) / n_calls if n_calls else float("nan"),
-        "scene_completion": (sum(all(v) for v in final.values()) / n_scenes
-                             if n_scenes else float("nan")),
+        "scene_completion": sum(complete) / n_scenes if n_scenes else float("nan"),
         "n_calls": n_calls,
         "n_scenes": n_scenes,
         "fallbacks": fallbacks,
         "clamped": sum(clamp),
         "all_failed": bool(n_calls) and fallbacks == n_calls,
     }
+
+
+def _clamped_per_scene(clamped: Iterable[bool] | Mapping[str, Iterable[bool]] | None,
+                       final: dict[str, list[bool]]) -> dict[str, list[bool]]:
+    """``clamped`` of :func:`completion_summary` as scene → one bool per call, in ``final``'s
+    order and shape (``ValueError`` when it describes other calls)."""
+    if clamped is None:
+        return {k: [False] * len(v) for k, v in final.items()}
+    if isinstance(clamped, Mapping):
+        per = {k: [bool(x) for x in v] for k, v in clamped.items()}
+        if set(per) != set(final) or any(len(per[k]) != len(v) for k, v in final.items()):
+            raise ValueError("the clamped flags per scene must describe the same scenes and calls "
+                             f"as the per-scene flags: {_shape(per)} vs {_shape(final)}")
+        return {k: per[k] for k in final}
+    flat = [bool(x) for x in clamped]
+    n = sum(len(v) for v in final.values())
+    if len(flat) != n:
+        raise ValueError(f"{n} first-attempt flags but {len(flat)} clamped flags: "
+                         "both must describe the same calls")
+    out, i = {}, 0
+    for k, v in final.items():
+        out[k], i = flat[i:i + len(v)], i + len(v)
+    return out
+
+
+def _shape(per: Mapping[str, list]) -> str:
+    return "{" + ", ".join(f"{k}: {len(v)}" for k, v in per.items()) + "}"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -433,10 +433,24 @@ def clamped_flags(calls):
     return ~col.isin(["", "[]", "nan", "None"])
 
 
+def skipped_busy(calls) -> dict[str, int]:
+    """Controller → upper-layer slots skipped because the model was still answering the
+    previous call (rows of calls.csv with ``skipped`` set; metrics.csv's ``calls_skipped_busy``).
+    Controllers without skipped slots are absent."""
+    if "skipped" not in calls or not len(calls):
+        return {}
+    col = calls["skipped"]
+    mask = col.notna() & (col.astype(str).str.strip() != "")
+    return {str(c): int(n) for c, n in calls.loc[mask, "controller"].value_counts(sort=False).items()}
+
+
 def completion_table(calls, controllers: list[str]):
-    """TABLE 6/7: per controller and model, the share of calls valid on the first attempt as
-    answered (a clamped answer is a repair, not valid first: SPEC §7), the share of scenes
-    whose every call was valid (after retries), clamped answers, fallbacks and latency."""
+    """TABLE 6/7: per controller and model, the calls made, the upper-layer slots skipped
+    because the model was still busy with the previous call (*skipped (busy)*, per controller:
+    a skipped slot names no model, so the count goes to the controller's first row), the share
+    of calls valid on the first attempt as answered (a clamped answer is a repair, not valid
+    first: SPEC §7), the share of scenes whose every call was valid after retries with none
+    clamped, clamped answers, fallbacks and latency."""
     import pandas as pd
 
     from vlmmpc import metrics as M
@@ -444,21 +458,31 @@ def completion_table(calls, controllers: list[str]):
     rows = []
     made = _made(calls)
     made = made.assign(_clamped=clamped_flags(made))
+    skipped = skipped_busy(calls)
     for (ctl, model), g in made.groupby(["controller", "model"], sort=False):
-        per_scene = {s: list(gs["valid"].astype(bool)) for s, gs in g.groupby("scene_name")}
-        comp = M.completion_summary(list(g["valid_first"].astype(bool)), per_scene,
-                                    clamped=list(g["_clamped"]))
+        # the flat per-call lists in the order of the per-scene ones (completion_summary)
+        scenes = list(g.groupby("scene_name", sort=False, dropna=False))
+        per_scene = {s: list(gs["valid"].astype(bool)) for s, gs in scenes}
+        first = [bool(x) for _, gs in scenes for x in gs["valid_first"].astype(bool)]
+        clamped = {s: list(gs["_clamped"]) for s, gs in scenes}
+        comp = M.completion_summary(first, per_scene, clamped=clamped)
         lat = M.latency_summary(g["latency"].astype(float))
         rows.append({"controller": ctl, "model": f"{g['backend'].iloc[0]}:{model}", "calls": len(g),
+                     "skipped (busy)": skipped.pop(str(ctl), 0),
                      "valid first attempt (%)": 100 * comp["call_completion"],
                      "scenes all valid (%)": 100 * comp["scene_completion"],
                      "clamped": comp["clamped"],
                      "fallbacks": comp["fallbacks"], "cached": int(g["cached"].astype(bool).sum()),
                      "latency mean (s)": lat["mean"], "median (s)": lat["median"], "p95 (s)": lat["p95"]})
+    nan = float("nan")
+    for ctl, n in skipped.items():  # every slot skipped: no call made (not reachable in a run)
+        rows.append({"controller": ctl, "model": "", "calls": 0, "skipped (busy)": n,
+                     "valid first attempt (%)": nan, "scenes all valid (%)": nan, "clamped": 0,
+                     "fallbacks": 0, "cached": 0, "latency mean (s)": nan, "median (s)": nan, "p95 (s)": nan})
     df = pd.DataFrame(rows)
     if len(df):
         df["_o"] = df["controller"].map({c: i for i, c in enumerate(controllers)})
-        df = df.sort_values("_o").drop(columns="_o").set_index("controller")
+        df = df.sort_values("_o", kind="stable").drop(columns="_o").set_index("controller")
     return df
 
 
@@ -536,10 +560,19 @@ def upper_layer_section(out: Path, main: list[str], ablation: list[str], *, mani
     lines += ["- completion: *valid first attempt* is the paper's completion rate (a call whose first "
               "answer, as answered, parses and is inside the SPEC §4 bounds; an answer clamped into the "
               "bounds is a repair and counts under *clamped*, not as valid first); *scenes all valid* "
-              "counts scenes where every call ended valid after re-asks (or clamping); a fallback keeps "
-              "the θ in force",
+              "counts scenes where every call ended valid after re-asks and none was clamped; a fallback "
+              "keeps the θ in force; *skipped (busy)* counts upper-layer slots skipped because the model "
+              "was still answering the previous call (no call was made; the θ in force stayed)",
               "- every call's rendered prompt, image hash, raw answer, parsed θ, validity, attempts, "
               "tokens and per-turn latency are in `calls.csv`", ""]
+    made_n = _made(calls)["controller"].astype(str).value_counts()
+    busy = skipped_busy(calls)
+    for ctl, n in busy.items():
+        slots = n + int(made_n.get(ctl, 0))
+        lines += [f"> `{ctl}`: {n} of {slots} upper-layer slots skipped because the model was still "
+                  "answering the previous call (its response time exceeded Δt^u); the θ in force stayed "
+                  "for them (`calls_skipped_busy` in `metrics.csv`)."]
+    lines += [""] if busy else []
     for stem, ctls, title, pub in (
             ("table6_completion", main, "TABLE 6 — completion rate and response time per controller and model",
              "table6_completion"),

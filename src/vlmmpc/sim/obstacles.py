@@ -103,9 +103,12 @@ class SceneTracks:
 
     def set_state(self, i: int, k: int, s: float, v: float) -> None:
         """Move object ``i`` at step ``k`` to along-path position ``s`` (m) with speed ``v`` (m/s),
-        keeping its logged lateral offset and relative heading (reactive agents)."""
+        keeping its logged lateral offset and relative heading (reactive agents). ``speed``
+        (the global speed the contact classifier's stopped test and ``object_speed`` read)
+        becomes ``|v|``: a reactive agent moves along the path at its own speed, not the log's."""
         self.s[i, k] = self.s_major[k, i] = s
         self.v[i, k] = v
+        self.speed[i, k] = abs(v)
         head = float(self._path.heading_at(s)[0])
         xy = self._path.point_at(s)[0]
         d = self.d[i, k]
