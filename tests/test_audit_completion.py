@@ -139,3 +139,24 @@ def test_run_without_busy_slots_has_no_skipped_line(synth_root, tmp_path, monkey
     assert int(t6.loc["vlm_mpc", "skipped (busy)"]) == 0
     assert not [ln for ln in report.splitlines() if ln.startswith("> ") and "slots skipped" in ln]
     assert t6.loc["vlm_mpc", "scenes all valid (%)"] == 100.0
+
+
+def test_a_rerun_asks_again_where_every_call_of_the_stored_result_failed_in_transport(
+        synth_root, tmp_path, monkeypatch):
+    """The server was down for the first run (every call a timeout: the stored results are the
+    fallback's); the re-run after it is back asks the model instead of replaying them."""
+    from vlmmpc.vlm.base import VLMTimeout
+
+    _run_down = [VLMTimeout("no answer within 60 s")]
+    df1, _, _ = _run(synth_root, tmp_path, monkeypatch, _run_down, 0.5)
+    vlm1 = df1[df1.controller == "vlm_mpc"]
+    assert (vlm1.calls_transport_error == vlm1.n_calls).all() and (vlm1.n_calls > 0).all()
+    monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([GOOD], latency_s=0.5, cycle=True,
+                                                                   name="openai", model="fake"))
+    res = runner.invoke(app, ["run", "--config", str(tmp_path / "cfg.yaml"), "--out", str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    assert "2 run again (every upper-layer call of the stored result failed to reach the model)" in res.output
+    assert "2 already done" in res.output  # the logged drives are kept
+    df2 = pd.read_csv(tmp_path / "out" / "metrics.csv")
+    vlm2 = df2[df2.controller == "vlm_mpc"]
+    assert (vlm2.calls_transport_error == 0).all() and (vlm2.calls_valid == vlm2.n_calls).all()

@@ -535,6 +535,16 @@ def contact_columns(res: SimResult) -> dict:
     return out
 
 
+def _never_reached_the_model(row: dict) -> bool:
+    """A stored result whose upper-layer calls all failed in transport (server down, timeouts):
+    its metrics are the fallback's, so a later run asks again instead of replaying it."""
+    try:
+        n, bad = int(row.get("n_calls") or 0), int(row.get("calls_transport_error") or 0)
+    except (TypeError, ValueError):
+        return False
+    return n > 0 and bad >= n
+
+
 def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     """One row of metrics.csv for a scene × controller result."""
     tr = res.trajectory
@@ -824,6 +834,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     keymaker = KeyMaker(cfg, memory)
     rkeys = {(k, key): keymaker.key(specs.get(key) or ControllerSpec(name=key), scene)
              for k, scene in enumerate(scenes) for key in controllers}
+    unreached = 0
     for k, scene in enumerate(scenes):
         missing = []
         for key in controllers:
@@ -831,6 +842,9 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
             row = None if force else read_result(row_path, traj_path, rkeys[(k, key)])
             if row is not None and any(bool(row.get(t)) != v for t, v in scene.tags.as_dict().items()):
                 row = None  # the scene's tags changed since (an edited tags table): its memory cell may too
+            if row is not None and _never_reached_the_model(row):
+                row = None  # asked again: the server may be back (the stored result is the fallback's)
+                unreached += 1
             if row is None:
                 missing.append(key)
             else:
@@ -840,7 +854,10 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     total = len(scenes) * len(controllers)
     done = len(results)
     if progress is not None:
-        progress(done, total, f"{done} already done" if done else "")
+        note = ", ".join(x for x in (f"{done} already done" if done else "",
+                                     f"{unreached} run again (every upper-layer call of the stored result "
+                                     f"failed to reach the model)" if unreached else "") if x)
+        progress(done, total, note)
     errors = []
     worker_cfg = _worker_config(cfg, upper)
     # the workers write their own results (they share this file system) and return the rows; on
