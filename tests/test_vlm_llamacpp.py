@@ -337,8 +337,10 @@ def test_fill_in_is_a_config_choice_keyed_apart_in_the_cache(gguf, tmp_path):
 
     with pytest.raises(VLMConfigError, match="answer_decoding"):
         L.LlamaCppClient(gguf, answer_decoding="fast")
-    with pytest.raises(ValidationError, match="llama.cpp backend only"):
-        VLMSection(backend="openai", answer_decoding="fill_in")
+    with pytest.raises(ValidationError, match="answer_decoding"):
+        VLMSection(answer_decoding="fast")
+    # the other backends ignore it: a controller overriding the backend (TABLE 6) still validates
+    assert VLMSection(backend="openai", answer_decoding="fill_in").backend == "openai"
     cache = ResponseCache(tmp_path / "r.sqlite")
     g, f = (CachedClient(L.LlamaCppClient(gguf, answer_decoding=d, n_threads=1), cache) for d in ("grammar", "fill_in"))
     assert g.key(REQ) != f.key(REQ)

@@ -144,7 +144,8 @@ class VLMSection(_Model):
     workers), ``prefix_reuse`` (llama.cpp's ``cache_prompt``) over ``slots`` slots,
     ``answer_decoding`` (``grammar``: the whole answer decoded under the JSON grammar;
     ``fill_in``: the JSON skeleton written by the client, only the values decoded — faster, and
-    answers may differ: :mod:`vlmmpc.vlm.llamacpp`).
+    answers may differ: :mod:`vlmmpc.vlm.llamacpp`; the other backends ignore it, so a controller
+    that overrides ``backend`` keeps working).
     ``fixed_latency_s``: this model's response time under ``sim.latency: fixed`` (default
     ``sim.fixed_latency``)."""
 
@@ -176,13 +177,6 @@ class VLMSection(_Model):
     attention: bool = False
     attention_relative: bool = False  # also the generic prompt's attention ("relative attention")
     attention_dir: str = Field("default", json_schema_extra={"path_except": ["default"]})  # default: next to the cache
-
-    @model_validator(mode="after")
-    def _fill_in_needs_llamacpp(self) -> "VLMSection":
-        if self.answer_decoding == "fill_in" and self.backend != "llamacpp":
-            raise ValueError(f"vlm.answer_decoding: fill_in is done by the embedded llama.cpp backend only, not "
-                             f"{self.backend}; set answer_decoding: grammar (the default) or vlm.backend: llamacpp")
-        return self
 
     @model_validator(mode="after")
     def _attention_needs_hf(self) -> "VLMSection":
