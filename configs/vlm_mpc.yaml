@@ -41,9 +41,8 @@ vlm:
   prefix_reuse: true             # reuse the evaluated fixed prefix (system, instructions); see docs/upper-layer.md:
                                  # answers can differ from a fresh evaluation, configs/paper.yaml turns it off
   slots: 2                       # llama.cpp slots: the θ prompts and the LLM-to-Action prompts keep their own prefix
-  answer_decoding: fill_in       # the client writes the JSON keys, the model decodes only the six values, each under
-                                 # its key's bounds (≈ 30 % faster a call); grammar: the whole answer token by token
-                                 # (docs/upper-layer.md: the answers agree wherever that one stayed in bounds)
+  answer_decoding: fill_in       # the client writes the JSON keys, the model decodes only the six values (≈ 30 %
+                                 # faster a call); grammar: the whole answer token by token (docs/upper-layer.md)
   mmproj: null                   # a vision GGUF's projector file: then the camera frame is sent (not verified with real weights)
 environment:
   kind: clip

@@ -326,7 +326,8 @@ def test_fill_in_skeleton_applies_to_theta_answers_only():
     assert L.fill_in_fields({"type": "object", "properties": {"N": {"type": "integer"}}}) is None  # extra keys allowed
     assert L.fill_in_fields(None) is None
     g = L.fill_in_grammar({"type": "number", "minimum": 0}, ",")
-    assert g.startswith("%llguidance") and 'start: val ","' in g and '"minimum": 0' in g
+    # the value's type, not its bounds (validated and clamped in code, as for the grammar path)
+    assert g.startswith("%llguidance") and 'start: val ","' in g and '"type": "number"' in g and "minimum" not in g
 
 
 def test_fill_in_is_a_config_choice_keyed_apart_in_the_cache(gguf, tmp_path):
@@ -356,7 +357,7 @@ def test_fill_in_answers_follow_the_schema_and_count_their_tokens():
     assert r1.text == r2.text and r1.finish_reason == "stop"
     theta = json.loads(r1.text)
     assert list(theta) == ["N", "Q", "R", "Q_h", "v_d", "h_d"] and isinstance(theta["N"], int)
-    assert 5 <= theta["N"] <= 30 and 0 <= theta["v_d"] <= 20 and 0.5 <= theta["h_d"] <= 5  # llguidance's bounds
+    assert all(isinstance(theta[k], (int, float)) for k in theta)
     t = c.last_timings
     assert t["fill_in_decoded_n"] >= 6 and t["fill_in_forced_n"] > 0
     assert r1.completion_tokens == t["fill_in_decoded_n"] + t["fill_in_forced_n"] == t["predicted_n"]

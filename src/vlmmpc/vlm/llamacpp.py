@@ -34,10 +34,11 @@ like every other backend's.
   its separator (llguidance); the skeleton's tokens are evaluated in one batch per key instead of
   one decode step each (≈ 36 of an answer's ≈ 52 tokens). It applies to answers whose schema is an
   object of required integer/number keys (the θ answer without ``reasoning``); other requests
-  (LLM-to-Action plans, a ``reasoning`` string, images) take the grammar path. The answers are
-  not always those of ``grammar`` (the skeleton is evaluated in batches, so near-ties can flip,
-  and the model cannot choose another layout): docs/upper-layer.md says what was measured, and
-  answers are cached apart.
+  (LLM-to-Action plans, a ``reasoning`` string, images) take the grammar path. Like the whole-
+  object grammar, it constrains each value's type, not its bounds (:func:`fill_in_grammar`). The
+  answers are not always those of ``grammar`` (the skeleton is evaluated in batches, so
+  near-ties can flip, and the model cannot choose another layout): docs/upper-layer.md says what
+  was measured, and answers are cached apart.
 - **Images**: only with ``mmproj`` (a vision GGUF's projector file): ``supports_images`` is then
   true and the frame is sent as a data URL; without it the image is never sent (the call log
   says so).
@@ -109,9 +110,16 @@ def fill_in_fields(schema: dict | None) -> list[tuple[str, str, str, dict]] | No
 
 
 def fill_in_grammar(value_schema: dict, separator: str) -> str:
-    """An llguidance grammar: one JSON value of ``value_schema`` followed by ``separator``."""
+    """An llguidance grammar: one JSON value of ``value_schema``'s type followed by ``separator``.
+
+    The bounds are left out on purpose, as the whole-object grammar of the ``grammar`` path
+    ignores them: llguidance would enforce them digit by digit, and a model that meant
+    ``"h_d": 9.4`` (above the 5 s maximum) then writes ``0.5`` — the most likely digit still
+    allowed — where validation would clamp to 5 or re-ask (measured: 3 → 7 collisions of
+    ``vlm_mpc_no_memory`` on the 16-scene set). Without them the values are the model's, checked
+    in code like every backend's."""
     return (f"%llguidance {{}}\nstart: val {json.dumps(separator)}\nval: %json "
-            f"{json.dumps(value_schema, sort_keys=True)}")
+            f"{json.dumps({'type': value_schema['type']})}")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -231,7 +239,7 @@ class LlamaCppClient:
         with prefix reuse the scheme that evaluates the fixed prefix once, and the answer decoding."""
         mm = self.mmproj.name if self.mmproj is not None else ""
         return (f"embedded;threads={self.n_threads};mmproj={mm}" + (";prefix=fixed-base" if self.prefix_reuse else "")
-                + (";decoding=fill_in" if self.answer_decoding == "fill_in" else ""))
+                + (";decoding=fill_in-v2" if self.answer_decoding == "fill_in" else ""))
 
     def __getstate__(self):  # picklable for process workers: the model is loaded where it runs
         state = dict(self.__dict__)
