@@ -133,11 +133,12 @@ def test_pet_robust_to_nan_and_backward_jitter():
     assert got == pytest.approx(2.0, abs=0.3 / 10.0 + 1e-9)
     assert got < 2.0  # the jitter is seen (conservatively), not hidden
     # a 5 m positioning glitch backwards at t = 8.0 s: the monotone track holds 99 m from 7.9
-    # to 8.0 s, then reaches 101 m at 8.1 s; at p = 99.25 m the leader left at
-    # 8.0 + 0.25/2 * 0.1 s and the ego arrives at 9.925 s: PET 1.9125 s (min over the grid)
+    # to 8.0 s, then reaches 101 m at 8.1 s; just past p = 99 m the leader left at
+    # 8.0 + (p − 99)/20 s and the ego arrives at p/10 s: PET → 1.9 s (the 0.25 m grid alone gave
+    # 1.9125 at p = 99.25; the refinement every 1 cm finds 1.9005)
     rear = 20.0 + 10.0 * t
     rear[80] -= 5.0
-    assert min_pet(t, 10.0 * t, [(t, rear)]) == pytest.approx(1.9125, abs=1e-9)
+    assert min_pet(t, 10.0 * t, [(t, rear)]) == pytest.approx(1.9, abs=1e-3)
 
 
 def test_pet_rejects_unordered_time():
@@ -369,3 +370,20 @@ def test_register_adds_a_metric():
         METRICS.pop("mean_speed_test", None)
     assert list(METRICS) == EXPECTED
     assert M.pet_paper is not None  # kept
+
+
+def test_min_pet_finds_a_minimum_between_the_grid_points():
+    """The leader speeds up from 8 to 12 m/s at p = 60.4 m, between two 0.25 m grid points: PET
+    falls as 2.5 − p/40 before and rises as p/60 − 0.0567 after, minimum 0.99 s exactly there
+    (the grid alone gives 0.99167)."""
+    import numpy as np
+
+    from vlmmpc.metrics import min_pet, pet_profile
+
+    te = np.arange(0.0, 10.0001, 0.1)
+    tl = np.arange(0.0, 10.0001, 0.05)
+    rl = np.where(tl <= 5.05, 20.0 + 8.0 * tl, 60.4 + 12.0 * (tl - 5.05))
+    _, grid = pet_profile(te, 10.0 * te, tl, rl)
+    assert grid.min() > 0.9915
+    for known in (False, True):
+        assert abs(min_pet(te, 10.0 * te, [(tl, rl)], contacts_known=known) - 0.99) < 5e-4

@@ -145,21 +145,49 @@ def pet_profile(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray, rear
     """
     if not (np.isfinite(step) and step > 0):
         raise ValueError(f"step must be a positive number, got {step!r}")
-    te, fe = _track(t_ego, front_s, "ego")
-    tl, rl = _track(t_lead, rear_s, "leader")
-    empty = (np.empty(0), np.empty(0))
-    if len(te) == 0 or len(tl) == 0:
-        return empty
-    fe = np.maximum.accumulate(fe)
-    rl = np.maximum.accumulate(rl)
-    lo = max(fe[0], rl[0])
-    hi = min(fe[-1], rl[-1])
-    if hi < lo:
-        return empty
+    tracks = _pet_tracks(t_ego, front_s, t_lead, rear_s)
+    if tracks is None:
+        return np.empty(0), np.empty(0)
+    te, fe, tl, rl, lo, hi = tracks
     p = lo + step * np.arange(int(np.floor((hi - lo) / step + 1e-9)) + 1)
     if hi - p[-1] > 1e-9:
         p = np.append(p, hi)
     return p, _first_reach(te, fe, p) - _first_reach(tl, rl, p)
+
+
+def _pet_tracks(t_ego, front_s, t_lead, rear_s):
+    """The monotone tracks of :func:`pet_profile` and their common range ``(lo, hi)``, or None."""
+    te, fe = _track(t_ego, front_s, "ego")
+    tl, rl = _track(t_lead, rear_s, "leader")
+    if len(te) == 0 or len(tl) == 0:
+        return None
+    fe = np.maximum.accumulate(fe)
+    rl = np.maximum.accumulate(rl)
+    lo = max(fe[0], rl[0])
+    hi = min(fe[-1], rl[-1])
+    return None if hi < lo else (te, fe, tl, rl, lo, hi)
+
+
+def _refined_min(t_ego, front_s, t_lead, rear_s, p: np.ndarray, pet: np.ndarray, step: float,
+                 keep_negative: bool) -> float:
+    """The minimum of PET near the grid's smallest value, re-evaluated every ``step``/25 over
+    the two grid intervals around it (PET is piecewise smooth between the tracks' samples, so
+    the grid alone can miss the minimum by up to ≈ the time to cover ``step``)."""
+    tracks = _pet_tracks(t_ego, front_s, t_lead, rear_s)
+    ok = pet if keep_negative else pet[pet >= 0.0]
+    best = float(np.min(ok))
+    if tracks is None:
+        return best
+    te, fe, tl, rl, lo, hi = tracks
+    i = int(np.flatnonzero(pet == best)[0])
+    a, b = max(lo, p[max(i - 1, 0)]), min(hi, p[min(i + 1, len(p) - 1)])
+    if b <= a:
+        return best
+    q = np.linspace(a, b, 51)
+    fine = _first_reach(te, fe, q) - _first_reach(tl, rl, q)
+    if not keep_negative:
+        fine = fine[fine >= 0.0]
+    return min(best, float(np.min(fine))) if len(fine) else best
 
 
 def _overlaps(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray,
@@ -186,8 +214,10 @@ def min_pet(t_ego: np.ndarray, front_s: np.ndarray,
 
     ``leaders`` yields ``(t_lead, rear_s)`` pairs of (K,) arrays — one per leader *segment*:
     a followed object's track restricted to the times it was followed (the same object
-    followed twice gives two segments). The result is clamped at 0. It is 0 when
-    ``collided`` is true (an at-fault contact with a vehicle or road user).
+    followed twice gives two segments). Each segment's minimum over the ``step`` grid is refined
+    every ``step``/25 around it (the grid alone could miss it by ≈ the time to cover ``step``,
+    ≈ 2 ms). The result is clamped at 0. It is 0 when ``collided`` is true (an at-fault contact
+    with a vehicle or road user).
 
     ``contacts_known``: whether ``collided`` comes from a contact test of the boxes (the
     simulator's, :mod:`vlmmpc.sim.contacts`). Then PET is 0 *only* on such a contact (SPEC §7):
@@ -206,11 +236,9 @@ def min_pet(t_ego: np.ndarray, front_s: np.ndarray,
     for t_lead, rear_s in leaders:
         if not contacts_known and _overlaps(t_ego, front_s, t_lead, rear_s):
             return 0.0
-        _, pet = pet_profile(t_ego, front_s, t_lead, rear_s, step=step)
-        if contacts_known:
-            pet = pet[pet >= 0.0]
-        if len(pet):
-            m = float(np.min(pet))
+        p, pet = pet_profile(t_ego, front_s, t_lead, rear_s, step=step)
+        if len(pet) and (not contacts_known or np.any(pet >= 0.0)):
+            m = _refined_min(t_ego, front_s, t_lead, rear_s, p, pet, step, keep_negative=not contacts_known)
             best = m if np.isnan(best) else min(best, m)
     return best if np.isnan(best) else max(best, 0.0)
 
