@@ -143,9 +143,17 @@ def pet_profile(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray, rear
     (``p < rear_s[0]``) are excluded: their crossing time is unknown. Returns ``(p, pet)``,
     both (P,) float arrays, m and s; both empty when the two ranges do not overlap.
     """
+    _check_step(step)
+    return _grid_profile(_pet_tracks(t_ego, front_s, t_lead, rear_s), step)
+
+
+def _check_step(step: float) -> None:
     if not (np.isfinite(step) and step > 0):
         raise ValueError(f"step must be a positive number, got {step!r}")
-    tracks = _pet_tracks(t_ego, front_s, t_lead, rear_s)
+
+
+def _grid_profile(tracks, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pet_profile` on the tracks of :func:`_pet_tracks` (None: empty)."""
     if tracks is None:
         return np.empty(0), np.empty(0)
     te, fe, tl, rl, lo, hi = tracks
@@ -168,16 +176,13 @@ def _pet_tracks(t_ego, front_s, t_lead, rear_s):
     return None if hi < lo else (te, fe, tl, rl, lo, hi)
 
 
-def _refined_min(t_ego, front_s, t_lead, rear_s, p: np.ndarray, pet: np.ndarray, step: float,
-                 keep_negative: bool) -> float:
-    """The minimum of PET near the grid's smallest value, re-evaluated every ``step``/25 over
-    the two grid intervals around it (PET is piecewise smooth between the tracks' samples, so
-    the grid alone can miss the minimum by up to ≈ the time to cover ``step``)."""
-    tracks = _pet_tracks(t_ego, front_s, t_lead, rear_s)
+def _refined_min(tracks, p: np.ndarray, pet: np.ndarray, keep_negative: bool) -> float:
+    """The minimum of PET near the grid's smallest value, re-evaluated every step/25 over the
+    two grid intervals around it (PET is piecewise smooth between the tracks' samples, so the
+    grid alone can miss the minimum by up to ≈ the time to cover a step). ``tracks``: those of
+    :func:`_pet_tracks` that gave ``(p, pet)``."""
     ok = pet if keep_negative else pet[pet >= 0.0]
     best = float(np.min(ok))
-    if tracks is None:
-        return best
     te, fe, tl, rl, lo, hi = tracks
     i = int(np.flatnonzero(pet == best)[0])
     a, b = max(lo, p[max(i - 1, 0)]), min(hi, p[min(i + 1, len(p) - 1)])
@@ -236,9 +241,11 @@ def min_pet(t_ego: np.ndarray, front_s: np.ndarray,
     for t_lead, rear_s in leaders:
         if not contacts_known and _overlaps(t_ego, front_s, t_lead, rear_s):
             return 0.0
-        p, pet = pet_profile(t_ego, front_s, t_lead, rear_s, step=step)
+        _check_step(step)
+        tracks = _pet_tracks(t_ego, front_s, t_lead, rear_s)
+        p, pet = _grid_profile(tracks, step)
         if len(pet) and (not contacts_known or np.any(pet >= 0.0)):
-            m = _refined_min(t_ego, front_s, t_lead, rear_s, p, pet, step, keep_negative=not contacts_known)
+            m = _refined_min(tracks, p, pet, keep_negative=not contacts_known)
             best = m if np.isnan(best) else min(best, m)
     return best if np.isnan(best) else max(best, 0.0)
 

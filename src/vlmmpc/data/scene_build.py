@@ -209,8 +209,3 @@ def stop_line_extent(path: FrenetPath, polygon) -> tuple[float, float] | None:
     # shapely's arc length starts at the path's first vertex; shift to the path's s origin
     return float(min(first) + path.s[0]), float(max(first) + path.s[0])
 
-
-def stop_line_entry(path: FrenetPath, polygon) -> float | None:
-    """Arc length where the path first enters ``polygon`` (a shapely polygon), or ``None``."""
-    extent = stop_line_extent(path, polygon)
-    return None if extent is None else extent[0]

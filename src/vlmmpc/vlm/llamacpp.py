@@ -29,7 +29,7 @@ like every other backend's.
   one-off evaluation is a warm-up: it counts neither in a call's latency nor in its timeout.
 - **Answer decoding** (``answer_decoding``): ``grammar`` (the default) decodes the whole answer
   token by token under the JSON-schema grammar. ``fill_in`` writes the JSON skeleton itself
-  (``{"N": ``, ``, "Q": ``, …, ``}``, the keys in schema order with canonical spacing) and has the
+  (``{"N": ``, `` "Q": ``, …, ``}``, the keys in schema order with canonical spacing) and has the
   model decode only the values, one completion per key under that key's own schema followed by
   its separator (llguidance); the skeleton's tokens are evaluated in one batch per key instead of
   one decode step each (≈ 36 of an answer's ≈ 52 tokens). It applies to answers whose schema is an
@@ -313,6 +313,12 @@ class LlamaCppClient:
         with opener.open(req, timeout=120) as r:
             return json.loads(r.read() or b"{}")
 
+    def _templated(self, request: VLMRequest) -> str:
+        """The request's system and user messages through the model's chat template, as the
+        prompt text llama.cpp evaluates (with the assistant's opening)."""
+        msgs = [{"role": "system", "content": request.system}, {"role": "user", "content": request.user}]
+        return self._post("/apply-template", {"messages": msgs}).get("prompt", "")
+
     def _base_key(self, request: VLMRequest) -> str | None:
         if not (self.prefix_reuse and request.fixed_prefix and request.user.startswith(request.fixed_prefix)):
             return None
@@ -325,8 +331,7 @@ class LlamaCppClient:
         if self._bases.get(key, "") is None:
             return
         if key not in self._bases:
-            msgs = [{"role": "system", "content": request.system}, {"role": "user", "content": request.user}]
-            text = self._post("/apply-template", {"messages": msgs}).get("prompt", "")
+            text = self._templated(request)
             end = text.find(request.fixed_prefix)
             if end < 0:  # a chat template that rewrites the user text: no base, reuse as before
                 self._bases[key] = None  # (remembered: not asked again at every call)
@@ -370,8 +375,7 @@ class LlamaCppClient:
         by the model under its key's schema, stopped at its separator. Returns a chat-completion
         shaped dict (``timings`` summed over the completions: the skeleton's tokens count as
         answer tokens; ``fill_in_decoded_n`` of them were decoded, ``fill_in_forced_n`` written)."""
-        msgs = [{"role": "system", "content": request.system}, {"role": "user", "content": request.user}]
-        prompt = self._post("/apply-template", {"messages": msgs}).get("prompt", "")
+        prompt = self._templated(request)
         answer, finish = "", "stop"
         first: dict = {}
         decoded = forced = 0
