@@ -370,3 +370,50 @@ def test_a_stop_line_binds_for_a_driver_waiting_inside_a_deep_polygon_and_the_lo
     res = loop.simulate(sc, theta, mpc=MPCConfig(backend="daqp"))
     assert metrics_row(sc, "mpc", res)["stop_line_overruns"] == 0
     assert res.trajectory["front_s"][res.trajectory["t"] < sl.bind_end].max() < sl.s  # stopped before the entry
+
+
+@pytest.mark.parametrize("back", [0.5, 1.0, 2.0])
+def test_a_leader_rolling_back_towards_a_stopped_ego_has_a_finite_ttc(back):
+    """The leader reverses at ``back`` m/s from 8.95 m ahead of the stopped ego's bumper and stops
+    3.95 m ahead: the MPC's prediction clamps its speed at ≥ 0, the TTC must not (it was inf,
+    "never closing"). TTC = gap / back while it rolls; no braking helps, so DRAC stays 0."""
+    t = np.arange(0.0, 20.01, 0.5)
+    lead = car("lead", t, np.maximum(15.0 - back * t, 10.0), 0.0)
+    sc = straight_scene(0.0, [lead])
+    res = replay_log(sc)
+    row = metrics_row(sc, "real_world", res)
+    tr = res.trajectory
+    rolling = tr["t"] < 5.0 / back - 0.6  # clear of the interpolated stop
+    np.testing.assert_allclose(tr.loc[rolling, "lead_v"], -back, atol=1e-9)
+    assert (tr["obstacle_v"] >= 0).all()  # what the MPC is given stays clamped
+    want = float((tr.loc[rolling, "lead_gap"] / back).min())
+    assert math.isfinite(row["min_ttc"]) and 3.9 / back < row["min_ttc"] <= want + 1e-9
+    assert row["max_drac"] == 0.0 and not row["collision"]
+
+
+@pytest.mark.parametrize("with_lead", [False, True])
+def test_headway_ttc_and_drac_are_to_the_road_user_ahead_not_to_a_stop_line_run(with_lead):
+    """Q_h = 0 runs the red light at 8 m/s. The line is an overrun: it gives no headway, TTC or
+    DRAC (they were ≈ 0 s and large at the line). With a car 10 m beyond the line they are the
+    car's, as computed here from its rear bumper and the ego's front."""
+    sl = StopLine("light", 80.0, "TRAFFIC_LIGHT", bind_start=0.0, bind_end=30.0)
+    t = np.arange(0.0, 20.01, 0.5)
+    tracks = [car("lead", t, 90.0 + 5.0 * t, 0.0)] if with_lead else []
+    sc = straight_scene(8.0, tracks, stop_lines=[sl])
+    res = simulate(sc, DrivingParams(N=10, Q=1, R=1, Q_h=0.0, v_d=8.0, h_d=1.5), mpc=QP)
+    row = metrics_row(sc, "mpc", res)
+    tr = res.trajectory
+    assert row["stop_line_overrun"] and not row["collision"]
+    assert (tr["obstacle_kind"] == "stop_line").any()  # the MPC was given the line
+    if not with_lead:
+        assert tr["lead_gap"].isna().all()
+        assert all(math.isnan(row[k]) for k in ("min_headway", "min_ttc", "max_drac"))
+        return
+    gap = 90.0 + 5.0 * tr["t"] - 2.25 - tr["front_s"]
+    np.testing.assert_allclose(tr["lead_gap"], gap, atol=1e-6)
+    v = tr["v"]
+    assert row["min_headway"] == pytest.approx(float((gap / v)[v >= 0.1].min()), rel=1e-9)
+    closing = v - 5.0
+    assert row["min_ttc"] == pytest.approx(float((gap / closing)[closing > 0].min()), rel=1e-6)
+    assert row["max_drac"] == pytest.approx(float((closing**2 / (2 * gap))[closing > 0].max()), rel=1e-6)
+    assert row["min_headway"] > 2.0 and row["min_ttc"] > 5.0  # the line at 0 m no longer counts

@@ -545,7 +545,10 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     t = tr["t"].to_numpy()
     data = {"t": t, "s": tr["s"].to_numpy(), "front_s": tr["front_s"].to_numpy(),
             "v": tr["v"].to_numpy(), "a": tr["a"].to_numpy(), "gap": tr["gap"].to_numpy(),
-            "lead_v": tr["obstacle_v"].to_numpy(), "leaders": res.leader_segments,
+            # headway, TTC and DRAC: to the road user ahead (older trajectories: the nearest obstacle)
+            **({"lead_gap": tr["lead_gap"].to_numpy(), "lead_v": tr["lead_v"].to_numpy()} if "lead_gap" in tr
+               else {"lead_v": tr["obstacle_v"].to_numpy()}),
+            "leaders": res.leader_segments,
             # the log over the simulated span (the 10 Hz grid may end up to a step before the
             # last keyframe): the logged drive then has a progress of exactly 1
             "s_log": np.interp(t, scene.t, scene.ego_s) if len(t) else scene.ego_s,

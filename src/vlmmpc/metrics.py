@@ -581,8 +581,12 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
 
     - ``t``: time, s; ``s``: ego rear-axle along-path position, m; ``front_s``: ego front
       bumper, m; ``v``: speed, m/s; ``a``: acceleration, m/s²;
-    - ``gap``: bumper gap to the followed obstacle, m (NaN when none); ``lead_v``: its speed,
-      m/s (NaN when none);
+    - ``gap``: bumper gap to the nearest obstacle respected, m (NaN when none; a stop line or a
+      crossing point included);
+    - ``lead_gap``: bumper gap to the nearest *road user* ahead, m (NaN when none); ``lead_v``:
+      its along-path speed, m/s, signed (a leader rolling back is negative). Headway, TTC and
+      DRAC are to it. Without ``lead_gap`` they are to ``gap`` (then ``gap`` must be to road
+      users only, as for the contact fallback below);
     - ``leaders``: list of ``(t_lead, rear_s)`` followed-leader segments (see :func:`min_pet`);
     - ``s_log``: the logged ego rear-axle along-path position over the same span, m;
     - optional ``collision_at``: ``(time, ego speed)`` of the first *at-fault contact* with a
@@ -592,8 +596,10 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
       stop line or a crossing point passed is an overrun, never a collision).
 
     Returns (in registration order) ``min_pet`` (s, NaN = no car-following, 0 on collision),
-    ``min_headway`` (s), ``min_ttc`` (s, NaN = never an obstacle, inf = never closing),
-    ``max_drac`` (m/s², NaN = never an obstacle), ``rms_acc`` (m/s²), ``rms_jerk`` (m/s³),
+    ``min_headway`` (s, NaN = never a road user ahead while moving), ``min_ttc`` (s, NaN = never a
+    road user ahead, inf = never closing; with the leader's signed speed), ``max_drac`` (m/s², NaN
+    = never a road user ahead; the deceleration to the leader's speed clamped at ≥ 0, as braking
+    cannot match a leader rolling back), ``rms_acc`` (m/s²), ``rms_jerk`` (m/s³),
     ``max_abs_acc`` (m/s²), ``max_abs_jerk`` (m/s³), ``comfortable`` (bool, nuPlan bounds),
     ``collision`` (bool, an at-fault contact), ``collision_time`` (s, NaN exactly when there is
     no collision), ``collision_speed`` (m/s, likewise), ``progress`` (simulated over logged
@@ -619,20 +625,24 @@ def _m_min_pet(d: RunMapping) -> float:
     return min_pet(d["t"], d["front_s"], d["leaders"], collided=_collided(d), contacts_known="collision_at" in d)
 
 
+def _lead_gap(d: RunMapping) -> np.ndarray:
+    return d["lead_gap"] if "lead_gap" in d else d["gap"]
+
+
 @register("min_headway")
 def _m_min_headway(d: RunMapping) -> float:
-    return min_headway(d["gap"], d["v"])
+    return min_headway(_lead_gap(d), d["v"])
 
 
 @register("min_ttc")
 def _m_min_ttc(d: RunMapping) -> float:
-    x = ttc(d["gap"], d["v"], d["lead_v"])
+    x = ttc(_lead_gap(d), d["v"], d["lead_v"])
     return float(np.nanmin(x)) if np.any(~np.isnan(x)) else float("nan")
 
 
 @register("max_drac")
 def _m_max_drac(d: RunMapping) -> float:
-    x = drac(d["gap"], d["v"], d["lead_v"])
+    x = drac(_lead_gap(d), d["v"], np.maximum(np.asarray(d["lead_v"], dtype=float), 0.0))
     return float(np.nanmax(x)) if np.any(~np.isnan(x)) else float("nan")
 
 

@@ -161,8 +161,9 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     specs = [  # (stem, metric, aggregation, controllers, title, row label)
         ("table4_min_pet", "min_pet", "min", main, "TABLE 4 — minimum PET (s)", "Minimum PET (s)"),
         ("table5_rms_acc", "rms_acc", "mean", main, "TABLE 5 — smoothness RMS^a (m/s²)", "Mean RMS^a (m/s²)"),
-        ("min_headway", "min_headway", "min", order, "Minimum bumper time headway (s) — also defined "
-         "behind stopped vehicles and stop lines, where PET is not", "Minimum headway (s)"),
+        ("min_headway", "min_headway", "min", order, "Minimum bumper time headway (s) to the road user "
+         "ahead — also defined behind a stopped vehicle, where PET is not; a stop line is no road user "
+         "(an overrun)", "Minimum headway (s)"),
     ]
     if ablation:
         specs += [("table8_min_pet", "min_pet", "min", ablation, "TABLE 8 — ablations, minimum PET (s)",

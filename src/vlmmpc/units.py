@@ -8,9 +8,9 @@ from __future__ import annotations
 #: metrics.csv: column → (unit, meaning). "" = dimensionless, "bool" = True/False, "count".
 METRIC_UNITS: dict[str, tuple[str, str]] = {
     "min_pet": ("s", "minimum car-following post-encroachment time (NaN: never followed a vehicle; 0: contact)"),
-    "min_headway": ("s", "minimum bumper time headway gap/v to any obstacle respected"),
-    "min_ttc": ("s", "minimum time to collision (NaN: no obstacle; inf: never closing)"),
-    "max_drac": ("m/s²", "maximum deceleration rate to avoid a crash"),
+    "min_headway": ("s", "minimum bumper time headway gap/v to the road user ahead (NaN: none while moving)"),
+    "min_ttc": ("s", "minimum time to collision with the road user ahead (NaN: none; inf: never closing)"),
+    "max_drac": ("m/s²", "maximum deceleration rate to avoid a crash with the road user ahead (NaN: none)"),
     "rms_acc": ("m/s²", "RMS of the acceleration (TABLE 5's smoothness)"),
     "rms_jerk": ("m/s³", "RMS of the jerk"),
     "max_abs_acc": ("m/s²", "largest |a|"),
@@ -33,7 +33,10 @@ METRIC_UNITS: dict[str, tuple[str, str]] = {
     "n_calls": ("count", "upper-layer calls made"),
     "calls_valid_first": ("count", "calls valid on the first answer"),
     "calls_clamped": ("count", "calls whose answer was clamped into the bounds"),
+    "calls_valid": ("count", "calls with a valid θ after retries (clamped ones included)"),
     "calls_fallback": ("count", "calls without a valid θ (the θ in force kept)"),
+    "calls_transport_error": ("count", "calls that failed in transport (server down, timeout, refused)"),
+    "calls_skipped_busy": ("count", "upper-layer slots skipped because the previous call was still running"),
     "latency_mean_s": ("s", "mean upper-layer response time"),
     "solver_failures": ("count", "MPC solves that failed (fallback input used)"),
     "n_steps": ("count", "10 Hz control steps"),
@@ -45,6 +48,7 @@ METRIC_UNITS: dict[str, tuple[str, str]] = {
 TRAJECTORY_UNITS: dict[str, str] = {
     "t": "s", "s": "m (rear axle along the path)", "front_s": "m (front bumper)", "v": "m/s", "a": "m/s²",
     "u": "m/s² (MPC input)", "gap": "m (bumper gap to the nearest obstacle respected)", "obstacle_v": "m/s",
+    "lead_gap": "m (bumper gap to the nearest road user ahead)", "lead_v": "m/s (its along-path speed, signed)",
     "N": "steps of 0.1 s", "Q": "", "R": "", "Q_h": "", "v_d": "m/s", "h_d": "s", "solve_time_ms": "ms",
 }
 

@@ -136,6 +136,25 @@ def _leader_segments(t: np.ndarray, ids: list[str], kinds: list[str],
     return segs
 
 
+#: obstacles that are places, not road users: headway, TTC and DRAC are to the road user ahead
+NOT_ROAD_USERS = ("stop_line", "crossing")
+
+
+def _lead_of(obstacles, tracks: SceneTracks, k: int, index: dict[str, int]) -> tuple[float, float]:
+    """(gap, signed along-path speed) of the nearest road user among ``obstacles`` (tuples
+    ``(id, kind, rear, v, gap)``) at grid index ``k``; NaNs when there is none. The speed is the
+    track's own, not the selection's (which clamps it at ≥ 0 for the MPC's prediction), so a
+    leader rolling back closes in on a stopped ego."""
+    best = None
+    for o in obstacles:
+        if o[1] not in NOT_ROAD_USERS and (best is None or o[4] < best[4]):
+            best = o
+    if best is None:
+        return math.nan, math.nan
+    i = index.get(best[0])
+    return best[4], float(tracks.v[i, k]) if i is not None else best[3]
+
+
 def _grid(scene: Scene, dt: float) -> np.ndarray:
     n = int(math.floor(scene.t[-1] / dt + 1e-9)) + 1
     return np.arange(n) * dt
@@ -183,6 +202,9 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     th_at: list[DrivingParams] = []  # θ in force at each step (the same object while unchanged)
     gaps: list[float] = [math.nan] * n
     ob_v: list[float] = [math.nan] * n
+    lead_gap: list[float] = [math.nan] * n  # the nearest road user (headway, TTC, DRAC)
+    lead_v: list[float] = [math.nan] * n
+    index = {tid: i for i, tid in enumerate(tracks.ids)}
     ob_id: list[str] = [""] * n
     ob_kind: list[str] = [""] * n
     status: list[str] = [""] * n
@@ -258,6 +280,7 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         th_at.append(theta)
         if near is not None:
             ob_id[k], ob_kind[k], rears[k], ob_v[k], gaps[k] = near
+            lead_gap[k], lead_v[k] = _lead_of(obstacles, tracks, k, index)
         status[k], fallback[k], ok[k] = out.status, out.fallback, out.success
         if check_contacts:
             check(k, t, s_ego, v)
@@ -293,7 +316,9 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
                          **th_cols,
                          "gap": np.array(gaps[:m], dtype=float), "obstacle_id": ob_id[:m],
                          "obstacle_kind": ob_kind[:m],
-                         "obstacle_v": np.array(ob_v[:m], dtype=float), "solver_ok": np.array(ok[:m], dtype=bool),
+                         "obstacle_v": np.array(ob_v[:m], dtype=float),
+                         "lead_gap": np.array(lead_gap[:m], dtype=float), "lead_v": np.array(lead_v[:m], dtype=float),
+                         "solver_ok": np.array(ok[:m], dtype=bool),
                          "solver_status": status[:m], "fallback": fallback[:m],
                          "solve_time_ms": np.array(solve_ms, dtype=float), "collision": coll[:m]})
     traj["N"] = traj["N"].astype(int)
@@ -413,6 +438,8 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None
     a = np.interp(grid, scene.t, scene.ego_a)
     n = len(grid)
     gap, ov, rears = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    lead_gap, lead_v = np.full(n, np.nan), np.full(n, np.nan)
+    index = {tid: i for i, tid in enumerate(tracks.ids)}
     ids, kinds = [""] * n, [""] * n
     coll = np.zeros(n, dtype=bool)
     front_s = s + scene.ego.rear_axle_to_front
@@ -423,11 +450,13 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None
         if obs:
             near = min(obs, key=lambda o: o.gap)
             gap[k], ov[k], rears[k], ids[k], kinds[k] = near.gap, near.v, near.rear, near.id, near.kind
+            lead_gap[k], lead_v[k] = _lead_of([(o.id, o.kind, o.rear, o.v, o.gap) for o in obs], tracks, k, index)
         contacts.check(k, float(t), float(s[k]), float(v[k]))
         coll[k] = contacts.in_at_fault_contact
     traj = pd.DataFrame({"t": grid, "s": s, "v": v, "a": a, "u": np.full(n, np.nan),
                          "front_s": front_s, "gap": gap, "obstacle_id": ids,
-                         "obstacle_kind": kinds, "obstacle_v": ov, "collision": coll})
+                         "obstacle_kind": kinds, "obstacle_v": ov, "lead_gap": lead_gap, "lead_v": lead_v,
+                         "collision": coll})
     return SimResult(trajectory=traj, collisions=[e.as_dict() for e in contacts.at_fault],
                      solver_failures=0, calls=[], leader_segments=_leader_segments(grid, ids, kinds, rears),
                      wall_time=time.perf_counter() - wall0,
