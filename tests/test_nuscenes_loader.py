@@ -173,10 +173,11 @@ def _by_name(scenes) -> dict:
     return {s.name: s for s in scenes}
 
 
-@pytest.mark.parametrize("how", ["unknown_location", "missing_file"])
+@pytest.mark.parametrize("how", ["unknown_location", "missing_file", "corrupt_file", "old_version", "no_layer"])
 def test_scene_without_its_map_loads_without_map_layers(copy3, tmp_path, cache_dir, monkeypatch, how):
     """One scene whose map expansion cannot be had (a location the loader has no map for, or its
-    maps/expansion/<location>.json missing) no longer aborts the load: the others load as before,
+    maps/expansion/<location>.json missing, truncated, of version 1.0 or without a layer) no
+    longer aborts the load: the others load as before,
     and it loads without stop lines and without the map's intersection flag, with a warning and a
     data note naming the scene, the location and the file."""
     from vlmmpc.report import relevant_notes, scene_notes
@@ -194,9 +195,23 @@ def test_scene_without_its_map_loads_without_map_layers(copy3, tmp_path, cache_d
         _write_table(copy3, "log", logs)
     else:
         location = log_rec["location"]
-        (copy3 / "maps" / "expansion" / f"{location}.json").unlink()
+        f = copy3 / "maps" / "expansion" / f"{location}.json"
+        shutil.copyfile(f, tmp_path / "map_backup.json")
+        if how == "missing_file":
+            f.unlink()
+        elif how == "corrupt_file":
+            f.write_bytes(f.read_bytes()[:5000])  # an interrupted download
+        else:
+            m = json.loads(f.read_text())
+            if how == "old_version":
+                m["version"] = "1.0"
+            else:
+                m.pop("stop_line")
+            f.write_text(json.dumps(m))
     missing = copy3 / "maps" / "expansion" / f"{location}.json"
-    pattern = (rf"{target.name}: no map: .*{location!r}.*{missing}.*loaded without map layers — no stop lines"
+    why = {"corrupt_file": "is not valid JSON", "old_version": "cannot be read.*outdated map",
+           "no_layer": "lacks layer 'stop_line'"}.get(how, "")
+    pattern = (rf"{target.name}: no map: .*{location!r}.*{missing}.*{why}.*loaded without map layers — no stop lines"
                rf".*intersection tag from the description only")
     with pytest.warns(UserWarning, match=pattern):
         scenes = load_scenes(copy3, cache_dir=cache_dir)
@@ -227,6 +242,19 @@ def test_scene_without_its_map_loads_without_map_layers(copy3, tmp_path, cache_d
     with pytest.warns(UserWarning, match=pattern):
         sub = load_scenes(copy3, scene_names=[target.name], cache_dir=tmp_path / "cache2")
     assert sub[0].data_notes == sc.data_notes
+    if how in ("corrupt_file", "old_version", "no_layer"):
+        # repaired in place (the folder's mtime unchanged): the cache must not keep it degraded
+        f = copy3 / "maps" / "expansion" / f"{location}.json"
+        broken, folder_mtime = f.read_bytes(), f.parent.stat().st_mtime_ns
+        f.write_bytes((tmp_path / "map_backup.json").read_bytes())
+        assert f.parent.stat().st_mtime_ns == folder_mtime
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            fixed = _by_name(load_scenes(copy3, cache_dir=cache_dir))
+        assert not [w for w in seen if "no map" in str(w.message)]
+        assert fixed[target.name].stop_lines == target.stop_lines
+        assert not any(n.startswith("no map") for n in fixed[target.name].data_notes)
+        f.write_bytes(broken)
     # the map's intersection flag is not used for it: with a neutral description and a map that
     # flags every scene an intersection, only the scenes with their map are tagged
     _neutral_descriptions(copy3)

@@ -48,6 +48,11 @@ def dataset_key(dataroot: Path, version: str, settings: dict) -> str:
         if d.is_dir():
             st = d.stat()
             stats.append((sub, st.st_mtime_ns))
+    # each map file too: one repaired in place (a folder's mtime sees only files added or removed)
+    # must not leave its scenes cached without map layers
+    for f in sorted((Path(dataroot).resolve() / "maps" / "expansion").glob("*.json")):
+        st = f.stat()
+        stats.append((f"maps/expansion/{f.name}", st.st_size, st.st_mtime_ns))
     blob = json.dumps({"root": str(Path(dataroot).resolve()), "version": version, "stats": stats,
                        "settings": settings, "format": CACHE_FORMAT}, sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]

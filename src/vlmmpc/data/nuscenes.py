@@ -30,7 +30,8 @@ a load from it warns again:
   keyframe) or because its file is not on disk (camera blobs not downloaded): ``images`` is
   ``None`` there. The MPC-only controllers are unaffected; image-based ones get no frame.
 - no map expansion for the scene's location (a location that is not a nuScenes map, or its
-  ``maps/expansion/<location>.json`` missing while other locations' files are there): the scene
+  ``maps/expansion/<location>.json`` missing while other locations' files are there, or that
+  file corrupt, of an old version or lacking a layer): the scene
   loads without map layers — no stop lines, the intersection tag from the description only, the
   path beyond the last logged pose straight instead of along the lanes. A dataset with no map
   expansion file at all is a layout error (:class:`DatasetNotFoundError`, how to download it).
@@ -328,16 +329,21 @@ class _Maps:
                 raise self._missing[location]
             from nuscenes.map_expansion.map_api import NuScenesMap
 
+            fix = f"re-extract nuScenes-map-expansion-v1.3.zip into {self.dataroot / 'maps'}"
             try:
                 self._maps[location] = NuScenesMap(dataroot=str(self.dataroot), map_name=location)
             except json.JSONDecodeError as exc:
-                raise TableError(f"map expansion {path} is not valid JSON ({exc.msg}) — "
-                                 f"re-extract the map expansion") from exc
+                why = f"the map expansion of location {location!r}, {path}, is not valid JSON ({exc.msg}) — {fix}"
             except KeyError as exc:
-                raise TableError(f"map expansion {path} lacks layer {exc} — it must be version "
-                                 f"1.3 with all 19 layers") from exc
-            except Exception as exc:  # devkit raises a bare Exception for old versions
-                raise TableError(f"map expansion {path}: {exc}") from exc
+                why = (f"the map expansion of location {location!r}, {path}, lacks layer {exc} — it must be "
+                       f"version 1.3 with all 19 layers: {fix}")
+            except Exception as exc:  # the devkit raises a bare Exception for old versions
+                why = f"the map expansion of location {location!r}, {path}, cannot be read ({exc}) — {fix}"
+            else:
+                return self._maps[location]
+            # like a missing file: its scenes load without map layers, the others are unaffected
+            self._missing[location] = _NoMap(location, path, why)
+            raise self._missing[location]
         return self._maps[location]
 
 
