@@ -101,6 +101,7 @@ def _run(synth_root, tmp_path, monkeypatch, answers, latency):
     out = tmp_path / "out"
     res = runner.invoke(app, ["run", "--config", str(cfg), "--out", str(out)])
     assert res.exit_code == 0, res.output
+    _run.output = " ".join(res.output.split())  # the terminal, line wraps undone
     return (pd.read_csv(out / "metrics.csv"), (out / "report.md").read_text(),
             pd.read_csv(out / "tables" / "table6_completion.csv", index_col=0))
 
@@ -131,6 +132,8 @@ def test_run_with_a_busy_model_shows_skipped_slots_in_the_report(synth_root, tmp
     assert "| skipped (busy) |" in report
     slots = skipped + int(vlm.n_calls.sum())
     assert f"`vlm_mpc`: {skipped} of {slots} upper-layer slots skipped" in report
+    # and the terminal says so at the end of the run, with the same numbers
+    assert f"warning: vlm_mpc: {skipped} of {slots} upper-layer slots skipped because the model" in _run.output
 
 
 def test_run_without_busy_slots_has_no_skipped_line(synth_root, tmp_path, monkeypatch):
@@ -138,6 +141,7 @@ def test_run_without_busy_slots_has_no_skipped_line(synth_root, tmp_path, monkey
     assert int(df.calls_skipped_busy.fillna(0).sum()) == 0
     assert int(t6.loc["vlm_mpc", "skipped (busy)"]) == 0
     assert not [ln for ln in report.splitlines() if ln.startswith("> ") and "slots skipped" in ln]
+    assert "slots skipped" not in _run.output
     assert t6.loc["vlm_mpc", "scenes all valid (%)"] == 100.0
 
 

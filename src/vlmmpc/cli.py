@@ -369,7 +369,7 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
     """Say loudly which controllers' upper layer failed (every call: their results equal the
     fallback's) and which scenes have data problems; returns the controllers whose every call
     failed."""
-    from vlmmpc.report import IMAGE_CONTROLLERS, relevant_notes, scene_notes, upper_layer_failures
+    from vlmmpc.report import IMAGE_CONTROLLERS, busy_slots, relevant_notes, scene_notes, upper_layer_failures
 
     all_failed = []
     for f in upper_layer_failures(df, out_dir):
@@ -384,6 +384,11 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
             console.print(f"[yellow]warning:[/] {f['controller']}: {f['n_failed']} of {f['n_calls']} upper-layer "
                           f"calls failed ({f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}); the θ in force was kept.{err}",
                           highlight=False, soft_wrap=True)
+    for ctl, (n, slots) in busy_slots(df).items():
+        console.print(f"[yellow]warning:[/] {ctl}: {n} of {slots} upper-layer slots skipped because the model was "
+                      f"still answering the previous call (its response time exceeded Δt^u); the θ in force "
+                      f"stayed for them — see TABLES 6–7",
+                      highlight=False, soft_wrap=True)
     uses_images = any(c.name in IMAGE_CONTROLLERS for c in cfg.controllers)
     noted = [s.name for s in scenes_ if relevant_notes(scene_notes(s), uses_images=uses_images)]
     if noted:

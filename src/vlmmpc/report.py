@@ -257,6 +257,21 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     return path
 
 
+def busy_slots(df) -> dict[str, tuple[int, int]]:
+    """Controller → (upper-layer slots skipped because the model was still busy, all its slots)
+    from metrics.csv's ``calls_skipped_busy`` and ``n_calls``; controllers without a skipped slot
+    are absent."""
+    import pandas as pd
+
+    if "calls_skipped_busy" not in df or "controller" not in df:
+        return {}
+    num = pd.DataFrame({"controller": df["controller"].astype(str),
+                        "skipped": pd.to_numeric(df["calls_skipped_busy"], errors="coerce").fillna(0),
+                        "made": pd.to_numeric(df.get("n_calls", 0), errors="coerce").fillna(0)})
+    g = num.groupby("controller", sort=False)[["skipped", "made"]].sum()
+    return {str(c): (int(r.skipped), int(r.skipped + r.made)) for c, r in g.iterrows() if r.skipped > 0}
+
+
 def upper_layer_failures(df, out: Path | None = None) -> list[dict]:
     """Controllers whose upper layer failed (SPEC §7), from metrics.csv rows (``df``) and, for
     the error text, ``out/calls.csv``. One dict per controller with calls that did not all end
@@ -415,9 +430,20 @@ def markdown_to_html(text: str, base: Path, *, title: str) -> str:
             f"<style>{style}</style></head><body>" + "\n".join(out) + "</body></html>")
 
 
+def _skipped_mask(calls):
+    """One bool per row of calls.csv: a slot skipped while the upper layer was busy (``skipped``
+    set; "" / NaN when a call was made)."""
+    import pandas as pd
+
+    if "skipped" not in calls:
+        return pd.Series(False, index=calls.index)
+    col = calls["skipped"]
+    return col.notna() & (col.astype(str).str.strip() != "")
+
+
 def _made(calls):
     """The calls actually made (rows of slots skipped while the upper layer was busy dropped)."""
-    made = calls[calls["skipped"].isna()] if "skipped" in calls else calls
+    made = calls[~_skipped_mask(calls)]
     if "model" in made:  # a server asked without a model name logs "" (read back as NaN), which
         made = made.assign(model=made["model"].fillna("").astype(str))  # groupby would drop
     return made
@@ -440,8 +466,7 @@ def skipped_busy(calls) -> dict[str, int]:
     Controllers without skipped slots are absent."""
     if "skipped" not in calls or not len(calls):
         return {}
-    col = calls["skipped"]
-    mask = col.notna() & (col.astype(str).str.strip() != "")
+    mask = _skipped_mask(calls)
     return {str(c): int(n) for c, n in calls.loc[mask, "controller"].value_counts(sort=False).items()}
 
 
