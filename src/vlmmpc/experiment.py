@@ -36,6 +36,7 @@ from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
 from vlmmpc.runstore import (KeyMaker, RunStoreError, check_same_experiment,  # noqa: F401 - the CLI's import
                              read_result, remove_partial_files, result_paths, write_manifest, write_result)
 from vlmmpc.sim import SimConfig, SimResult
+from vlmmpc.sim.loop import logged_s
 from vlmmpc.sim.agents import IDMParams
 from vlmmpc.types import Scene
 
@@ -550,8 +551,8 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
                else {"lead_v": tr["obstacle_v"].to_numpy()}),
             "leaders": res.leader_segments,
             # the log over the simulated span (the 10 Hz grid may end up to a step before the
-            # last keyframe): the logged drive then has a progress of exactly 1
-            "s_log": np.interp(t, scene.t, scene.ego_s) if len(t) else scene.ego_s,
+            # last keyframe), interpolated as replay_log does: the logged drive has a progress of 1
+            "s_log": logged_s(scene, t) if len(t) else scene.ego_s,
             "collision_at": (res.collisions[0]["t"], res.collisions[0]["speed"]) if res.collisions else None}
     row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}

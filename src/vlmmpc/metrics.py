@@ -278,9 +278,14 @@ def min_headway(gap: np.ndarray, v_ego: np.ndarray, *, v_min: float = 0.1) -> fl
     return max(float(np.nanmin(h)), 0.0) if np.any(~np.isnan(h)) else float("nan")
 
 
+#: closing speeds at or below this (m/s) are "not closing" for TTC and DRAC: two stopped road users
+#: differ by round-off in their fitted speeds (≈ 1e-15 m/s), which read as a TTC of 0 or 1e13 s
+CLOSING_TOL = 1e-3
+
+
 def ttc(gap: np.ndarray, v_ego: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
     """Time to collision ``gap / (v_ego − v_lead)``, s, where the ego closes in (closing speed
-    > 0), else ``inf``; elementwise, arrays broadcast.
+    > ``CLOSING_TOL``), else ``inf``; elementwise, arrays broadcast.
 
     ``gap``: bumper gap, m; ``v_ego``/``v_lead``: along-path speeds, m/s. NaN inputs (no
     obstacle) give NaN. A gap ≤ 0 while closing gives 0 (already in contact).
@@ -288,21 +293,22 @@ def ttc(gap: np.ndarray, v_ego: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
     gap = np.asarray(gap, dtype=float)
     closing = np.asarray(v_ego, dtype=float) - np.asarray(v_lead, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.where(closing > 0, np.maximum(gap, 0.0) / np.where(closing > 0, closing, 1.0),
-                       np.inf)
+        ok = closing > CLOSING_TOL
+        out = np.where(ok, np.maximum(gap, 0.0) / np.where(ok, closing, 1.0), np.inf)
     return np.where(np.isnan(gap) | np.isnan(closing), np.nan, out)
 
 
 def drac(gap: np.ndarray, v_ego: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
     """Deceleration rate to avoid a crash ``(v_ego − v_lead)² / (2·gap)``, m/s², where the ego
-    closes in and ``gap > 0``, else 0; elementwise, arrays broadcast.
+    closes in (faster by more than ``CLOSING_TOL``) and ``gap > 0``, else 0; elementwise, arrays
+    broadcast.
 
     NaN inputs (no obstacle) give NaN. A gap ≤ 0 gives 0 here (no finite deceleration helps):
     collisions are reported separately (:func:`first_collision`), never through DRAC.
     """
     gap = np.asarray(gap, dtype=float)
     closing = np.asarray(v_ego, dtype=float) - np.asarray(v_lead, dtype=float)
-    ok = (closing > 0) & (gap > 0)
+    ok = (closing > CLOSING_TOL) & (gap > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         out = np.where(ok, closing**2 / (2.0 * np.where(ok, gap, 1.0)), 0.0)
     return np.where(np.isnan(gap) | np.isnan(closing), np.nan, out)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 #: metrics.csv: column → (unit, meaning). "" = dimensionless, "bool" = True/False, "count".
 METRIC_UNITS: dict[str, tuple[str, str]] = {
-    "min_pet": ("s", "minimum car-following post-encroachment time (NaN: never followed a vehicle; 0: contact)"),
+    "min_pet": ("s", "minimum car-following post-encroachment time (NaN: never followed a moving road user; 0: an at-fault contact)"),
     "min_headway": ("s", "minimum bumper time headway gap/v to the road user ahead (NaN: none while moving)"),
     "min_ttc": ("s", "minimum time to collision with the road user ahead (NaN: none; inf: never closing)"),
     "max_drac": ("m/s²", "maximum deceleration rate to avoid a crash with the road user ahead (NaN: none)"),

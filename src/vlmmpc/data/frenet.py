@@ -37,9 +37,23 @@ def build_path(x: np.ndarray, y: np.ndarray, yaw: np.ndarray | None = None, *,
     bad = ~(np.isfinite(x) & np.isfinite(y))
     if bad.any():
         raise PathError(f"ego positions contain NaN/inf at keyframes {np.flatnonzero(bad).tolist()}")
+    # the path follows the ego's forward motion only: a pose reached by reversing (its step from
+    # the last kept point against the heading: the pose's yaw, else the last kept step) is left
+    # out until the ego is ahead of the path again, or the spline would fold back on itself
+    # (arc length, stop lines and headings wrong for the rest of the scene)
+    yaw_ok = yaw is not None and len(yaw) == len(x) and bool(np.all(np.isfinite(yaw)))
     keep = [0]
     for i in range(1, len(x)):
-        if np.hypot(x[i] - x[keep[-1]], y[i] - y[keep[-1]]) >= min_spacing:
+        dx, dy = x[i] - x[keep[-1]], y[i] - y[keep[-1]]
+        if np.hypot(dx, dy) < min_spacing:
+            continue
+        if yaw_ok:
+            forward = dx * np.cos(yaw[i]) + dy * np.sin(yaw[i])
+        elif len(keep) > 1:
+            forward = dx * (x[keep[-1]] - x[keep[-2]]) + dy * (y[keep[-1]] - y[keep[-2]])
+        else:
+            forward = 1.0
+        if forward > 0:
             keep.append(i)
     px, py = x[keep], y[keep]
     if ahead is not None and len(ahead):

@@ -66,7 +66,8 @@ TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", 
 MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
                  "boston-seaport")
 OBJECT_PREFIXES = ("vehicle.", "human.pedestrian.")
-LOADER_VERSION = 2  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes
+LOADER_VERSION = 3  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
+#   3: CAN-bus speed only where vehicle_monitor covers the keyframe
 
 
 class SceneList(list):
@@ -534,7 +535,7 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                                ego=ego, params=params, path_ahead=ahead, source="nuscenes")
     except PathError as exc:
         raise SceneDataError(f"{name}: {exc}") from exc
-    return dataclasses.replace(scene, data_notes=tuple(notes)) if notes else scene
+    return dataclasses.replace(scene, data_notes=tuple(scene.data_notes) + tuple(notes)) if notes else scene
 
 
 def _image_note(n_keyframes: int, no_keyframe: int, missing_files: int, n_cam: int,

@@ -159,16 +159,25 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
     es, ed = path.project(np.column_stack([ex, ey]))
     if yaw is None:
         yaw = path.heading_at(es)
+    _, ev, ea = local_poly_derivatives(t, es, window=params.ego_speed_window, order=2)
+    ev = np.maximum(ev, 0.0)
+    speed_source = "savgol"
+    notes: tuple[str, ...] = ()
     if can_speed is not None:
         ct, cv = (np.asarray(a, dtype=float) for a in can_speed)
-        _, ca, _ = local_poly_derivatives(ct, cv, window=1.0, order=1)
-        ev = np.interp(t, ct, cv)
-        ea = np.interp(t, ct, ca)
-        speed_source = "can_bus"
-    else:
-        _, ev, ea = local_poly_derivatives(t, es, window=params.ego_speed_window, order=2)
-        ev = np.maximum(ev, 0.0)
-        speed_source = "savgol"
+        bracketed, nearest = can_coverage(t, ct)
+        covered = bracketed | (nearest >= 0)
+        if covered.any():
+            _, ca, _ = local_poly_derivatives(ct, cv, window=1.0, order=1)
+            j = np.maximum(nearest, 0)  # beside a silence or an end: the nearest message, not a bridge
+            ev = np.where(bracketed, np.interp(t, ct, cv), np.where(nearest >= 0, cv[j], ev))
+            ea = np.where(bracketed, np.interp(t, ct, ca), np.where(nearest >= 0, ca[j], ea))
+            speed_source = "can_bus"
+        if not covered.all():
+            notes = (f"CAN-bus speed: the vehicle_monitor messages ({ct[0]:.1f}–{ct[-1]:.1f} s) cover "
+                     f"{int(covered.sum())} of {len(t)} keyframes (none within {CAN_MAX_EDGE:g} s, or a "
+                     f"silence over {CAN_MAX_SPACING:g} s); the speed at the other "
+                     f"{int((~covered).sum())} ({_spans(t[~covered])}) is the Savitzky–Golay fit of s(t)",)
     obstacles = tuple(project_track(r, path, params) for r in tracks)
     front = es + ego.rear_axle_to_front
     leaders: list[str | None] = []
@@ -189,7 +198,43 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
                  t=t, timestamps_us=ts, ego_x=ex, ego_y=ey, ego_yaw=yaw, path=path, ego_s=es,
                  ego_d=ed, ego_v=ev, ego_a=ea, speed_source=speed_source, obstacles=obstacles,
                  stop_lines=sls, images=tuple(images), leader_tokens=tuple(leaders),
-                 leader_gap=gaps, ego=ego, source=source)
+                 leader_gap=gaps, ego=ego, source=source, data_notes=notes)
+
+
+#: vehicle_monitor is a 2 Hz message: a keyframe farther than this from every message, or inside a
+#: silence longer than CAN_MAX_SPACING, takes its speed from the poses instead (a file that starts
+#: late or has a hole would otherwise hold or bridge a wrong speed over seconds)
+CAN_MAX_EDGE = 0.6
+CAN_MAX_SPACING = 1.5
+
+
+def can_coverage(t: np.ndarray, ct: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How the CAN-bus messages at times ``ct`` (s, sorted) give the speed at keyframe times
+    ``t`` (s): ``bracketed`` (bool) — between two messages at most ``CAN_MAX_SPACING`` apart
+    (interpolated); else ``nearest`` — the index of a message within ``CAN_MAX_EDGE`` (before the
+    first, after the last, or at the edge of a silence: its value held), −1 when there is none
+    (the speed then comes from the poses)."""
+    t, ct = np.asarray(t, dtype=float), np.asarray(ct, dtype=float)
+    if not len(ct):
+        return np.zeros(len(t), dtype=bool), np.full(len(t), -1)
+    i = np.searchsorted(ct, t)
+    li, ri = np.clip(i - 1, 0, len(ct) - 1), np.clip(i, 0, len(ct) - 1)
+    bracketed = (i > 0) & (i < len(ct)) & (ct[ri] - ct[li] <= CAN_MAX_SPACING)
+    j = np.where(np.abs(t - ct[li]) <= np.abs(ct[ri] - t), li, ri)
+    nearest = np.where(~bracketed & (np.abs(t - ct[j]) <= CAN_MAX_EDGE), j, -1)
+    return bracketed, nearest
+
+
+def _spans(ts: np.ndarray, step: float = 0.6) -> str:
+    """``"0.0–7.5 s, 12.0–13.5 s"``: the runs of times ``ts`` (sorted) with gaps ≤ ``step``."""
+    out, start = [], None
+    for k, x in enumerate(ts):
+        if start is None:
+            start = x
+        if k == len(ts) - 1 or ts[k + 1] - x > step:
+            out.append(f"{start:.1f}–{x:.1f} s" if x > start else f"{x:.1f} s")
+            start = None
+    return ", ".join(out)
 
 
 def stop_line_extent(path: FrenetPath, polygon) -> tuple[float, float] | None:

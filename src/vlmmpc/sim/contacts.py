@@ -29,6 +29,11 @@ a replayed follower, which cannot react, driving into or through a slower ego โ€
 front bumper (it is never followed, SPEC ยง2). Stopped, it hits nobody: the moving ego running
 into it is ``stopped_track``, the ego's fault.
 
+One event changes class later: a ``stopped_ego`` contact (the ego at rest when it began, e.g.
+touching a stopped car at the start of a scene) becomes ``stopped_track``, at fault from that
+step, when the ego then moves (faster than 1 mm/s) while still overlapping a stopped object
+ahead of its centre: it pushes into it.
+
 nuPlan counts a lateral contact as at fault only when the ego is in several lanes or off the
 drivable area; the ego here follows its logged path (longitudinal control only), so it never is.
 Only vehicles and pedestrians (road users) are tested: stop lines and crossing points are not
@@ -187,6 +192,12 @@ class ContactMonitor:
                 ev = self._open.get(oid)
                 if ev is not None:
                     ev.t_end = float(t)
+                    if (ev.cls == "stopped_ego" and v_ego > CREEP_SPEED and tr.speed[i, k] < STOPPED_SPEED
+                            and s_k[i] > sc):
+                        # the ego was at rest when the contact began (touching at the start) and now
+                        # moves on into the stopped object ahead of it: it pushes into it, at fault
+                        # from this step (time and speed of the contact are this step's)
+                        ev.cls, ev.at_fault, ev.t, ev.speed = "stopped_track", True, float(t), float(v_ego)
                     continue
                 if (self.from_behind is not None and self.from_behind[i] and v_ego >= STOPPED_SPEED
                         and tr.speed[i, k] >= STOPPED_SPEED):

@@ -124,11 +124,13 @@ class SimResult:
 
 def _leader_segments(t: np.ndarray, ids: list[str], kinds: list[str],
                      rears: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Contiguous stretches with the same followed *vehicle* → (t, rear_s) for PET."""
+    """Contiguous stretches with the same followed *road user* (a vehicle, or a pedestrian walking
+    along the lane; not a crossing point or a stop line) → (t, rear_s) for PET."""
     segs, start = [], None
+    users = ("vehicle", "pedestrian")
     for k in range(len(t) + 1):
-        cur = ids[k] if k < len(t) and kinds[k] == "vehicle" else None
-        prev = ids[k - 1] if k > 0 and kinds[k - 1] == "vehicle" else None
+        cur = ids[k] if k < len(t) and kinds[k] in users else None
+        prev = ids[k - 1] if k > 0 and kinds[k - 1] in users else None
         if cur != prev:
             if prev is not None and start is not None and k - start >= 2:
                 segs.append((t[start:k].copy(), rears[start:k].copy()))
@@ -379,7 +381,14 @@ def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.
                 j = k + 1
                 while j < m and alongside[j] and not active[i, j]:
                     j += 1
-                if active[i, k] or (j < m and alongside[j] and active[i, j]):
+                # still crossing when the bumper reaches it: in the corridor at tc itself (its
+                # lateral offset interpolated between the steps), not at the step before — one
+                # that left between the steps is no overrun, wherever the 10 Hz grid falls
+                w = (tc - t[k]) / (t[k + 1] - t[k]) if t[k + 1] > t[k] else 1.0
+                d_c = (1.0 - w) * tracks.d[i, k] + w * tracks.d[i, k + 1]
+                hp_c = (1.0 - w) * tracks.half_perp[i, k] + w * tracks.half_perp[i, k + 1]
+                at_tc = bool((active[i, k] or active[i, k + 1]) and abs(d_c) - hp_c < cfg.corridor_half_width)
+                if at_tc or (j < m and alongside[j] and active[i, j]):
                     out.append({"kind": "crossing", "object": tracks.ids[i], "t": tc, "speed": float(v[k])})
                     break
     return sorted(out, key=lambda o: o["t"])
@@ -421,19 +430,26 @@ def _image_at(scene: Scene, t: float) -> str | None:
     return None
 
 
+def logged_s(scene: Scene, t: np.ndarray) -> np.ndarray:
+    """The logged ego rear-axle position (m along the path) at times ``t`` (s): a monotone cubic
+    (PCHIP) through the keyframes, as the logged drive is replayed."""
+    from scipy.interpolate import PchipInterpolator
+
+    t = np.asarray(t, dtype=float)
+    return PchipInterpolator(scene.t, scene.ego_s)(t) if len(scene.t) > 2 else np.interp(t, scene.t, scene.ego_s)
+
+
 def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None = None) -> SimResult:
     """The logged trajectory (the ``real_world`` controller) on the same 10 Hz grid, with the
     same obstacle selection, contact test and overrun detection, so its metrics compare with the
     simulated controllers'. ``mpc`` only supplies the braking limit and engine lag of the yield
     look-ahead."""
-    from scipy.interpolate import PchipInterpolator
-
     wall0 = time.perf_counter()
     cfg = cfg or SimConfig()
     mpc = mpc or MPCConfig(dt=cfg.dt, front_offset=scene.ego.rear_axle_to_front)
     grid = _grid(scene, cfg.dt)
     tracks = SceneTracks(scene, grid)
-    s = PchipInterpolator(scene.t, scene.ego_s)(grid) if len(scene.t) > 2 else np.interp(grid, scene.t, scene.ego_s)
+    s = logged_s(scene, grid)
     v = np.interp(grid, scene.t, scene.ego_v)
     a = np.interp(grid, scene.t, scene.ego_a)
     n = len(grid)

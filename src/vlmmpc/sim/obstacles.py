@@ -227,9 +227,22 @@ def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, 
                     else:
                         out.append((vw.ids[i], vw.kinds[i], r, float(max(tracks.v[i, k], 0.0)), r - front))
     for sl in scene.stop_lines:
-        if sl.binding_at(t) and sl.s > front:
-            out.append((sl.token, "stop_line", float(sl.s), 0.0, float(sl.s) - front))
+        if sl.binding_at(t):
+            at = stop_line_hold(sl, front)
+            if at is not None:
+                out.append((sl.token, "stop_line", at, 0.0, at - front))
     return out
+
+
+def stop_line_hold(sl, front: float) -> float | None:
+    """Where a binding stop line holds an ego whose front bumper is at ``front`` (m along the
+    path): its entry edge ``s`` until the bumper crosses the point where crossing is an overrun
+    (``overrun_s``, the polygon's exit edge), so an ego that crept past the entry edge, or
+    starts the scene waiting inside the polygon, is held where it is (a gap ≤ 0, as for a car it
+    has reached) instead of being released into the intersection; None beyond."""
+    if sl.s > front or sl.overrun_s > front:
+        return float(sl.s)
+    return None
 
 
 def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene: Scene, *,
@@ -239,8 +252,8 @@ def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene:
     bumper at ``front`` (m along the path); ``look_ahead`` (s) is the crossing-traffic horizon
     (see :func:`yield_look_ahead`). ``memory``: the run's :class:`SelectionMemory`, updated in
     place (without it every step is judged alone: objects behind the front bumper are never
-    obstacles). Stop lines and crossing points have ``gap > 0``; a road user the ego has reached
-    may have ``gap ≤ 0``."""
+    obstacles). Crossing points have ``gap > 0``; a road user the ego has reached, or a binding
+    stop line whose entry edge it has passed short of the overrun point, may have ``gap ≤ 0``."""
     return [ObstacleView(*o) for o in select_obstacle_tuples(
         tracks, k, t, front, scene, corridor_half_width=corridor_half_width, crossing_yield=crossing_yield,
         crossing_angle_deg=crossing_angle_deg, look_ahead=look_ahead, memory=memory)]
