@@ -557,9 +557,10 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}
     row.update(M.scalar_metrics(data))
+    # the logged drive's RMS^a is that of its acceleration trace (the scene's smoothed estimate,
+    # SPEC §1), like its max |a|, jerk and comfort: a re-fit of the logged speed smoothed it twice
+    # where that speed is itself a fit of s(t) (no CAN bus): 1.08 against 1.28 m/s² on a sine
     logged = controller == "real_world" or res.trajectory["u"].isna().all()
-    if logged:
-        row["rms_acc"] = M.rms_acc_logged(scene.t, scene.ego_v)
     row["pet_paper"] = pet_paper_of_run(scene, tr, logged=logged)
     row.update(contact_columns(res))
     made = [c for c in res.calls if not c.get("skipped")]

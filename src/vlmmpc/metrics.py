@@ -366,7 +366,9 @@ def rms_acc_logged(t: np.ndarray, v: np.ndarray, *, window: float = 2.5) -> floa
 
     This is the true value. The authors divided second differences of position by ``dt``
     instead of ``dt²`` (with ``dt = 0.5`` s) and so reported half of it (SPEC §7): compare
-    with their "Real-world" row accordingly.
+    with their "Real-world" row accordingly. (A helper for a raw logged speed: ``metrics.csv``'s
+    logged ``rms_acc`` is the RMS of the scene's acceleration trace, already smoothed, SPEC §1 —
+    re-fitting a speed that is itself a Savitzky–Golay fit would smooth it twice.)
     """
     from vlmmpc.data.frenet import local_poly_derivatives
 
