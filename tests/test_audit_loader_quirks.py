@@ -226,3 +226,28 @@ def test_logged_drive_progress_is_one(src, tmp_path):
     sc = by_name(load(r)[0])[RED]
     row = run_loop(sc, controllers=("real_world",))["real_world"][1]
     assert abs(row["progress"] - 1.0) < 1e-3, row["progress"]
+
+
+# ---------------------------------------------------------------------------------------------
+# A broken annotation (a box of size 0) loses that object, not the whole scene
+# ---------------------------------------------------------------------------------------------
+
+def test_an_annotation_with_a_zero_size_box_drops_the_object_not_the_scene(src, tmp_path):
+    r = copy(src, tmp_path, "zero_size")
+    anns = T(r, "sample_annotation")
+    inst = anns[0]["instance_token"]
+    for a in anns:
+        if a["instance_token"] == inst:
+            a["size"] = [0.0, 0.0, 0.0]
+    W(r, "sample_annotation", anns)
+    base, _ = load(src)
+    scenes, warned = load(r)
+    assert scenes.skipped == {} and [s.name for s in scenes] == [s.name for s in base]
+    hit = [s for s in scenes if any(inst in n for n in s.data_notes)]
+    assert len(hit) == 1 and inst not in {o.instance_token for o in hit[0].obstacles}
+    note = next(n for n in hit[0].data_notes if inst in n)
+    assert "left out" in note and "size ≤ 0" in note
+    assert any(inst in w for w in warned)
+    ref = by_name(base)[hit[0].name]
+    assert len(hit[0].obstacles) == len(ref.obstacles) - 1
+    np.testing.assert_allclose(hit[0].ego_s, ref.ego_s)

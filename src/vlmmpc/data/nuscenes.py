@@ -67,7 +67,7 @@ MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-qu
                  "boston-seaport")
 OBJECT_PREFIXES = ("vehicle.", "human.pedestrian.")
 LOADER_VERSION = 3  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
-#   3: CAN-bus speed only where vehicle_monitor covers the keyframe
+#   3: CAN-bus speed only where vehicle_monitor covers the keyframe; a broken annotation drops its object
 
 
 class SceneList(list):
@@ -489,10 +489,14 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     bad_tr = [inst for inst, tr in tracks.items()
               if not (np.all(np.isfinite(tr["x"])) and np.all(np.isfinite(tr["y"]))
                       and all(math.isfinite(v) and v > 0 for v in tr["size"]))]
-    if bad_tr:
-        raise SceneDataError(f"{name}: sample_annotation.json has NaN/inf translations or non-positive "
-                             f"sizes for instance(s) {bad_tr[:5]}")
     notes = []
+    if bad_tr:  # one broken annotation loses that object, not the scene
+        notes.append(f"{len(bad_tr)} object(s) left out: sample_annotation.json gives NaN/inf translations or "
+                     f"a size ≤ 0 for instance(s) "
+                     f"{', '.join(i + ' (' + tracks[i]['category'] + ')' for i in bad_tr[:5])}"
+                     f"{' ...' if len(bad_tr) > 5 else ''} — they are neither obstacles nor contacts")
+        for inst in bad_tr:
+            del tracks[inst]
     image_note = _image_note(len(samples), len(samples) - n_cam,
                              sum(1 for im in images if im is None) - (len(samples) - n_cam),
                              n_cam, Path(dataroot) / "samples" / "CAM_FRONT")

@@ -121,8 +121,9 @@ def classify(scene: Scene, s_ego: float, v_ego: float, obj_xy: tuple[float, floa
 
 @dataclass
 class Contact:
-    """One contact event: ``t``/``t_end`` first and last step of the overlap (s), ``speed`` the
-    ego's and ``object_speed`` the object's at its start (m/s), ``cls`` its nuPlan class."""
+    """One contact event: ``t`` its onset (s, bisected between the 10 Hz steps), ``t_end`` the
+    last step of the overlap (s), ``speed`` the ego's at the onset and ``object_speed`` the
+    object's at the first overlapping step (m/s), ``cls`` its nuPlan class."""
 
     object: str
     kind: str
@@ -163,9 +164,50 @@ class ContactMonitor:
             cache[key] = [row.nonzero()[0].tolist() for row in lat]
         self._lat_idx = cache[key]
         self._band_list = self._band.tolist()
+        self._prev: tuple[int, float, float, float] | None = None  # (k, t, s_ego, v_ego) of the last check
+
+    def _onset(self, i: int, k: int, t: float, s_ego: float, v_ego: float) -> tuple[float, float]:
+        """(time, ego speed) at which the overlap with object ``i`` found at step ``k`` began:
+        bisected between the previous checked step and this one (the ego's position and speed and
+        the object's pose interpolated linearly), so a contact's time does not depend on where
+        the 10 Hz grid falls, like an overrun's. The step's own values without a previous step."""
+        prev = self._prev
+        if prev is None or prev[0] != k - 1 or not t > prev[1]:
+            return float(t), float(v_ego)
+        _, t0, s0, v0 = prev
+        tr = self.tracks
+        if not (tr.seen[i, k - 1] and tr.seen[i, k]):
+            return float(t), float(v_ego)
+        yaw0, yaw1 = tr.yaw_global[i, k - 1], tr.yaw_global[i, k]
+        dyaw = (yaw1 - yaw0 + math.pi) % (2 * math.pi) - math.pi
+
+        def overlap(w: float) -> bool:
+            box = ego_box(self.scene, s0 + w * (s_ego - s0))
+            xo = tr.x[i, k - 1] + w * (tr.x[i, k] - tr.x[i, k - 1])
+            yo = tr.y[i, k - 1] + w * (tr.y[i, k] - tr.y[i, k - 1])
+            return bool(boxes_overlap(box, np.array([xo]), np.array([yo]), np.array([yaw0 + w * dyaw]),
+                                      tr.length[i:i + 1], tr.width[i:i + 1])[0])
+
+        if overlap(0.0):  # already touching at the previous step (entered the corridor then)
+            return float(t), float(v_ego)
+        lo, hi = 0.0, 1.0
+        for _ in range(12):  # ≈ 0.025 ms at a 0.1 s step
+            mid = 0.5 * (lo + hi)
+            if overlap(mid):
+                hi = mid
+            else:
+                lo = mid
+        return float(t0 + hi * (t - t0)), float(v0 + hi * (v_ego - v0))
 
     def check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
-        """Contacts at grid step ``k`` (time ``t``); returns the events that *started* here."""
+        """Contacts at grid step ``k`` (time ``t``); returns the events that *started* here (their
+        ``t`` and ``speed`` those of the onset between the previous step and this one)."""
+        try:
+            return self._check(k, t, s_ego, v_ego)
+        finally:
+            self._prev = (k, t, s_ego, v_ego)
+
+    def _check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
         tr = self.tracks
         if not len(tr):
             return []
@@ -208,8 +250,9 @@ class ContactMonitor:
                 else:
                     cls = classify(self.scene, s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],
                                    (tr.length[i], tr.width[i]), tr.speed[i, k])
-                ev = Contact(object=oid, kind=str(tr.kind[i]), category=tr.category[i], t=float(t),
-                             t_end=float(t), speed=float(v_ego), object_speed=float(tr.speed[i, k]),
+                t_on, v_on = self._onset(int(i), k, t, s_ego, v_ego)
+                ev = Contact(object=oid, kind=str(tr.kind[i]), category=tr.category[i], t=t_on,
+                             t_end=float(t), speed=v_on, object_speed=float(tr.speed[i, k]),
                              cls=cls, at_fault=AT_FAULT[cls])
                 self._open[oid] = ev
                 self.events.append(ev)
