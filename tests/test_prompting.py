@@ -207,3 +207,11 @@ def test_fixed_text_comes_first_for_prefix_reuse():
     assert b.user.index("Environment description") < b.user.index("Parameters in force") < b.user.index("Scene state")
     act = gen.action(MEM, Env(), State()).user
     assert act.index("Answer format") < act.index("Reference memory") < act.index("Scene state")
+
+
+@pytest.mark.parametrize("gap", [0.0, -0.4])
+def test_scene_encoder_a_stop_line_the_bumper_is_past_but_still_held_by(gap):
+    """Past the entry edge of a deep polygon, short of its exit edge, the line still holds the ego
+    (sim.obstacles.stop_line_hold): the prompt says so instead of "-0.4 m ahead"."""
+    txt = encode_scene(_ctx(3.0, stop=gap)).text()
+    assert f"the front bumper is {abs(gap):.1f} m past it; stay stopped" in txt and "ahead (must stop)" not in txt

@@ -9,7 +9,8 @@
   speed, both as the simulator sees them now; a is estimated from the obstacle's own track
   (backward difference of its speed over the last 0.5 s) and is 0 with a note when it cannot be
   (crossing traffic held stationary, an object without a track).
-- Stop line Δx: gap from the ego front bumper to the nearest binding stop line (none: absent).
+- Stop line Δx: gap from the ego front bumper to the nearest binding stop line (none: absent; ≤ 0
+  when the bumper is past its entry edge but short of its exit edge, where the line still holds it).
 """
 
 from __future__ import annotations
@@ -94,6 +95,9 @@ class SceneState:
             lines.append(f"{what}: gap {_n(ld.gap, '.1f')} m (bumper to bumper), speed {_n(ld.v, '.1f')} m/s, {acc}.")
         if self.stop_line_gap is None:
             lines.append("Stop line: none binding ahead.")
+        elif self.stop_line_gap <= 0:  # past its entry edge, short of its exit: held where it is
+            lines.append(f"Stop line (must stop): the front bumper is {_n(-self.stop_line_gap, '.1f')} m past it; "
+                         f"stay stopped until it is released.")
         else:
             lines.append(f"Stop line ahead (must stop): {_n(self.stop_line_gap, '.1f')} m from the front bumper.")
         return "\n".join(lines)
