@@ -211,7 +211,8 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
               "- PET here is the car-following post-encroachment time (SPEC §7); `pet_paper` in "
               "metrics.csv is the authors' centre time-headway, kept for comparison only.",
               "- RMS^a of simulated runs is over the 10 Hz control samples; of the real-world "
-              "trajectory, from its smoothed speed (the authors' code reported half the true value).",
+              "trajectory, from its smoothed acceleration (the derivative of its CAN-bus speed or of a fit of s(t), on the same grid; the "
+              "authors' code reported half the true value).",
               "", "Scenes per cell (`rni`: r rain, n night, i intersection, - not; the paper's Scenario 1–8 "
               "are S1 `---` … S8 `rni`, the tables' columns in order): " + ", ".join(
                   f"`{cell_code(*c)}` (S{k + 1}) {int(v)}" for k, (c, v) in enumerate(zip(T.CELLS, counts.iloc[0].to_numpy()))),
