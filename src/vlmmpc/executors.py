@@ -127,9 +127,15 @@ def _stop_pool(pool: ProcessPoolExecutor, futures) -> None:
     for p in procs:
         if p.is_alive():
             p.terminate()
+    manager = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         p.join(timeout=5)
+    # let the pool's manager thread finish closing its wakeup pipe now: left running, it can close
+    # the pipe while the interpreter's exit hook writes to it (Python 3.11), which printed
+    # "OSError: Bad file descriptor" with a traceback after a Ctrl-C
+    if manager is not None and manager.is_alive():
+        manager.join(timeout=5)
 
 
 def ray_task_cpus(tasks_per_worker: int) -> float:
