@@ -272,7 +272,7 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
                 nearest = np.where(cand, rear[None, :], inf).min(axis=1)
         for sl in binding:
             if sl.binding_at(t):
-                ahead_sl = (sl.s > front) | (sl.overrun_s > front)  # as stop_line_hold
+                ahead_sl = (sl.s > front) | (sl.overrun_s > front)  # as stop_line_holds
                 if ahead_sl.any():
                     s_sl = float(sl.s)
                     limit[ahead_sl] = np.minimum(limit[ahead_sl], s_sl)

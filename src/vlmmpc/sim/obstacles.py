@@ -227,22 +227,18 @@ def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, 
                     else:
                         out.append((vw.ids[i], vw.kinds[i], r, float(max(tracks.v[i, k], 0.0)), r - front))
     for sl in scene.stop_lines:
-        if sl.binding_at(t):
-            at = stop_line_hold(sl, front)
-            if at is not None:
-                out.append((sl.token, "stop_line", at, 0.0, at - front))
+        if sl.binding_at(t) and stop_line_holds(sl, front):
+            out.append((sl.token, "stop_line", float(sl.s), 0.0, float(sl.s) - front))
     return out
 
 
-def stop_line_hold(sl, front: float) -> float | None:
-    """Where a binding stop line holds an ego whose front bumper is at ``front`` (m along the
-    path): its entry edge ``s`` until the bumper crosses the point where crossing is an overrun
-    (``overrun_s``, the polygon's exit edge), so an ego that crept past the entry edge, or
-    starts the scene waiting inside the polygon, is held where it is (a gap ≤ 0, as for a car it
-    has reached) instead of being released into the intersection; None beyond."""
-    if sl.s > front or sl.overrun_s > front:
-        return float(sl.s)
-    return None
+def stop_line_holds(sl, front: float) -> bool:
+    """Whether a binding stop line still holds, at its entry edge ``s``, an ego whose front
+    bumper is at ``front`` (m along the path): until the bumper crosses the point where crossing
+    is an overrun (``overrun_s``, the polygon's exit edge), so an ego that crept past the entry
+    edge, or starts the scene waiting inside the polygon, is held where it is (a gap ≤ 0, as for
+    a car it has reached) instead of being released into the intersection."""
+    return sl.s > front or sl.overrun_s > front
 
 
 def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene: Scene, *,
