@@ -168,3 +168,28 @@ def test_report_rebuilds_without_resimulating_and_refuses_mixed_configs(mpc_run,
     assert res.exit_code == 2 and "holds results of another experiment" in res.output
     res = runner.invoke(app, ["report", str(tmp_path / "nothing")])
     assert res.exit_code == 2 and "not a run directory" in res.output
+
+
+def test_terminal_summary_agrees_with_metrics_csv(mpc_run):
+    """The end-of-run table carries the safety numbers of metrics.csv per controller: at-fault
+    collisions, contacts not at fault, red lights / crossings run (a min PET of 0 reads with the
+    contact it comes from)."""
+    out, res = mpc_run
+    df = pd.read_csv(out / "metrics.csv")
+    assert "other contacts" in res.stdout and "overruns" in res.stdout and "not at fault" in res.stdout
+    rows = {}
+    for line in res.stdout.splitlines():
+        cells = [c.strip() for c in line.strip().strip("│").split("│")]
+        if len(cells) == 8 and cells[0] in set(df.controller):
+            rows[cells[0]] = cells
+    assert set(rows) == set(df.controller)
+    for ctl, g in df.groupby("controller"):
+        c = rows[ctl]
+        assert int(c[1]) == len(g)
+        assert c[2] == f"{g.min_pet.min():.2f}" and c[3] == f"{g.rms_acc.mean():.3f}"
+        assert int(c[4]) == int(g.collision.sum())
+        assert int(c[5]) == int(g.contacts_not_at_fault.sum())
+        assert c[6] == f"{int(g.stop_line_overrun.sum())} / {int(g.crossing_overrun.sum())}"
+    # the default set has contacts the ego was not at fault for (a follower of the replayed log
+    # drives into it): the column is not vacuous here
+    assert df.contacts_not_at_fault.sum() > 0

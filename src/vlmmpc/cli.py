@@ -338,22 +338,37 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         if not is_file_system_error(exc):
             raise
         _fail(f"cannot write the run's outputs: {os_error_message(exc)} — free some space or choose another --out")
-    summary = df.groupby("controller", sort=False).agg(
-        scenes=("scene_name", "count"), min_pet=("min_pet", "min"), rms_acc=("rms_acc", "mean"),
-        collisions=("collision", "sum"), solver_failures=("solver_failures", "sum"))
-    table = Table(title=f"{cfg.name}: {len(df)} runs → {out_dir}")
-    for col in ("controller", "scenes", "min PET (s)", "mean RMS a (m/s²)", "collisions", "solver failures"):
-        table.add_column(col)
-    for name, r in summary.iterrows():
-        table.add_row(str(name), str(int(r.scenes)), f"{r.min_pet:.2f}", f"{r.rms_acc:.3f}", str(int(r.collisions)),
-                      str(int(r.solver_failures)))
-    Console(width=None if sys.stdout.isatty() else 150).print(table)
+    _print_summary(df, f"{cfg.name}: {len(df)} runs → {out_dir}")
     failed = _end_of_run_warnings(df, out_dir, scenes_, cfg)
     console.print(f"report: {out_dir / 'report.md'}")
     if strict and failed:
         console.print(f"[bold red]--strict:[/] every upper-layer call of {', '.join(failed)} failed; exiting with "
                       f"status 1", highlight=False, soft_wrap=True)
         raise typer.Exit(code=1)
+
+
+def _print_summary(df, title: str) -> None:
+    """The end-of-run table, one row per controller: the safety numbers side by side, so a PET of
+    0 reads with the contact it comes from (at fault, or not: hit from behind or the side, while
+    stopped) and the red lights / crossings run are not only in the report."""
+    def col(name):  # metrics.csv of an older run may lack a column
+        return df[name] if name in df else 0
+
+    d = df.assign(_nf=col("contacts_not_at_fault"), _sl=col("stop_line_overrun"), _cr=col("crossing_overrun"))
+    summary = d.groupby("controller", sort=False).agg(
+        scenes=("scene_name", "count"), min_pet=("min_pet", "min"), rms_acc=("rms_acc", "mean"),
+        collisions=("collision", "sum"), not_at_fault=("_nf", "sum"), red=("_sl", "sum"), crossing=("_cr", "sum"),
+        solver_failures=("solver_failures", "sum"))
+    table = Table(title=title, caption="collisions: at fault (oriented boxes); other contacts: not at fault (hit from "
+                                       "behind or the side, or while stopped); overruns: binding stop lines (red "
+                                       "lights) / crossing road users not yielded to")
+    for col_name in ("controller", "scenes", "min PET (s)", "mean RMS a (m/s²)", "collisions", "other contacts",
+                     "overruns", "solver failures"):
+        table.add_column(col_name)
+    for name, r in summary.iterrows():
+        table.add_row(str(name), str(int(r.scenes)), f"{r.min_pet:.2f}", f"{r.rms_acc:.3f}", str(int(r.collisions)),
+                      str(int(r.not_at_fault)), f"{int(r.red)} / {int(r.crossing)}", str(int(r.solver_failures)))
+    Console(width=None if sys.stdout.isatty() else 150).print(table)
 
 
 def _interrupted(exc: KeyboardInterrupt, what: str) -> None:

@@ -206,6 +206,7 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
                   f"{getattr(r, 'collision_class', '') or 'contact'})"
                   for r in df[df.collision].itertuples()) if n_coll else ""),
               _contact_line(df, manifest),
+              _near_miss_line(df),
               f"- MPC solver failures (fallbacks used): {int(df['solver_failures'].sum())}",
               _overrun_line(df),
               "- PET here is the car-following post-encroachment time (SPEC §7); `pet_paper` in "
@@ -353,9 +354,36 @@ def _contact_line(df, manifest: dict) -> str:
     hit = df[n > 0]
     text = f"- contacts not at fault (hit from behind or the side, or while stopped): **{int(n.sum())}**"
     if len(hit):
-        text += " — " + ", ".join(f"{r.scene_name} ({r.controller}, {r.contact_not_at_fault_class})"
-                                  for r in hit.itertuples())
+        text += (f" in {len(hit)} run{'s' if len(hit) != 1 else ''} — "
+                 + ", ".join(f"{r.scene_name} ({r.controller}, {r.contact_not_at_fault_class}"
+                             f"{f', {k} contacts' if k > 1 else ''})"
+                             for r, k in zip(hit.itertuples(), n[n > 0])))
     return mode + "\n" + text
+
+
+#: a minimum PET below this without an at-fault collision is listed as a near miss (PET < 1 s is
+#: a common threshold for a serious traffic conflict)
+NEAR_MISS_PET_S = 1.0
+
+
+def _near_miss_line(df) -> str:
+    """Summary line: runs without an at-fault collision whose minimum PET is below
+    :data:`NEAR_MISS_PET_S` — so a "0.00" in the tables reads as what it is (e.g. a cut-in the
+    MPC braked for, stopping millimetres short) and not as a collision."""
+    import pandas as pd
+
+    pet = pd.to_numeric(df["min_pet"], errors="coerce")
+    hit = df[(pet < NEAR_MISS_PET_S) & ~df["collision"].fillna(False).astype(bool)]
+    text = f"- near misses (min PET below {NEAR_MISS_PET_S:g} s without an at-fault collision): **{len(hit)}**"
+    if len(hit):
+        text += " — " + ", ".join(f"{r.scene_name} ({r.controller}, {_pet_text(r.min_pet)})"
+                                  for r in hit.sort_values("min_pet").itertuples())
+    return text
+
+
+def _pet_text(x: float) -> str:
+    """A PET for a list: 3 significant digits below 0.1 s (``0.000815`` → ``0.000815 s``), else 2 decimals."""
+    return f"{x:.3g} s" if x < 0.1 else f"{x:.2f} s"
 
 
 def _overrun_line(df) -> str:
