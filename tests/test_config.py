@@ -81,3 +81,37 @@ def test_sibling_configs_inherit_the_embedded_default():
         cfg = load_config(root / f"{name}.yaml", RunConfig)
         assert cfg.name == name and name in [c.name for c in cfg.controllers]
         assert cfg.vlm == main.vlm and cfg.environment == main.environment and cfg.sim == main.sim
+
+
+def test_scenes_of_a_run_config(tmp_path):
+    """`vlmmpc scenes --config` and `api.load_scenes(config)` take any run config (its `scenes:`
+    section, through its `base:` chain); a misspelt top-level key is still reported."""
+    from vlmmpc.config import load_scenes_config
+
+    run = tmp_path / "run.yaml"
+    run.write_text("name: r\ncontrollers: [{name: mpc}]\nmpc: {backend: daqp}\n"
+                   "scenes: {source: synthetic, names: [scene-0061]}\n")
+    child = tmp_path / "child.yaml"
+    child.write_text("base: run.yaml\nvlm: {temperature: 0.0}\nscenes: {names: [scene-0103]}\n")
+    assert load_scenes_config(run).names == ["scene-0061"]
+    assert load_scenes_config(child).names == ["scene-0103"]
+    assert load_scenes_config(child, ["scenes.names=[scene-0553]"]).names == ["scene-0553"]
+    assert load_scenes_config(Path("configs/vlm_mpc.yaml")).source == "synthetic"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("scenez: {source: synthetic}\nmpc: {backend: daqp}\n")
+    with pytest.raises(ConfigError, match="scenez: unknown key"):
+        load_scenes_config(bad)
+    with pytest.raises(ConfigError, match="scenes.sourse: unknown key"):
+        load_scenes_config(run, ["scenes.sourse=x"])
+
+
+def test_cli_scenes_and_api_take_a_run_config():
+    from typer.testing import CliRunner
+
+    from vlmmpc import api
+    from vlmmpc.cli import app
+
+    res = CliRunner().invoke(app, ["scenes", "--config", "configs/vlm_mpc_no_env.yaml", "--name", "scene-0061"])
+    assert res.exit_code == 0, res.output
+    assert "scene-0061" in res.output
+    assert [s.name for s in api.load_scenes("configs/mpc.yaml", names=["scene-0103"])] == ["scene-0103"]

@@ -46,7 +46,7 @@ def load_scenes(config: "PathLike | Mapping[str, Any] | Any | None" = None, *, d
     override it, as do ``overrides`` (``"dotted.key=value"`` strings, like ``--set``, keys of
     the scenes section without the ``scenes.`` prefix). Returns a list of frozen
     :class:`~vlmmpc.types.Scene` (times s, positions m, speeds m/s)."""
-    from vlmmpc.config import ScenesConfig, ScenesFileConfig, apply_overrides, load_config
+    from vlmmpc.config import ScenesConfig, apply_overrides, load_scenes_config
     from vlmmpc.data.sources import load_configured_scenes
 
     if isinstance(config, ScenesConfig):
@@ -54,7 +54,7 @@ def load_scenes(config: "PathLike | Mapping[str, Any] | Any | None" = None, *, d
     elif isinstance(config, Mapping):
         data = dict(config.get("scenes", config))
     elif config is not None:
-        data = load_config(Path(config), ScenesFileConfig).scenes.model_dump()
+        data = load_scenes_config(Path(config)).model_dump()
     else:
         data = {}
     if dataroot is not None:

@@ -16,7 +16,7 @@ from typer.core import TyperGroup
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from vlmmpc.config import ConfigError, ScenesFileConfig, load_config
+from vlmmpc.config import ConfigError, load_config, load_scenes_config
 from vlmmpc.data.errors import DataError
 from vlmmpc.fileio import OutputError, ensure_writable_dir, is_file_system_error, os_error_message
 from vlmmpc.interrupts import stop_on_signals
@@ -237,7 +237,7 @@ def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Datase
 
 
 @app.command(epilog="Units: duration s, path length m, speed m/s; s along the ego path in m in --plot figures.")
-def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML with a `scenes:` section."),
+def scenes(config: Optional[Path] = typer.Option(None, "--config", help="A run config (its `scenes:` section: the scenes `vlmmpc run` would use) or a scenes-only YAML."),
            dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (overrides the config)."),
            version: Optional[str] = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-mini."),
            source: Optional[str] = typer.Option(None, "--source", help="synthetic | nuscenes | authors."),
@@ -260,7 +260,7 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="YAML wi
     if name:
         overrides.append(f"scenes.names={json.dumps(list(name))}")
     try:
-        cfg = load_config(config, ScenesFileConfig, overrides).scenes
+        cfg = load_scenes_config(config, overrides)
         if plot is not None:
             ensure_writable_dir(plot, what="--plot")
         with warnings.catch_warnings(record=True) as caught:

@@ -309,12 +309,32 @@ def read_config_yaml(path: Path, _seen: tuple[Path, ...] = (), *, model: type[Ba
     return deep_merge(read_config_yaml(bpath, (*_seen, path.resolve()), model=model), data)
 
 
-def load_config(path: Path | None, model: type[BaseModel], overrides: list[str] | None = None):
-    """Read (with its ``base:`` chain, paths resolved from each file's folder), override and
-    validate a config; raises :class:`ConfigError` with key paths."""
-    data = read_config_yaml(path, model=model) if path is not None else {}
+def load_scenes_config(path: Path | None, overrides: list[str] | None = None) -> "ScenesConfig":
+    """The ``scenes:`` section of a config file — a scenes-only file (``configs/scenes.yaml``) or
+    any run config (``configs/vlm_mpc.yaml``, ``base:`` chain resolved), whose other sections
+    (controllers, vlm, mpc, ...) belong to ``vlmmpc run`` and are left out here. A top-level key
+    that is neither ``scenes`` nor a run-config section is still reported (a misspelt
+    ``scenes``). ``overrides``: ``scenes.key=value`` strings. :class:`ConfigError` with key paths."""
+    from vlmmpc.experiment import RunConfig  # the run config's sections (imports this module)
+
+    data = read_config_yaml(path, model=ScenesFileConfig) if path is not None else {}
+    run_only = set(RunConfig.model_fields) - {"scenes"}
+    data = {k: v for k, v in data.items() if k not in run_only}
+    return load_config_data(data, ScenesFileConfig, overrides, source=str(path) if path else "(defaults)").scenes
+
+
+def load_config_data(data: dict, model: type[BaseModel], overrides: list[str] | None = None, *,
+                     source: str = "(defaults)"):
+    """:func:`load_config` on keys already read (``source`` names them in errors)."""
     data = apply_overrides(data, list(overrides or []))
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_errors(exc, str(path) if path else "(defaults)")) from None
+        raise ConfigError(_format_errors(exc, source)) from None
+
+
+def load_config(path: Path | None, model: type[BaseModel], overrides: list[str] | None = None):
+    """Read (with its ``base:`` chain, paths resolved from each file's folder), override and
+    validate a config; raises :class:`ConfigError` with key paths."""
+    data = read_config_yaml(path, model=model) if path is not None else {}
+    return load_config_data(data, model, overrides, source=str(path) if path else "(defaults)")
