@@ -215,3 +215,29 @@ def test_scene_encoder_a_stop_line_the_bumper_is_past_but_still_held_by(gap):
     (sim.obstacles.stop_line_hold): the prompt says so instead of "-0.4 m ahead"."""
     txt = encode_scene(_ctx(3.0, stop=gap)).text()
     assert f"the front bumper is {abs(gap):.1f} m past it; stay stopped" in txt and "ahead (must stop)" not in txt
+
+
+def test_every_prompt_kind_has_a_fixed_prefix_and_old_template_copies_still_render(tmp_path):
+    """The LLM-to-Action prompts open with their steps and answer format (``action_steps.j2``),
+    which a client with prefix reuse evaluates once like the θ prompts' ``cot.j2`` — not left to
+    whatever the previous scene's prompt shared with them. A template folder copied before that
+    file existed renders the same text, without a fixed prefix."""
+    gen = PromptGenerator(reasoning=False)
+    mem = DrivingParams(N=12, R=1.5, Q_h=2.0, v_d=8.0, h_d=2.0)
+    st = [SimpleNamespace(t=t, text=lambda v=v: f"Ego speed {v:.1f} m/s.") for t, v in ((0.0, 5.0), (5.0, 9.5))]
+    acts = [gen.action(mem, None, s) for s in st]
+    steps = gen._render("action_steps.j2", gen._common(st[0], None, None)).rstrip()
+    for p in acts:
+        assert p.fixed_prefix == steps and p.user.startswith(steps)
+        assert '"s": [' in p.fixed_prefix and "Ego speed" not in p.fixed_prefix
+    assert gen.initial(mem, None, st[0]).fixed_prefix == gen.update(None, st[1], mem).fixed_prefix
+    old = tmp_path / "old"
+    shutil.copytree(DEFAULT_TEMPLATE_DIR, old)
+    # the action.j2 of before: the steps inline (the include line and the newline it ate replaced)
+    (old / "action.j2").write_text((old / "action_steps.j2").read_text().rstrip("\n")
+                                   + (old / "action.j2").read_text().split("\n", 1)[1])
+    (old / "action_steps.j2").unlink()
+    old_gen = PromptGenerator(old, reasoning=False)
+    for s, p in zip(st, acts):
+        q = old_gen.action(mem, None, s)
+        assert q.user == p.user and q.fixed_prefix is None

@@ -371,3 +371,31 @@ def test_fill_in_answers_follow_the_schema_and_count_their_tokens():
     assert short.finish_reason == "length" and short.completion_tokens <= 16 + 8  # + the last key's skeleton
     with pytest.raises(ValueError):
         json.loads(short.text)  # cut short: the policy re-asks or keeps the θ in force
+
+
+def test_action_prompts_start_from_their_own_saved_prefix(smollm2):
+    """LLM-to-Action prompts have a fixed prefix too (``action_steps.j2``): a scene's first
+    action call reuses it even right after θ prompts, and its answers do not depend on the
+    prompts asked before."""
+    from vlmmpc.policies import plan_schema
+    from vlmmpc.prompting.generator import PromptGenerator
+    from vlmmpc.types import DrivingParams
+
+    gen = PromptGenerator(reasoning=False)
+    mem = DrivingParams(N=12, R=1.5, Q_h=2.0, v_d=8.0, h_d=2.0)
+    st = SimpleNamespace(t=0.0, text=lambda: "Ego speed 7.0 m/s; preceding vehicle 15 m ahead.")
+    act, theta = gen.action(mem, None, st), gen.initial(mem, None, st)
+    assert act.fixed_prefix and act.user.startswith(act.fixed_prefix)
+
+    def ask(p, schema):
+        return smollm2.complete(VLMRequest(system=p.system, user=p.user, json_schema=schema, max_tokens=48,
+                                           fixed_prefix=p.fixed_prefix)).text
+
+    smollm2.reset_state()
+    alone = ask(act, plan_schema(reasoning=False))
+    smollm2.reset_state()
+    ask(theta, theta_schema(20.0, reasoning=False))  # the slots now hold the θ prompts' prefix
+    after = ask(act, plan_schema(reasoning=False))
+    n_reused = smollm2.last_timings.get("cache_n", 0)
+    assert after == alone
+    assert n_reused > 150  # the system prompt and the steps/answer format (≈ 460 characters)

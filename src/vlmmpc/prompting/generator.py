@@ -7,7 +7,8 @@ links there). To edit them, copy them out (``vlmmpc prompts --out DIR``) and set
 - ``initial.j2`` — eq. 7, the first call: memory M(E₀), "an image is attached", E₀, S₀;
 - ``update.j2``  — eq. 8, later calls: image, E_t, S_t, θ_prev;
 - ``cot.j2``     — the five chain-of-thought steps and the JSON answer format (included by both);
-- ``action_system.j2``/``action.j2`` — the ``llm_to_action`` baseline (waypoints, no MPC).
+- ``action_system.j2``/``action.j2`` — the ``llm_to_action`` baseline (waypoints, no MPC);
+  ``action_steps.j2`` (included by ``action.j2``) its steps and answer format.
 
 Order for prefix reuse (llama.cpp re-evaluates only what follows the longest common prefix of
 consecutive prompts): the text that is the same for every call comes first — the system prompt,
@@ -41,6 +42,9 @@ from vlmmpc.types import DrivingParams
 #: the shipped templates
 DEFAULT_TEMPLATE_DIR = resources.path("prompts")
 REQUIRED_TEMPLATES = ("system.j2", "initial.j2", "update.j2", "cot.j2")
+#: per prompt kind, the template whose text opens every prompt of that kind (the fixed prefix a
+#: client with prefix reuse evaluates once): the chain-of-thought steps and the answer format
+FIXED_PREFIX_TEMPLATES = {"initial": "cot.j2", "update": "cot.j2", "action": "action_steps.j2"}
 ACTION_TEMPLATES = ("action_system.j2", "action.j2")
 ACTION_HORIZONS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 
@@ -63,8 +67,9 @@ class EnvironmentLike(Protocol):
 class Prompt:
     """A rendered prompt. ``sha256``: of the system and user text (the image is hashed
     separately by the caller). ``kind``: initial | update | action. ``fixed_prefix``: the start
-    of ``user`` that does not depend on the call (``cot.j2`` rendered where ``user`` begins with
-    it; None otherwise)."""
+    of ``user`` that does not depend on the call (the kind's :data:`FIXED_PREFIX_TEMPLATES`
+    entry, ``cot.j2`` or ``action_steps.j2``, rendered, where ``user`` begins with it; None
+    otherwise)."""
 
     system: str
     user: str
@@ -162,8 +167,9 @@ class PromptGenerator:
         system, user = self._render(system_t, ctx), self._render(user_t, ctx)
         h = hashlib.sha256((system + "\x00" + user).encode("utf-8")).hexdigest()
         fixed = None
-        if (self.template_dir / "cot.j2").is_file():  # the action templates need not include it
-            cot = self._render("cot.j2", ctx).rstrip()
+        steps = FIXED_PREFIX_TEMPLATES.get(kind, "cot.j2")
+        if (self.template_dir / steps).is_file():  # an edited template need not include it
+            cot = self._render(steps, ctx).rstrip()
             fixed = cot if cot and user.startswith(cot) else None
         return Prompt(system=system, user=user, image=image, sha256=h, kind=kind, fixed_prefix=fixed)
 
