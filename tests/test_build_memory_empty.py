@@ -57,3 +57,26 @@ def test_a_resumed_calibration_takes_todays_tags(tmp_path):
     wet = dataclasses.replace(scene, tags=SceneTags(rain=True, intersection=True))  # the table was edited
     again = calibrate(cfg, [wet], tmp_path)
     assert again.rain.iloc[0] and again.fit_seconds.iloc[0] == first.fit_seconds.iloc[0]  # resumed, retagged
+
+
+def test_untagged_scenes_are_fitted_but_counted_in_no_cell(tmp_path):
+    """Without a row in the tags table a scene's cell is unknown (SPEC §1): its fit is listed in
+    calibration.csv (tagged false) and it is dropped from the statistics with that reason — not
+    counted as a clear-day, non-intersection scene of cell 000."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the loader's "untagged" warning
+        untagged = load_authors_dir(AUTHORS_DIR, tags_table=None)
+    tagged = load_authors_dir(AUTHORS_DIR, tags_table="configs/authors_scenes_tags.csv")
+    cfg = BuildMemoryConfig(calibration={"popsize": 2, "maxiter": 1, "max_rmse": 100.0}, executor={"kind": "serial"})
+    with pytest.raises(NoUsableSceneError, match="untagged") as err:
+        build_memory(cfg, tmp_path / "a", scenes=untagged)
+    cal = pd.read_csv(tmp_path / "a" / "calibration.csv")
+    assert len(cal) == 2 and not cal.tagged.any() and not cal.kept.any()
+    assert cal.drop_reason.str.startswith("untagged").all() and "tags_table" in str(err.value)
+    from vlmmpc.calibrate import calibrate
+
+    cal = calibrate(cfg, tagged, tmp_path / "b")  # the same scenes with their tags: judged on their fits
+    assert cal.tagged.all() and not cal.drop_reason.str.startswith("untagged").any()
+    assert list(cal.kept) == [d == "" for d in cal.drop_reason]

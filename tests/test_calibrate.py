@@ -117,6 +117,30 @@ def test_resume_reuses_finished_scenes(calibrated, noise_free, monkeypatch):
     assert len(df) == 32
 
 
+def test_resume_refits_a_scene_whose_data_or_code_changed(calibrated, noise_free, monkeypatch, tmp_path):
+    """A stored fit is reused only for the same scene data and code: a replaced log (another
+    fingerprint) or a fit written by other code is fitted again."""
+    import shutil
+
+    import vlmmpc.calibrate as C
+
+    src, _, _ = calibrated
+    _, scenes, _ = noise_free
+    out = tmp_path / "m"
+    shutil.copytree(src / "calibration", out / "calibration")
+    a, b = scenes[0], scenes[1]
+    pa, pb = out / "calibration" / f"{a.name}.json", out / "calibration" / f"{b.name}.json"
+    ra, rb = json.loads(pa.read_text()), json.loads(pb.read_text())
+    assert ra["scene_fingerprint"] and ra["code"]
+    pa.write_text(json.dumps({**ra, "scene_fingerprint": "0" * 64}))  # the log was replaced since
+    pb.write_text(json.dumps({**rb, "code": "0.0.1+src.0000"}))      # fitted by other code
+    refit = []
+    monkeypatch.setattr(C, "fit_scene", lambda sc, cfg: refit.append(sc.name) or {**ra, "scene_name": sc.name,
+                                                                                     "scene_token": sc.token})
+    calibrate(BuildMemoryConfig(executor={"kind": "serial"}), scenes[:4], out)
+    assert sorted(refit) == sorted([a.name, b.name])
+
+
 def test_constant_speed_without_leader_is_reported_unidentifiable():
     t = np.arange(40) * 0.5
     ts = (t * 1e6).astype(np.int64) + 1_500_000_000_000_000

@@ -373,3 +373,17 @@ def test_cell_histograms_written(table, merged, tmp_path):
 def test_cell_label():
     assert [cs.cell_label(c) for c in cs.CELLS] == [
         "S1 000", "S2 001", "S3 010", "S4 011", "S5 100", "S6 101", "S7 110", "S8 111"]
+
+
+def test_the_note_of_a_parameter_no_scene_identifies_says_why():
+    """Flat loss and missing excitation are different reasons (the second biases the value)."""
+    from vlmmpc.calibrate import CalibrationSection, unidentified_note
+
+    kept = pd.DataFrame({"sensitive_v_d": [True, False, True], "sensitive_N": [False, False, False]})
+    vd = unidentified_note(kept, "v_d", CalibrationSection(min_excitation_s=4.0))
+    assert "mean of all 3 kept fits" in vd and "reacts to it on 2 of them" in vd
+    assert "4 s of free driving" in vd and "biased" in vd and "flat in it on the other 1" in vd
+    n = unidentified_note(kept, "N", CalibrationSection())
+    assert "flat in it on every kept scene" in n and "biased" not in n
+    assert "following a moving vehicle" in unidentified_note(kept.rename(columns={"sensitive_v_d": "sensitive_h_d"}),
+                                                            "h_d", CalibrationSection())

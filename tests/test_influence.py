@@ -90,3 +90,56 @@ def test_influence_cli_and_no_baseline(tiny_run, tmp_path):
     tab.loc[tab.controller == "vlm_mpc", ["scenes_equal"]] = 1
     line = headline_of(tab, "mpc")[0]
     assert "1 of 2 scenes" in line and "no influence" not in line
+
+
+PRECISE = {"N": 9, "Q": 1, "R": 1.68123456, "Q_h": 2.75000049, "v_d": 6.44444444, "h_d": 2.6}
+
+
+@pytest.fixture(scope="module")
+def edge_run(synth_root, tmp_path_factory):
+    """A memory with more decimals than calls.csv keeps (a build-memory output), a VLM-MPC on a
+    one-sided-gap MPC beside its own baseline, and an answer in force only at the last step."""
+    out = tmp_path_factory.mktemp("influence-edge")
+    cells = [{"rain": r, "night": n, "intersection": i, **PRECISE}
+             for r in (False, True) for n in (False, True) for i in (False, True)]
+    mem = out.parent / "precise_memory.json"
+    mem.write_text(json.dumps({"name": "precise", "source": "test", "cells": cells}))
+
+    def copy_or_slow(req):  # the image controller copies θ̄ exactly; the text one slows down
+        return json.dumps(PRECISE if req.image else {**PRECISE, "v_d": 3.0})
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(E, "make_client", lambda v: ScriptedClient([copy_or_slow], latency_s=0.5, cycle=True))
+    # scene-0061 of the test set ends at 19.3 s: an answer at 19.25 s is in force only at the last sample
+    ctls = ("[{name: real_world}, {name: mpc}, {name: mpc, label: mpc_one_sided, mpc: {gap_cost: one_sided}}, "
+            "{name: vlm_mpc}, {name: vlm_mpc, label: vlm_mpc_one_sided, mpc: {gap_cost: one_sided}}, "
+            "{name: llm_mpc, label: llm_late, vlm: {fixed_latency_s: 19.25}}]")
+    try:
+        res = CliRunner().invoke(app, [
+            "run", "--config", "configs/vlm_mpc.yaml", "--out", str(out),
+            "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
+            "--set", "environment.kind=scene_tags", "--set", f"memory={mem}", "--set", "executor.kind=serial",
+            "--set", f"controllers={ctls}"])
+    finally:
+        mp.undo()
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_influence_edge_cases(edge_run):
+    from vlmmpc.influence import answers_table, influence_table
+
+    tr = pd.read_parquet(edge_run / "trajectories" / "scene-0061__llm_late.parquet")
+    assert tr.t.iloc[-2] < 19.25 <= tr.t.iloc[-1] + 1e-9  # the premise of the last-step case
+    ans = answers_table(edge_run)
+    # θ̄ with 8 decimals, copied exactly, logged with 6: not a change
+    copies = ans[ans.controller.isin(["vlm_mpc", "vlm_mpc_one_sided"])]
+    assert len(copies) >= 2 and copies.valid.all() and not copies.differs.any()
+    late = ans[ans.controller == "llm_late"]
+    assert late.diff_v_d.all() and not late.took_effect.any()  # in force at the last sample only
+    tab = influence_table(edge_run).set_index("controller")
+    # each compared with the baseline of its own lower layer: the copies equal it
+    assert tab.loc["vlm_mpc", "scenes_equal"] == 1 and tab.loc["vlm_mpc_one_sided", "scenes_equal"] == 1
+    assert tab.loc["vlm_mpc_one_sided", "max_abs_dv"] <= 1e-6
+    assert tab.loc["llm_late", "effective_changes"] == 0 and tab.loc["llm_late", "scenes_equal"] == 1
+    assert tab.loc["vlm_mpc", "effective_changes"] == 0

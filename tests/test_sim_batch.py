@@ -151,7 +151,20 @@ def test_unsupported_setups_say_why_and_fall_back(seed5_scenes):
     obj = SceneObjective(sc, cfg.mpc_config(), cfg.sim_config(), cfg.calibration)
     assert "agents" in obj.batch_reason
     x = np.array([[8, 1.0, 1.0, 10.0, 1.5], [12, 2.0, 0.5, 8.0, 2.5]])
-    assert np.array_equal(obj.many(x), np.array([obj(r) for r in x]))
+    assert np.array_equal(obj.many(x.T), np.array([obj(r) for r in x]))
+
+
+def test_many_reads_columns_even_for_five_thetas(seed5_scenes):
+    """Five θ rows of five parameters — the identifiability probes when every parameter sits at
+    a bound — are scored as the θ they are, not transposed; rows not in (5, S) layout are refused."""
+    sc = seed5_scenes[0]
+    cfg = BuildMemoryConfig()
+    obj = SceneObjective(sc, cfg.mpc_config(), cfg.sim_config(), cfg.calibration)
+    x = np.array([[8, 1.0, 1.0, 10.0, 1.5], [12, 2.0, 0.5, 8.0, 2.5], [20, 0.5, 3.0, 6.0, 1.0],
+                  [5, 4.0, 0.2, 12.0, 3.0], [30, 0.1, 5.0, 4.0, 4.5]])
+    assert np.array_equal(obj.many(x.T), np.array([obj(r) for r in x]))
+    with pytest.raises(ValueError, match="columns"):
+        obj.many(x[:2])
 
 
 def test_deferred_fit_is_consistent_and_immediate_is_the_previous_scheme(seed5_scenes):

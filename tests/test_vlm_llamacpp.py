@@ -399,3 +399,24 @@ def test_action_prompts_start_from_their_own_saved_prefix(smollm2):
     n_reused = smollm2.last_timings.get("cache_n", 0)
     assert after == alone
     assert n_reused > 150  # the system prompt and the steps/answer format (≈ 460 characters)
+
+
+def test_model_load_is_not_part_of_the_first_calls_latency():
+    """The first call of a worker loads the model (seconds): its recorded response time — what
+    `latency: measured` applies, TABLE 6 and the cache replay — is the answer's alone."""
+    import time
+
+    _smollm2()
+    c = L.LlamaCppClient(n_threads=1, n_ctx=2048)
+    real = c._load
+
+    def slow_load():  # a load that takes 3 s more than this machine's
+        if c._server is None:
+            time.sleep(3.0)
+        return real()
+
+    c._load = slow_load
+    t0 = time.perf_counter()
+    r = c.complete(REQ)
+    wall = time.perf_counter() - t0
+    assert wall > 3.0 and 0 < r.latency_s < wall - 2.9

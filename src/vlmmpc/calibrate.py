@@ -30,10 +30,11 @@ from pydantic import Field, model_validator
 
 from vlmmpc.config import ScenesConfig, _Model
 from vlmmpc.control.mpc import MPCBank, MPCConfig
+from vlmmpc.data.authors_csv import is_untagged
 from vlmmpc.executors import TaskError, run_tasks
 from vlmmpc.fileio import atomic_write_text
 from vlmmpc.experiment import ExecutorSection, MPCSection, SimSection, git_sha, versions
-from vlmmpc.runstore import _json_default, write_manifest
+from vlmmpc.runstore import _json_default, package_version, scene_fingerprint, write_manifest
 from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
 from vlmmpc.sim.batch import KeyframeLoss, batch_supported, simulate_states_batch
 from vlmmpc.types import DrivingParams, InvalidParamsError, Scene
@@ -179,15 +180,18 @@ class SceneObjective:
         return self._loss(rs, rv)
 
     def many(self, xs: np.ndarray, targets: np.ndarray | None = None) -> np.ndarray:
-        """The loss of each column of ``xs`` (5, S) — SciPy's vectorised call — or each row of a
-        (S, 5) list: the S replays run in lock step (:func:`~vlmmpc.sim.batch.simulate_states_batch`,
+        """The loss of each column of ``xs`` (5, S) — SciPy's vectorised layout, always: a list of
+        θ rows must be passed transposed (a (5, 5) array is ambiguous otherwise) — or of one θ
+        (a 1-D ``xs``): the S replays run in lock step (:func:`~vlmmpc.sim.batch.simulate_states_batch`,
         the same numbers as :meth:`__call__` one by one) where the setup allows, else one by one.
 
         ``targets`` (S,): the loss each trial must not exceed to be kept (its DE population
         member's). A replay whose loss is surely above its target is stopped early and reported
         with the lower bound reached (still above the target, so rejected just the same)."""
         xs = np.asarray(xs, dtype=float)
-        cols = xs.T if xs.ndim == 2 and xs.shape[0] == len(FIT_PARAMS) else np.atleast_2d(xs)
+        if xs.ndim == 2 and xs.shape[0] != len(FIT_PARAMS):
+            raise ValueError(f"SceneObjective.many: expected ({len(FIT_PARAMS)}, S) columns, got shape {xs.shape}")
+        cols = xs.T if xs.ndim == 2 else np.atleast_2d(xs)
         if self.batch_reason:
             return np.array([self(x) for x in cols])
         thetas = [self.theta(x) for x in cols]
@@ -241,7 +245,7 @@ def fit_scene(scene: Scene, cfg: BuildMemoryConfig) -> dict:
             if xx[i] != x[i]:
                 probes.append(xx)
                 owner.append(p)
-    losses = obj.many(np.array(probes)) if probes else np.zeros(0)
+    losses = obj.many(np.array(probes).T) if probes else np.zeros(0)  # one column per probe
     identified = {}
     for p in FIT_PARAMS:
         mine = [float(v) for v, o in zip(losses, owner) if o == p]
@@ -306,6 +310,16 @@ def _deferred_fit(obj: SceneObjective, bounds: list, cal: CalibrationSection, kw
         return solver.solve()
 
 
+def fit_fingerprint(scene: Scene) -> str:
+    """The scene data a fit depends on (:func:`~vlmmpc.runstore.scene_fingerprint` without the
+    tags, which only the statistics use: a retagged scene keeps its fit)."""
+    import dataclasses
+
+    from vlmmpc.types import SceneTags
+
+    return scene_fingerprint(dataclasses.replace(scene, tags=SceneTags()))
+
+
 def _fit_task(args: tuple[Scene, BuildMemoryConfig]) -> dict:
     return fit_scene(*args)
 
@@ -318,6 +332,9 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
     cdir = out / "calibration"
     cdir.mkdir(parents=True, exist_ok=True)
     h = cfg.config_hash()
+    # a fit is reused only for the same config, the same scene data (an edited or replaced log
+    # is fitted again) and the same code (as `vlmmpc run` does with its results)
+    code = package_version()
     rows: dict[str, dict] = {}
     todo = []
     for sc in scenes:
@@ -327,7 +344,8 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
                 rec = json.loads(p.read_text())
             except json.JSONDecodeError:
                 rec = {}
-            if rec.get("config_hash") == h and rec.get("scene_token") == sc.token:
+            if (rec.get("config_hash") == h and rec.get("scene_token") == sc.token
+                    and rec.get("scene_fingerprint") == fit_fingerprint(sc) and rec.get("code") == code):
                 # the fit does not depend on the tags, the statistics do: take today's (the
                 # authors' tags table is user-editable)
                 rows[sc.token] = {**rec, **{k: bool(v) for k, v in sc.tags.as_dict().items()}}
@@ -345,6 +363,8 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
                 errors.append(f"{sc.name}: {result.message}")
             else:
                 result["config_hash"] = h
+                result["scene_fingerprint"] = fit_fingerprint(sc)
+                result["code"] = code
                 atomic_write_text(cdir / f"{sc.name}.json", json.dumps(result, default=_json_default))
                 rows[sc.token] = result
             done += 1
@@ -353,10 +373,18 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
     if errors:
         raise RuntimeError("calibration failed for: " + "; ".join(errors))
     df = pd.DataFrame([rows[sc.token] for sc in scenes])
-    df["kept"] = (df["rmse"] <= cfg.calibration.max_rmse) & df["identified_any"]
-    df["drop_reason"] = np.where(df["rmse"] > cfg.calibration.max_rmse,
-                                 [f"fit rmse {r:.2f} > max_rmse {cfg.calibration.max_rmse}" for r in df["rmse"]],
-                                 np.where(~df["identified_any"], "no parameter identifiable from this scene", ""))
+    # an untagged scene (no row in the authors' tags table) has an unknown cell: fitted and listed,
+    # but not counted in any cell or factor test as if it were a clear-day, non-intersection scene
+    df["tagged"] = [not is_untagged(sc) for sc in scenes]
+    max_rmse = cfg.calibration.max_rmse
+    df["kept"] = (df["rmse"] <= max_rmse) & df["identified_any"] & df["tagged"]
+    df["drop_reason"] = [
+        ("untagged (no row in the tags table): its memory cell is unknown — give it tags "
+         "(scenes.tags_table) to use its fit" if not tagged else
+         f"our fit's loss {r:.2f} > max_rmse {max_rmse} (the optimiser's best within "
+         f"calibration.popsize/maxiter: a better θ may exist, or the closed loop cannot follow this log)"
+         if r > max_rmse else "no parameter identifiable from this scene" if not ident else "")
+        for tagged, r, ident in zip(df["tagged"], df["rmse"], df["identified_any"])]
     return df
 
 
@@ -447,6 +475,28 @@ def _no_usable_scene(cfg: BuildMemoryConfig, df: pd.DataFrame, scenes: list[Scen
         df, dropped, comp)
 
 
+def unidentified_note(kept: pd.DataFrame, p: str, cal: CalibrationSection) -> str:
+    """Why no kept scene identifies parameter ``p`` and what the memory holds for it instead (the
+    mean of all kept fits, in every cell): the loss is flat in it everywhere, or — on the scenes
+    whose loss reacts to it — the log does not excite it (v_d needs free driving, h_d and Q_h
+    following a moving vehicle, each for ``min_excitation_s``), so their values are biased by
+    the scene (a slow approach to a stopped car sets v_d low)."""
+    n = len(kept)
+    col = f"sensitive_{p}"
+    n_sens = int(kept[col].astype(bool).sum()) if col in kept else 0
+    text = (f"no kept scene identifies it: the mean of all {n} kept fits, in every cell (its rows of "
+            f"factor_tests.csv test these values too)")
+    if n_sens:
+        what = "free driving" if p == "v_d" else "following a moving vehicle"
+        text += (f"; the loss reacts to it on {n_sens} of them, but none has {cal.min_excitation_s:g} s of {what} "
+                 f"to excite it, so those values are set by the scene (biased), not by the driver's preference")
+        if n_sens < n:
+            text += f"; flat in it on the other {n - n_sens}"
+    else:
+        text += "; the loss is flat in it on every kept scene (any value fits as well)"
+    return text
+
+
 def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None = None,
                  progress: Callable[[int, int, str], None] | None = None, force: bool = False,
                  scenes: list[Scene] | None = None) -> dict:
@@ -483,9 +533,8 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
     memory.meta["fitted_with_mpc"] = {"gap_cost": cfg.mpc.gap_cost, "min_time_headway": cfg.mpc.min_time_headway,
                                       "soft_min_gap": cfg.mpc.soft_min_gap}
     if unidentified:
-        memory.meta["identified_by_no_scene"] = {
-            p: "no kept scene identifies it; mean of all kept fits (the loss is flat in it)"
-            for p in unidentified}
+        memory.meta["identified_by_no_scene"] = {p: unidentified_note(df[df["kept"]], p, cfg.calibration)
+                                                 for p in unidentified}
     mem_path = memory.save(memory_path or out / "memory.yaml")
     figs = out / "figures"
     CS.plot_pvalue_heatmap(tests, figs / "fig4_pvalues.png", alpha=cfg.statistics.alpha)

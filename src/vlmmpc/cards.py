@@ -369,8 +369,8 @@ def draw_card(path: Path, *, scene_name: str, controller: str, traj: "pd.DataFra
             if st != "skipped":
                 te = _num(c.get("t_effective"), tc)
                 ax_th.axvspan(tc, te, color=col, alpha=0.18, lw=0)
-                ax_th.annotate(f"call {int(_num(c.get('call_index'), 0))}: {st}, {_num(c.get('latency')):.2f} s"
-                               f" → in force {te:.1f} s",
+                ax_th.annotate(f"call {int(_num(c.get('call_index'), 0))}: {st}, {_num(c.get('latency')):.2f} s measured"
+                               f" → in force {te:.1f} s" + (" (after the scene)" if len(t) and te > t[-1] + 1e-9 else ""),
                                (tc, 1.08), fontsize=6.5, color=col, annotation_clip=False)
             else:
                 ax_th.annotate("skipped (busy)", (tc, 1.08), fontsize=6.5, color=col, annotation_clip=False)

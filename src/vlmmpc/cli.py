@@ -401,7 +401,7 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
                           highlight=False, soft_wrap=True)
     for ctl, (n, slots) in busy_slots(df).items():
         console.print(f"[yellow]warning:[/] {ctl}: {n} of {slots} upper-layer slots skipped because the model was "
-                      f"still answering the previous call (its response time exceeded Δt^u); the θ in force "
+                      f"still answering the previous call (its response time — measured, or the fixed one of sim.latency: fixed — exceeded Δt^u); the θ in force "
                       f"stayed for them — see TABLES 6–7",
                       highlight=False, soft_wrap=True)
     uses_images = any(c.name in IMAGE_CONTROLLERS for c in cfg.controllers)

@@ -8,11 +8,15 @@ For any run directory (``metrics.csv``, ``calls.csv``, ``trajectories/*.parquet`
   |Δθ| per component. θ̄ is the memory's θ for the scene's (rain, night, intersection) tags —
   what the simulator puts in force before the first answer (``UpperLayerMPC``) — read from the
   run's memory file, else from the ``mpc`` baseline's trajectory.
-- **took effect** — the share of answers whose ``t_effective`` (call time + latency) came before
-  the scene ended (the controller's last trajectory sample); ``effective_changes``: answers
-  that both differ from θ̄ and took effect.
+- **took effect** — the share of answers whose ``t_effective`` (call time + latency) came in
+  time to move the closed loop: at or before the last control step whose input still advances
+  the plant (the controller's second-to-last trajectory sample; an answer in force only at the
+  last sample changes no state); ``effective_changes``: answers that both differ from θ̄ and took
+  effect. θ is compared as calls.csv holds it (6 decimals), θ̄ rounded alike.
 - **closed loop vs ``mpc``** — per scene, the controller's trajectory against the ``mpc``
-  baseline's (same scene, same lower layer unless a ``mpc:`` override says otherwise): max
+  baseline with the *same* lower layer: the ``mpc`` controller whose ``mpc:`` settings equal the
+  controller's own (none: the plain ``mpc``); a controller whose settings no baseline shares is
+  not compared (a comparison with another MPC would credit the model with the MPC's difference): max
   |Δv| over the common time grid, ΔPET (min PET, controller − mpc) and ΔRMS^a. A scene counts
   as *equal* when max |Δv| ≤ :data:`EQUAL_TOL` m/s.
 
@@ -36,6 +40,8 @@ FIELDS = list(DrivingParams.FIELDS)
 EQUAL_TOL = 1e-6
 #: |Δθ| below which a component counts as equal to the memory's.
 THETA_TOL = 1e-9
+#: decimals of the θ that calls.csv holds (``policies._jnum``)
+THETA_DECIMALS = 6
 NO_UPPER = {"real_world", "mpc"}
 
 
@@ -50,6 +56,22 @@ def _manifest(out: Path) -> dict:
 def _kinds(manifest: dict) -> dict[str, str]:
     return {(s.get("label") or s["name"]): s["name"] for s in (manifest.get("config") or {}).get("controllers") or []
             if isinstance(s, dict) and "name" in s}
+
+
+def _baseline_for(manifest: dict, controller: str, controllers) -> str | None:
+    """The ``mpc`` baseline a controller's closed loop is compared with: the ``mpc`` controller
+    whose own ``mpc:`` settings are the controller's (a one-sided-gap VLM-MPC against the
+    one-sided MPC), else — when the controller has no settings of its own — the plain baseline;
+    None when the run has no baseline with the controller's settings (a comparison with another
+    lower layer would credit the model with the MPC's difference)."""
+    specs = [s for s in (manifest.get("config") or {}).get("controllers") or [] if isinstance(s, dict)]
+    own = next((s for s in specs if (s.get("label") or s.get("name")) == controller), None)
+    mine = (own or {}).get("mpc") or {}
+    for s in specs:
+        lab = s.get("label") or s.get("name")
+        if s.get("name") == "mpc" and (s.get("mpc") or {}) == mine and lab in controllers:
+            return lab
+    return _baseline(manifest, controllers) if not mine else None
 
 
 def _baseline(manifest: dict, controllers) -> str | None:
@@ -137,6 +159,9 @@ def answers_table(out: Path, *, manifest: dict | None = None, metrics: pd.DataFr
         bar = mem.get(sc)
         tr = trajs.get((sc, ctl))
         t_end = float(tr["t"].iloc[-1]) if tr is not None else np.nan
+        # the last step's input moves no state (the run ends there): an answer in force only from
+        # then on took no effect on the closed loop
+        t_last_input = float(tr["t"].iloc[-2]) if tr is not None and len(tr) >= 2 else np.nan
         try:
             t_eff = float(d.get("t_effective"))
         except (TypeError, ValueError):
@@ -150,11 +175,13 @@ def answers_table(out: Path, *, manifest: dict | None = None, metrics: pd.DataFr
                "call_index": d.get("call_index"), "t_call": d.get("t_call"), "t_effective": t_eff,
                "t_end": t_end, "valid": th is not None,
                "first_out_of_bounds": bool(str(d.get("clamped") or "").strip()) or "invalid parameters" in str(first_err),
-               "took_effect": bool(th is not None and np.isfinite(t_eff) and t_eff <= t_end + 1e-9)}
+               "took_effect": bool(th is not None and np.isfinite(t_eff) and t_eff <= t_last_input + 1e-9)}
         for i, f in enumerate(FIELDS):
             row[f] = th[i] if th is not None else np.nan
             row[f"memory_{f}"] = bar[i] if bar is not None else np.nan
-            row[f"diff_{f}"] = bool(th is not None and bar is not None and abs(th[i] - bar[i]) > THETA_TOL)
+            # calls.csv holds θ rounded as the log writes it (6 decimals): θ̄ is compared rounded alike
+            row[f"diff_{f}"] = bool(th is not None and bar is not None
+                                    and abs(th[i] - round(float(bar[i]), THETA_DECIMALS)) > THETA_TOL)
         row["differs"] = any(row[f"diff_{f}"] for f in FIELDS)
         rows.append(row)
     return pd.DataFrame(rows)
@@ -170,15 +197,16 @@ def closed_loop_table(out: Path, *, manifest: dict | None = None, metrics: pd.Da
     metrics = pd.read_csv(out / "metrics.csv") if metrics is None else metrics
     trajs = _trajectories(out) if trajs is None else trajs
     kinds = _kinds(manifest)
-    base = _baseline(manifest, set(metrics["controller"]))
-    if base is None:
+    names = set(metrics["controller"])
+    if _baseline(manifest, names) is None:
         return pd.DataFrame()
     m = metrics.set_index(["scene_name", "controller"])
     rows = []
     for (sc, ctl), tr in trajs.items():
-        if ctl == base or kinds.get(ctl, ctl) in NO_UPPER:
+        if kinds.get(ctl, ctl) in NO_UPPER:
             continue
-        b = trajs.get((sc, base))
+        base = _baseline_for(manifest, ctl, names)
+        b = trajs.get((sc, base)) if base is not None else None
         if b is None:
             continue
         j = pd.merge(tr[["t", "v"]], b[["t", "v"]], on="t", suffixes=("", "_mpc"))

@@ -625,7 +625,7 @@ def upper_layer_section(out: Path, main: list[str], ablation: list[str], *, mani
     for ctl, n in busy.items():
         slots = n + int(made_n.get(ctl, 0))
         lines += [f"> `{ctl}`: {n} of {slots} upper-layer slots skipped because the model was still "
-                  "answering the previous call (its response time exceeded Δt^u); the θ in force stayed "
+                  "answering the previous call (its response time — measured, or the fixed one of sim.latency: fixed — exceeded Δt^u); the θ in force stayed "
                   "for them (`calls_skipped_busy` in `metrics.csv`)."]
     lines += [""] if busy else []
     for stem, ctls, title, pub in (

@@ -97,6 +97,16 @@ class AuthorsSceneError(DataError):
 # reading and validation
 
 
+
+#: the data note an untagged scene carries (first word): its tags are unknown, not all false
+UNTAGGED_NOTE = "untagged"
+
+
+def is_untagged(scene) -> bool:
+    """Whether ``scene`` was loaded without tags (no row in the tags table): its memory cell is
+    unknown — it must not count as a clear-day, non-intersection scene (SPEC §1)."""
+    return any(str(n).startswith(UNTAGGED_NOTE + ":") for n in getattr(scene, "data_notes", ()))
+
 def _csv_path(folder: str | Path) -> tuple[Path, Path]:
     folder = Path(folder)
     if not folder.is_dir():
@@ -294,7 +304,7 @@ def load_authors_dir(root: str | Path, *, tags_table: str | Path | None = None,
         if meta is None:
             where = (f"no row for it in the tags table {table_path}" if table_path is not None else
                      f"no tags table (put a {TAGS_TABLE} beside the scene folders or set scenes.tags_table)")
-            note = (f"untagged: {where}; its tags are all false (memory cell rain=0, night=0, "
+            note = (f"{UNTAGGED_NOTE}: {where}; its tags are all false (memory cell rain=0, night=0, "
                     f"intersection=0)")
             warnings.warn(f"authors' scene {f.name}: {note}", stacklevel=2)
             notes.append(note)

@@ -422,7 +422,11 @@ class LlamaCppClient:
         t0 = time.perf_counter()
         with self._lock:
             self._wait_idle()  # an abandoned call still holds the model
+            tl = time.perf_counter()
             server = self._load()
+            # loading the model (once per process, seconds) is no part of an answer's response
+            # time, nor of its timeout: the first call of each worker would otherwise carry it
+            t0 += time.perf_counter() - tl
             key = self._base_key(request)
             if key is not None and (key != self._last_base or any(self._slot_base.get(i) is None
                                                                   for i in range(self.slots))):
