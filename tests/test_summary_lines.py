@@ -31,3 +31,20 @@ def test_contact_line_counts_contacts_and_runs():
     line = _contact_line(df, {})
     assert "**3** in 2 runs" in line
     assert "a (mpc, active_rear, 2 contacts)" in line and "b (mpc, stopped_ego)" in line and "c (" not in line
+
+
+def test_calls_csv_keeps_whole_numbers_whole(tmp_path):
+    """A skipped slot has no call_index/attempts: the others are still written as 0, 1 ... not 0.0."""
+    from vlmmpc.experiment import _write_tables_of_rows
+
+    rows = [{"scene_name": "a", "controller": "vlm_mpc", "min_pet": 2.0,
+             "calls": [{"t_call": 0.0, "call_index": 0, "attempts": 1, "latency": 1.25},
+                       {"t_call": 5.0, "skipped": "upper layer busy"},
+                       {"t_call": 10.0, "call_index": 1, "attempts": 2, "latency": 2.5}]}]
+    _write_tables_of_rows(tmp_path, rows)
+    lines = (tmp_path / "calls.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    ci, at, lat = head.index("call_index"), head.index("attempts"), head.index("latency")
+    assert [ln.split(",")[ci] for ln in lines[1:]] == ["0", "", "1"]
+    assert [ln.split(",")[at] for ln in lines[1:]] == ["1", "", "2"]
+    assert [ln.split(",")[lat] for ln in lines[1:]] == ["1.25", "", "2.5"]

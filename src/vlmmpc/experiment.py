@@ -900,6 +900,10 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     return df
 
 
+#: calls.csv columns written as integers (a skipped slot's blank made pandas write "0.0")
+INTEGER_CALL_COLUMNS = ("call_index", "attempts", "prompt_tokens", "completion_tokens")
+
+
 def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
     """metrics.csv and calls.csv (one row per upper-layer call) from stored result rows."""
     calls = [{"scene_name": r["scene_name"], "controller": r["controller"], **c}
@@ -909,7 +913,13 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
     df.to_csv(out / "metrics.csv", index=False)
     calls_path = out / "calls.csv"
     if calls:
-        pd.DataFrame(calls).to_csv(calls_path, index=False)
+        cf = pd.DataFrame(calls)
+        for col in INTEGER_CALL_COLUMNS:  # whole numbers, blank where a row has none (a skipped slot)
+            if col in cf:
+                num = pd.to_numeric(cf[col], errors="coerce")
+                if num.notna().any() and (num.dropna() % 1 == 0).all():
+                    cf[col] = num.astype("Int64")
+        cf.to_csv(calls_path, index=False)
     elif calls_path.exists():
         calls_path.unlink()
     return df
