@@ -170,3 +170,26 @@ def test_report_html_renders_in_headless_chromium(card_run, tmp_path):
         "</body>", "<img alt='broken' src='data:image/png;base64,AAAA'><script>console.error('boom')</script></body>"))
     res, _ = _render(broken)
     assert res["bad"] == ["broken"] and "boom" in " ".join(res["errors"])
+
+
+def test_report_after_the_dataset_moved_keeps_the_full_cards_and_says_so(card_run, tmp_path):
+    """`vlmmpc report` on a run whose dataset is gone cannot draw the log, stop lines or frames:
+    cards drawn with the scenes (newer than their results) stay as they were, one whose result
+    changed since is drawn from the run's files, and the terminal says so."""
+    import os
+
+    run = tmp_path / "moved"
+    shutil.copytree(card_run, run)
+    man = json.loads((run / "manifest.json").read_text())
+    man["config"]["scenes"]["dataroot"] = str(tmp_path / "gone")
+    (run / "manifest.json").write_text(json.dumps(man))
+    before = {p.name: p.read_bytes() for p in (run / "cards").glob("*.png")}
+    stale = run / "results" / "scene-0553__mpc.json"
+    os.utime(stale, (stale.stat().st_atime, (run / "cards" / "scene-0553__mpc.png").stat().st_mtime + 10))
+    res = runner.invoke(app, ["report", str(run), "--scenes", "all"])
+    assert res.exit_code == 0, res.output
+    after = {p.name: p.read_bytes() for p in (run / "cards").glob("*.png")}
+    assert set(after) == set(before)
+    assert [n for n in after if after[n] != before[n]] == ["scene-0553__mpc.png"]
+    text = " ".join(res.output.split())
+    assert "could not be reloaded" in text and "5 cards drawn with the scenes before" in text

@@ -62,6 +62,29 @@ def test_run_dataroot(small_synth, tmp_path):
     assert [s["name"] for s in man["scenes"]] == [name]
 
 
+def test_run_dataroot_of_a_nuscenes_copy_reads_it_as_nuscenes(small_synth, tmp_path):
+    """A folder in the nuScenes layout that `vlmmpc synth` did not write (no ground-truth file) is
+    a nuScenes copy: loaded as such and recorded so — never taken for a synthetic set (whose error
+    told the user to generate one into their nuScenes folder); `--version` picks its tables."""
+    from vlmmpc.data.synthetic import GROUND_TRUTH_FILE
+
+    nus = tmp_path / "nuscenes"
+    nus.mkdir()
+    for entry in small_synth.iterdir():
+        if entry.name != GROUND_TRUTH_FILE:
+            (nus / entry.name).symlink_to(entry)
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--dataroot", str(nus), "--out", str(out),
+                              "--set", "scenes.names=[scene-0061]", "--set", "mpc.backend=daqp"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "manifest.json").read_text())["config"]["scenes"]["source"] == "nuscenes"
+    res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--dataroot", str(nus), "--version",
+                              "v1.0-trainval", "--out", str(tmp_path / "run2")])
+    assert res.exit_code == 2
+    text = " ".join(res.output.split())
+    assert "no v1.0-trainval/ folder (found: v1.0-mini)" in text and "vlmmpc synth --out" not in text.split("—")[1][:60]
+
+
 def test_progress_in_a_log_file_is_printed_as_lines(monkeypatch):
     """Without a terminal (nohup, a batch job) rich would draw the bar once at the end: the
     CLI prints a line per task at its start, then at most every 30 s, and its final state."""

@@ -686,6 +686,7 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
     corridor = ((cfg.get("scenes") or {}).get("build") or {}).get("corridor_half_width", 1.5)
     card_dir = out / "cards"
     jobs = []  # (key, draw_card's keyword arguments)
+    kept = 0
     for name in chosen:
         logged = None
         rw = out / "trajectories" / f"{_stem(name, 'real_world')}.parquet"
@@ -695,6 +696,12 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
             tp = out / "trajectories" / f"{_stem(name, c)}.parquet"
             row = _read_json(out / "results" / f"{_stem(name, c)}.json")
             if not tp.is_file() or not row:
+                continue
+            card = card_dir / f"{_stem(name, c)}.png"
+            if by_name.get(name) is None and _newer_than(card, tp, out / "results" / f"{_stem(name, c)}.json"):
+                # drawn with the scene before it moved: better than a redraw without it
+                cs.cards[(name, c)] = card
+                kept += 1
                 continue
             traj = logged if c == "real_world" and logged is not None else pd.read_parquet(tp)
             if not len(traj):
@@ -708,4 +715,18 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
             cs.cards[key] = path
         if progress is not None:
             progress(done, len(jobs), f"{key[0]} · {key[1]}")
+    if cs.note:
+        if kept:
+            cs.note += (f"; {kept} card{'s' if kept != 1 else ''} drawn with the scenes before (newer than "
+                        f"their results) kept as they were, {len(jobs)} drawn from the run's files")
+        warnings.warn(f"scene cards: {cs.note}", stacklevel=2)  # the CLI prints it (run and report)
     return cs
+
+
+def _newer_than(card: Path, *sources: Path) -> bool:
+    """Whether ``card`` exists and is at least as new as every existing file of ``sources``."""
+    try:
+        t = card.stat().st_mtime
+        return all(t >= p.stat().st_mtime for p in sources if p.exists())
+    except OSError:
+        return False

@@ -297,7 +297,10 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="A run c
 def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g. configs/mpc.yaml."),
         out: Optional[Path] = typer.Option(None, "--out", help="Output directory (default runs/<name>)."),
         dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (overrides scenes.dataroot; "
-                                                "an authors' CSV folder sets scenes.source=authors)."),
+                                                "an authors' CSV folder sets scenes.source=authors, a nuScenes copy "
+                                                "scenes.source=nuscenes, a set written by `vlmmpc synth` keeps synthetic)."),
+        version: Optional[str] = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-trainval "
+                                              "(overrides scenes.version)."),
         set_: list[str] = typer.Option([], "--set", help="Override a config key: dotted.key=value."),
         force: bool = typer.Option(False, "--force", help="Redo finished results (default: resume)."),
         strict: bool = typer.Option(False, "--strict", help="Exit with status 1 when every upper-layer call of "
@@ -312,8 +315,9 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
     set_ = list(set_)
     if dataroot is not None:
         set_.append(f"scenes.dataroot={dataroot.expanduser().resolve()}")  # absolute: `vlmmpc report` from anywhere
-        if _looks_like_authors(dataroot):  # else read as a nuScenes-format copy (a set dataroot is never generated)
-            set_.append("scenes.source=authors")
+        set_.append(f"scenes.source={_source_of(dataroot)}")
+    if version is not None:
+        set_.append(f"scenes.version={version}")
     try:
         cfg = load_config(config, RunConfig, list(set_))
         out_dir = out or cfg.out_dir or Path("runs") / cfg.name
@@ -427,7 +431,10 @@ def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmm
     if k is not None and not k.isdigit():
         _fail(f"--scenes {card_scenes}: give a number of scenes K (0 or more) or `all`")
     try:
-        df = rebuild_report(run_dir, card_scenes=None if k is None else int(k))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            df = rebuild_report(run_dir, card_scenes=None if k is None else int(k))
+        _print_warnings(caught)
     except (DataError, OutputError) as exc:
         _fail(str(exc))
     except OSError as exc:
@@ -642,6 +649,17 @@ def doctor(as_json: bool = typer.Option(False, "--json", help="Print JSON instea
     for c in checks:
         table.add_row(c.part, "[green]yes[/]" if c.ok else "[yellow]no[/]", c.detail, c.howto, c.needed_for)
     Console(width=None if sys.stdout.isatty() else 160).print(table)
+
+
+def _source_of(root: Path) -> str:
+    """What a ``--dataroot`` holds: the authors' CSV scenes, a set written by ``vlmmpc synth``
+    (its ground-truth file beside the tables), else a nuScenes copy — which must never be read as
+    a synthetic set (whose error would suggest generating one into the user's nuScenes folder)."""
+    from vlmmpc.data.synthetic import GROUND_TRUTH_FILE
+
+    if _looks_like_authors(root):
+        return "authors"
+    return "synthetic" if (Path(root) / GROUND_TRUTH_FILE).is_file() else "nuscenes"
 
 
 def _looks_like_authors(root: Path) -> bool:

@@ -96,8 +96,9 @@ def check_layout(dataroot: Path, version: str) -> None:
     if not vdir.is_dir():
         found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
         raise DatasetNotFoundError(
-            f"nuScenes dataroot {root} has no {version}/ folder (found: {found or 'none'}) — "
-            f"pass --version with one of those, or {hint}")
+            f"nuScenes dataroot {root} has no {version}/ folder "
+            + (f"(found: {', '.join(found)}) — pass --version (or --set scenes.version=) with one of those, or {hint}"
+               if found else f"and no other version folder (v1.0-*/ with the tables) — {hint}"))
     missing = [t for t in TABLES if not (vdir / f"{t}.json").is_file()]
     if missing:
         raise DatasetNotFoundError(
