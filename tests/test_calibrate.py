@@ -188,6 +188,8 @@ def test_cli_build_memory_then_run_with_it(noise_free, tmp_path):
     # two scenes cannot test any factor: nothing is significant, every cell pools both scenes
     assert all(not f for f in mem.meta["significant"].values())
     assert "N" in mem.meta.get("identified_by_no_scene", {})  # flagged, not silently filled
+    text = " ".join(res.output.split())  # and said on the terminal: borrowed cells, untested factors
+    assert "without a scene of their own" in text and "factors without a test" in text
     res = runner.invoke(app, ["run", "--config", "configs/mpc.yaml", "--out", str(tmp_path / "run"),
                               "--set", f"scenes.dataroot={root}", "--set", f"scenes.names={names}",
                               "--set", f"memory={tmp_path / 'mem.yaml'}", "--set", "mpc.backend=qpoases"])

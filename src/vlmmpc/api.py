@@ -46,7 +46,9 @@ def load_scenes(config: "PathLike | Mapping[str, Any] | Any | None" = None, *, d
     override it, as do ``overrides`` (``"dotted.key=value"`` strings, like ``--set``, keys of
     the scenes section without the ``scenes.`` prefix). Returns a list of frozen
     :class:`~vlmmpc.types.Scene` (times s, positions m, speeds m/s)."""
-    from vlmmpc.config import ScenesConfig, apply_overrides, load_scenes_config
+    from pydantic import ValidationError
+
+    from vlmmpc.config import ConfigError, ScenesConfig, _format_errors, apply_overrides, load_scenes_config
     from vlmmpc.data.sources import load_configured_scenes
 
     if isinstance(config, ScenesConfig):
@@ -66,9 +68,13 @@ def load_scenes(config: "PathLike | Mapping[str, Any] | Any | None" = None, *, d
     if version is not None:
         data["version"] = version
     if names is not None:
-        data["names"] = list(names)
+        data["names"] = [names] if isinstance(names, str) else list(names)  # one name, not its letters
     data = apply_overrides(data, [s.removeprefix("scenes.") for s in overrides])
-    return list(load_configured_scenes(ScenesConfig.model_validate(data)))
+    try:
+        cfg = ScenesConfig.model_validate(data)
+    except ValidationError as exc:  # the documented ConfigError, with the key paths as `scenes.…`
+        raise ConfigError(_format_errors(exc, "vlmmpc.load_scenes").replace("\n  ", "\n  scenes.")) from None
+    return list(load_configured_scenes(cfg))
 
 
 def _looks_like_authors(root: Path) -> bool:
@@ -114,13 +120,49 @@ def simulate(scene: Scene, theta: "DrivingParams | Mapping[str, float] | Sequenc
     from vlmmpc.sim import SimConfig
     from vlmmpc.sim import simulate as _simulate
 
-    sim_cfg = sim if isinstance(sim, SimConfig) else SimConfig(**dict(sim or {}))
+    from vlmmpc.experiment import MPCSection, SimSection
+
+    sim_cfg = sim if isinstance(sim, SimConfig) else SimConfig(**_checked(sim, SimSection, SimConfig, "sim"))
     if isinstance(mpc, MPCConfig):
         mpc_cfg = mpc
     else:
-        kw = {"dt": sim_cfg.dt, "front_offset": scene.ego.rear_axle_to_front, **dict(mpc or {})}
+        kw = {"dt": sim_cfg.dt, "front_offset": scene.ego.rear_axle_to_front,
+              **_checked(mpc, MPCSection, MPCConfig, "mpc")}
         mpc_cfg = MPCConfig(**kw)
     return _simulate(scene, _theta(theta, scene, memory), policy, mpc=mpc_cfg, cfg=sim_cfg)
+
+
+def _checked(d, section, dataclass_type, what: str) -> dict:
+    """The keys of a ``mpc=``/``sim=`` dict, validated as the config's section validates them
+    (types, ranges, choices), so a bad value is a :class:`~vlmmpc.config.ConfigError` naming the
+    key and not a traceback deep in the simulator; keys of the simulator's dataclass that the
+    section lacks (``dt``, ``front_offset``, ``corridor_half_width``...) pass as given."""
+    import dataclasses
+
+    from pydantic import ValidationError
+
+    from vlmmpc.config import ConfigError, _format_errors
+
+    if d is None:
+        return {}
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{what}: expected a dict of its keys (or a {dataclass_type.__name__}), got {type(d).__name__}")
+    allowed = {f.name for f in dataclasses.fields(dataclass_type)}
+    unknown = sorted(str(k) for k in d if k not in allowed)
+    if unknown:
+        raise ConfigError(f"{what}: unknown key(s) {', '.join(unknown)} — its keys are {', '.join(sorted(allowed))}")
+    given = {k: v for k, v in d.items() if k in section.model_fields}
+    try:
+        sec = section.model_validate(given)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(exc, f"{what}= of vlmmpc.simulate").replace("\n  ", f"\n  {what}.")) from None
+    out = dict(d)
+    out.update({k: getattr(sec, k) for k in given})
+    if "idm" in given:
+        from vlmmpc.sim.agents import IDMParams
+
+        out["idm"] = IDMParams(**sec.idm.model_dump())
+    return out
 
 
 def run(config: "PathLike | Any", out: PathLike, *, overrides: Sequence[str] = (), force: bool = False,
@@ -241,11 +283,17 @@ class Run:
 
     def trajectories(self, controller: str | None = None, scenes: Iterable[str] | None = None) -> "pd.DataFrame":
         """The trajectories of ``controller`` (all when None) over ``scenes`` (all when None),
-        concatenated (columns ``scene_name`` and ``controller`` say which)."""
+        concatenated (columns ``scene_name`` and ``controller`` say which); KeyError for a
+        controller or scene the run does not have, like :meth:`trajectory`."""
         import pandas as pd
 
+        if controller is not None and controller not in self.controllers:
+            raise KeyError(f"{self.path} has no controller {controller!r} (it has {', '.join(self.controllers)})")
         ctls = [controller] if controller is not None else self.controllers
-        names = list(scenes) if scenes is not None else self.scenes
+        names = [scenes] if isinstance(scenes, str) else list(scenes) if scenes is not None else self.scenes
+        unknown = [s for s in names if s not in self.scenes]
+        if unknown:
+            raise KeyError(f"{self.path} has no scene(s) {', '.join(unknown)}")
         parts = []
         for s in names:
             for c in ctls:

@@ -494,14 +494,22 @@ def influence(run_dir: Path = typer.Argument(..., help="The --out folder of a `v
         _fail(f"{run_dir} has no metrics.csv: pass the --out folder of a `vlmmpc run`")
     lines = influence_headline(run_dir)
     tab = influence_table(run_dir)
-    table = Table(title=f"influence of the upper layer — {run_dir}")
-    for col in ("controller", "model", "answers", "θ ≠ θ̄", "took effect", "scenes = mpc", "max |Δv|", "ΔPET",
-                "ΔRMS a"):
+    if not len(tab):
+        console.print(f"{run_dir}: no upper-layer controller in this run (only real_world / mpc): there is no "
+                      f"model whose influence to measure", highlight=False, soft_wrap=True)
+        return
+    table = Table(title=f"influence of the upper layer — {run_dir}",
+                  caption="valid θ / calls: answers with a valid θ (LLM-to-Action answers waypoints, not θ: "
+                          "its θ columns are n/a)")
+    for col in ("controller", "model", "valid θ / calls", "θ ≠ θ̄", "took effect", "scenes = mpc", "max |Δv|",
+                "ΔPET", "ΔRMS a"):
         table.add_column(col)
     for r in tab.itertuples(index=False):
         pct = (lambda x: "n/a" if x != x else f"{100 * x:.0f} %")
         num = (lambda x: "n/a" if x != x else f"{x:.3g}")
-        table.add_row(r.controller, r.model, f"{r.answers}/{r.calls}", pct(r.share_differs), pct(r.share_took_effect),
+        plans = r.kind == "llm_to_action"
+        table.add_row(r.controller, r.model, f"n/a ({r.calls} calls)" if plans else f"{r.answers}/{r.calls}",
+                      pct(r.share_differs), pct(r.share_took_effect),
                       f"{r.scenes_equal} of {r.scenes}", num(r.max_abs_dv), num(r.mean_d_min_pet), num(r.mean_d_rms_acc))
     Console(width=None if sys.stdout.isatty() else 150).print(table)
     for line in lines:
@@ -595,9 +603,8 @@ def build_memory_cmd(
 
     overrides = list(set_)
     if dataroot is not None:
-        overrides.append(f"scenes.dataroot={dataroot}")
-        if _looks_like_authors(dataroot):
-            overrides.append("scenes.source=authors")
+        overrides.append(f"scenes.dataroot={dataroot.expanduser().resolve()}")
+        overrides.append(f"scenes.source={_source_of(dataroot)}")  # as `vlmmpc run --dataroot`
     try:
         cfg = load_config(config, BuildMemoryConfig, overrides)
         folder = out_dir or cfg.out_dir or Path("runs") / cfg.name
@@ -627,6 +634,17 @@ def build_memory_cmd(
         console.print(f"[yellow]dropped[/] {d}", highlight=False, soft_wrap=True)
     for e in mem.meta.get("empty_cells", []):
         console.print(f"[yellow]empty cell[/] {e} (no usable scene; not in the memory)", highlight=False, soft_wrap=True)
+    borrowed = [" ".join(str(int(c)) for c in cell) for cell in sorted(mem.cells)
+                if not mem.extra.get(cell, {}).get("n_scenes")]
+    if borrowed:
+        console.print(f"[yellow]note:[/] {len(borrowed)} cell(s) without a scene of their own ({', '.join(borrowed)}) "
+                      f"hold the mean of the cells they merge with over non-significant or untested factors "
+                      f"(pooled_over in the memory file)", highlight=False, soft_wrap=True)
+    untested = mem.meta.get("untested") or {}
+    if untested:
+        console.print("[yellow]note:[/] factors without a test (fewer than 2 kept scenes on a side), merged as if "
+                      "they had no effect — a default, not evidence: "
+                      + "; ".join(f"{p}: {', '.join(fs)}" for p, fs in untested.items()), highlight=False, soft_wrap=True)
     if res["authors"] is not None:
         Console(width=None if sys.stdout.isatty() else 150).print(res["authors"].to_string(index=False))
     console.print(f"calibration: {folder / 'calibration.csv'}; figures: {folder / 'figures'}")

@@ -174,9 +174,11 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     if "=" not in item:
         raise ConfigError(f"--set {item!r}: expected dotted.key=value")
     key, raw = item.split("=", 1)
-    parts = [p for p in key.strip().split(".") if p]
-    if not parts:
+    parts = [p.strip() for p in key.strip().split(".")]
+    if not any(parts):
         raise ConfigError(f"--set {item!r}: empty key")
+    if not all(parts):  # "mpc..tau" or "mpc.": a typo, not a key to guess
+        raise ConfigError(f"--set {item!r}: empty part in the key {key.strip()!r} (write it like mpc.tau=0.7)")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:

@@ -255,6 +255,9 @@ class RunConfig(_Model):
 
     @model_validator(mode="after")
     def _controller_overrides(self) -> "RunConfig":
+        if not self.controllers:
+            raise ValueError("controllers: the list is empty — name at least one controller, e.g. "
+                             "[{name: real_world}, {name: mpc}]")
         labels = [c.key for c in self.controllers]
         dup = sorted({k for k in labels if labels.count(k) > 1})
         if dup:
@@ -925,15 +928,33 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
     return df
 
 
+def _card_scenes(k) -> "int | None | str":
+    """``card_scenes`` as the report takes it: ``"default"``, ``None`` or ``"all"`` (every scene),
+    or a count K ≥ 0 (an int or its digits); ValueError otherwise."""
+    if k is None or k == "default":
+        return k
+    if isinstance(k, str) and k.strip().lower() == "all":
+        return None
+    if isinstance(k, str) and k.strip().isdigit():
+        return int(k.strip())
+    if isinstance(k, int) and not isinstance(k, bool) and k >= 0:
+        return k
+    raise ValueError(f"card_scenes={k!r}: give a number of scenes K (0 or more), 'all' (or None) for every scene")
+
+
 def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> pd.DataFrame:
     """``vlmmpc report``: metrics.csv, tables, figures and report.md/.html from stored results,
     without re-simulating. ``card_scenes``: scene cards for the worst K scenes plus every
-    flagged one (None: all; see :func:`vlmmpc.report.write_report`)."""
+    flagged one (None or ``"all"``: every scene; see :func:`vlmmpc.report.write_report`)."""
     from vlmmpc.fileio import ensure_writable_dir, read_json
+
+    card_scenes = _card_scenes(card_scenes)
     from vlmmpc.report import write_report
 
     out = Path(out)
     man_path = out / "manifest.json"
+    if not out.exists():
+        raise DataError(f"{out} does not exist — pass the --out folder of a `vlmmpc run`")
     if not man_path.is_file():
         raise DataError(f"{out} is not a run directory (no manifest.json) — pass the --out of a `vlmmpc run`")
     rerun = f"re-run `vlmmpc run --config <its config> --out {out}` (finished results are kept)"

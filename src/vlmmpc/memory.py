@@ -58,12 +58,19 @@ class ReferenceMemory:
     def load(cls, path: str | Path | None = None) -> "ReferenceMemory":
         """Read a memory YAML (default: the paper's TABLE 2; ``package:NAME``: a shipped file)."""
         path = resources.resolve(path) if path is not None else DEFAULT_MEMORY
+        if path.is_dir():
+            raise ConfigError(f"memory file {path} is a folder — set `memory:` to the memory YAML itself "
+                              f"(e.g. {path / 'memory.yaml'}, what `vlmmpc build-memory` writes)")
         if not path.is_file():
             raise ConfigError(f"memory file {path} does not exist — set `memory:` to an existing memory "
                               f"YAML (a relative path is read from the config file's folder), leave it "
                               f"unset for the paper's TABLE 2, or write one with `vlmmpc build-memory`")
         try:
             raw = yaml.safe_load(path.read_text())
+            if not isinstance(raw, dict):
+                raise ConfigError(f"memory file {path}: the top level must be a mapping with `name:` and "
+                                  f"`cells:` (a list of cells with rain, night, intersection, N, Q, R, Q_h, v_d, "
+                                  f"h_d), got {type(raw).__name__}")
             model = _MemoryModel.model_validate(raw)
         except yaml.YAMLError as exc:
             raise ConfigError(f"memory file {path} is not valid YAML: {exc}") from exc

@@ -555,7 +555,8 @@ def _image_note(n_keyframes: int, no_keyframe: int, missing_files: int, n_cam: i
     if no_keyframe:
         why.append(f"{no_keyframe} not listed: sample_data.json has no CAM_FRONT keyframe there")
     if missing_files:
-        why.append(f"{missing_files} of the {n_cam} listed files not under {cam_dir}: download the camera blobs")
+        why.append(f"{missing_files} of the {n_cam} listed files not under {cam_dir}: download the camera blobs "
+                   f"(a set written by `vlmmpc synth --no-images` has none)")
     if k == n_keyframes:
         return (f"no camera image: CAM_FRONT files are missing at all {k} keyframes ({'; '.join(why)}); "
                 f"images are None, so image-based controllers get no frame and E_t no description "
