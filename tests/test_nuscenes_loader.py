@@ -44,7 +44,7 @@ def test_loads_three_scenes(copy3, cache_dir):
 def test_missing_dataroot_version_and_table(copy3, tmp_path, cache_dir):
     with pytest.raises(DatasetNotFoundError, match="does not exist.*vlmmpc synth"):
         load_scenes(tmp_path / "nope", cache_dir=cache_dir)
-    with pytest.raises(DatasetNotFoundError, match=r"no v1.0-trainval/ folder \(found: \['v1.0-mini'\]\)"):
+    with pytest.raises(DatasetNotFoundError, match=r"no v1.0-trainval/ folder \(found: v1.0-mini\) — pass --version"):
         load_scenes(copy3, "v1.0-trainval", cache_dir=cache_dir)
     (copy3 / "v1.0-mini" / "visibility.json").unlink()
     with pytest.raises(DatasetNotFoundError, match="visibility.json"):
