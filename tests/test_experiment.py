@@ -167,6 +167,9 @@ def test_report_rebuilds_without_resimulating_and_refuses_mixed_configs(mpc_run,
                               "--set", "name=another_experiment"])
     assert res.exit_code == 2 and "holds results of another experiment" in res.output
     res = runner.invoke(app, ["report", str(tmp_path / "nothing")])
+    assert res.exit_code == 2 and "nothing does not exist" in res.output
+    (tmp_path / "empty").mkdir()
+    res = runner.invoke(app, ["report", str(tmp_path / "empty")])
     assert res.exit_code == 2 and "not a run directory" in res.output
 
 
