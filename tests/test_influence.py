@@ -143,3 +143,16 @@ def test_influence_edge_cases(edge_run):
     assert tab.loc["vlm_mpc_one_sided", "max_abs_dv"] <= 1e-6
     assert tab.loc["llm_late", "effective_changes"] == 0 and tab.loc["llm_late", "scenes_equal"] == 1
     assert tab.loc["vlm_mpc", "effective_changes"] == 0
+
+
+def test_baseline_is_the_mpc_with_the_same_lower_layer():
+    from vlmmpc.influence import _baseline_for
+
+    one = {"gap_cost": "one_sided"}
+    man = {"config": {"controllers": [{"name": "mpc"}, {"name": "mpc", "label": "mpc_os", "mpc": one},
+                                      {"name": "vlm_mpc"}, {"name": "vlm_mpc", "label": "vlm_os", "mpc": one}]}}
+    names = {"mpc", "mpc_os", "vlm_mpc", "vlm_os"}
+    assert _baseline_for(man, "vlm_mpc", names) == "mpc" and _baseline_for(man, "vlm_os", names) == "mpc_os"
+    only_os = {"config": {"controllers": [{"name": "mpc", "label": "mpc_os", "mpc": one}, {"name": "vlm_mpc"}]}}
+    assert _baseline_for(only_os, "vlm_mpc", {"mpc_os", "vlm_mpc"}) is None  # another lower layer: not compared
+    assert _baseline_for({}, "vlm_mpc", {"mpc", "vlm_mpc"}) == "mpc"  # an old manifest without specs

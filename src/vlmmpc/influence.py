@@ -61,17 +61,19 @@ def _kinds(manifest: dict) -> dict[str, str]:
 def _baseline_for(manifest: dict, controller: str, controllers) -> str | None:
     """The ``mpc`` baseline a controller's closed loop is compared with: the ``mpc`` controller
     whose own ``mpc:`` settings are the controller's (a one-sided-gap VLM-MPC against the
-    one-sided MPC), else — when the controller has no settings of its own — the plain baseline;
-    None when the run has no baseline with the controller's settings (a comparison with another
+    one-sided MPC; a controller without settings of its own against the plain ``mpc``); None
+    when the run has no baseline with the controller's settings (a comparison with another
     lower layer would credit the model with the MPC's difference)."""
     specs = [s for s in (manifest.get("config") or {}).get("controllers") or [] if isinstance(s, dict)]
+    if not specs:  # a manifest without the controller specs: the plain name
+        return "mpc" if "mpc" in controllers else None
     own = next((s for s in specs if (s.get("label") or s.get("name")) == controller), None)
     mine = (own or {}).get("mpc") or {}
     for s in specs:
         lab = s.get("label") or s.get("name")
         if s.get("name") == "mpc" and (s.get("mpc") or {}) == mine and lab in controllers:
             return lab
-    return _baseline(manifest, controllers) if not mine else None
+    return None
 
 
 def _baseline(manifest: dict, controllers) -> str | None:
