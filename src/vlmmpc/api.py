@@ -73,7 +73,7 @@ def load_scenes(config: "PathLike | Mapping[str, Any] | Any | None" = None, *, d
     try:
         cfg = ScenesConfig.model_validate(data)
     except ValidationError as exc:  # the documented ConfigError, with the key paths as `scenes.…`
-        raise ConfigError(_format_errors(exc, "vlmmpc.load_scenes").replace("\n  ", "\n  scenes.")) from None
+        raise ConfigError(_format_errors(exc, "vlmmpc.load_scenes", "scenes")) from None
     return list(load_configured_scenes(cfg))
 
 
@@ -155,7 +155,7 @@ def _checked(d, section, dataclass_type, what: str) -> dict:
     try:
         sec = section.model_validate(given)
     except ValidationError as exc:
-        raise ConfigError(_format_errors(exc, f"{what}= of vlmmpc.simulate").replace("\n  ", f"\n  {what}.")) from None
+        raise ConfigError(_format_errors(exc, f"{what}= of vlmmpc.simulate", what)) from None
     out = dict(d)
     out.update({k: getattr(sec, k) for k in given})
     if "idm" in given:

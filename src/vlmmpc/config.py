@@ -156,10 +156,12 @@ class ScenesFileConfig(_Model):
     scenes: ScenesConfig = ScenesConfig()
 
 
-def _format_errors(exc: ValidationError, source: str) -> str:
+def _format_errors(exc: ValidationError, source: str, section: str = "") -> str:
+    """One line per error, ``key.path: message``; ``section``: the section the validated keys
+    belong to (``scenes``, ``mpc``...), written before each key path."""
     lines = [f"invalid config {source}:"]
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        loc = ".".join([section] * bool(section) + [str(p) for p in err["loc"]]) or "(top level)"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key (check its spelling and level)"
