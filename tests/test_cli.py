@@ -37,6 +37,8 @@ def test_synth_then_scenes_json_and_plot(tmp_path):
     res = runner.invoke(app, ["scenes", "--dataroot", str(root), "--set",
                               f"scenes.cache_dir={tmp_path / 'cache'}"])
     assert res.exit_code == 0 and "scene-0103" in res.stdout and "tags" in res.stdout
+    # a `vlmmpc synth` folder is what `vlmmpc run --dataroot` calls it: synthetic (was nuscenes here)
+    assert "2 scenes (synthetic)" in res.stdout
 
 
 @pytest.mark.skipif(not AUTHORS_DIR.is_dir(), reason="authors' scenes absent")

@@ -252,7 +252,7 @@ def scenes(config: Optional[Path] = typer.Option(None, "--config", help="A run c
     if dataroot is not None:
         overrides.append(f"scenes.dataroot={dataroot}")
         if source is None and config is None:
-            source = "authors" if _looks_like_authors(dataroot) else "nuscenes"
+            source = _source_of(dataroot)  # the same rule as `vlmmpc run --dataroot`
     if source is not None:
         overrides.append(f"scenes.source={source}")
     if version is not None:
