@@ -337,6 +337,7 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
     code = package_version()
     rows: dict[str, dict] = {}
     todo = []
+    fingerprints = {sc.token: fit_fingerprint(sc) for sc in scenes}  # once a scene: resume check and write
     for sc in scenes:
         p = cdir / f"{sc.name}.json"
         if p.is_file() and not force:
@@ -345,7 +346,7 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
             except json.JSONDecodeError:
                 rec = {}
             if (rec.get("config_hash") == h and rec.get("scene_token") == sc.token
-                    and rec.get("scene_fingerprint") == fit_fingerprint(sc) and rec.get("code") == code):
+                    and rec.get("scene_fingerprint") == fingerprints[sc.token] and rec.get("code") == code):
                 # the fit does not depend on the tags, the statistics do: take today's (the
                 # authors' tags table is user-editable)
                 rows[sc.token] = {**rec, **{k: bool(v) for k, v in sc.tags.as_dict().items()}}
@@ -363,7 +364,7 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
                 errors.append(f"{sc.name}: {result.message}")
             else:
                 result["config_hash"] = h
-                result["scene_fingerprint"] = fit_fingerprint(sc)
+                result["scene_fingerprint"] = fingerprints[sc.token]
                 result["code"] = code
                 atomic_write_text(cdir / f"{sc.name}.json", json.dumps(result, default=_json_default))
                 rows[sc.token] = result
