@@ -14,6 +14,7 @@ acceleration and MPC input m/s². θ = :class:`~vlmmpc.types.DrivingParams` (N s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,7 +110,9 @@ def simulate(scene: Scene, theta: "DrivingParams | Mapping[str, float] | Sequenc
     ``policy``: an upper layer (:class:`~vlmmpc.sim.UpperLayerPolicy`) whose answers replace θ
     during the run; None keeps θ fixed (the ``mpc`` baseline). ``mpc``: an
     :class:`~vlmmpc.control.mpc.MPCConfig` or a dict of the config's ``mpc:`` keys (e.g.
-    ``{"backend": "daqp"}``, the fastest; default ipopt, the reference); ``sim``: a
+    ``{"backend": "daqp"}``, the fastest; default ipopt, the reference) — its ``front_offset``
+    is the scene's ego geometry (an ``MPCConfig`` left at the default takes the scene's, another
+    value raises ``ValueError``); ``sim``: a
     :class:`~vlmmpc.sim.SimConfig` or a dict of its keys (dt 0.1 s, upper_dt 5 s...).
 
     Returns a :class:`~vlmmpc.sim.SimResult`: ``trajectory`` (one row per 0.1 s step: t s,
@@ -125,6 +128,9 @@ def simulate(scene: Scene, theta: "DrivingParams | Mapping[str, float] | Sequenc
     sim_cfg = sim if isinstance(sim, SimConfig) else SimConfig(**_checked(sim, SimSection, SimConfig, "sim"))
     if isinstance(mpc, MPCConfig):
         mpc_cfg = mpc
+        default = MPCConfig.__dataclass_fields__["front_offset"].default
+        if mpc.front_offset == default:  # left at its default: the scene's ego geometry sets it
+            mpc_cfg = dataclasses.replace(mpc, front_offset=scene.ego.rear_axle_to_front)
     else:
         kw = {"dt": sim_cfg.dt, "front_offset": scene.ego.rear_axle_to_front,
               **_checked(mpc, MPCSection, MPCConfig, "mpc")}

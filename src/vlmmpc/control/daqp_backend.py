@@ -32,6 +32,7 @@ from collections import OrderedDict
 import daqp
 import numpy as np
 
+from vlmmpc.control.mpc import SIGMA_MIN_WEIGHT
 from vlmmpc.control.plant import discretize
 
 #: DAQP exit flags (DAQP docs, "parameters")
@@ -162,7 +163,7 @@ class DaqpMPC:
         H[np.arange(self.n_eps), np.arange(self.n_eps)] = 2 * np.asarray(w, dtype=float)
         if self.one_sided:
             idx = np.arange(self.n_eps, ns)
-            H[idx, idx] = 2 * Qh
+            H[idx, idx] = 2 * max(Qh, SIGMA_MIN_WEIGHT)  # as the CasADi backends
 
         A, Bl, Bu, c_bounds, m = self._constraints(hd, has_obs)
         M = np.vstack([F, Bl, Bu])

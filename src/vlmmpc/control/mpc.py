@@ -18,13 +18,15 @@ Gap cost (``gap_cost``, SPEC §3): ``two_sided`` is eq. 15 as written (the defau
 penalises a gap *larger* than h_d·v + d₀, so a far or stationary obstacle pulls the ego above
 v_d. ``one_sided`` penalises only a gap shorter than that: slacks σ_k ≥ 0 with
 ``has_obs · Δx_k + σ_k ≥ 0`` and cost Σ Q_h σ_k² in place of Σ Q_h (Δx_k)² (still a QP; without
-an obstacle the constraint is void and σ = 0). The optional soft minimum time headway
+an obstacle the constraint is void and σ = 0; the weight is at least ``SIGMA_MIN_WEIGHT``, so
+σ is unique at Q_h = 0). The optional soft minimum time headway
 (``min_time_headway`` T, the authors' code had a hard 1 s) adds
 ``has_obs · (gap_k − T v_k) + ε_h ≥ 0`` with weight ρ_h (``rho_headway``) below ρ.
 
 Backends: ``ipopt`` (CasADi ``nlpsol``, the reference), ``qpoases`` and ``osqp`` (CasADi
 ``qpsol``; OSQP with tight 1e-9 tolerances — polishing is off: it prints to stdout on every
-solve, and the test agreement with IPOPT holds without it), and ``daqp`` (the same QP condensed
+solve, and the test agreement with IPOPT holds without it; a solve that reaches OSQP's iteration
+limit is solved again by qpOASES, the status says so), and ``daqp`` (the same QP condensed
 by hand and solved by DAQP, :mod:`vlmmpc.control.daqp_backend`). Each call warm-starts from the
 shifted previous solution.
 
@@ -58,6 +60,14 @@ N_PARAMS_FIXED = 9  # s0, v0, a0, Q, R, Q_h, v_d, h_d, has_obs
 #: else; Ipopt's own SIGINT handling gives User_Requested_Stop; OSQP: "interrupted"). Never a result.
 INTERRUPTED_STATUSES = frozenset({"User_Requested_Stop", "NonIpopt_Exception_Thrown", "interrupted",
                                   "KeyboardInterrupt", "KeyboardInterruptException", "OSQP_SIGINT"})
+#: the least weight of the one-sided gap cost's slacks σ_k: at Q_h = 0 (a valid θ, SPEC §4) they
+#: would have no curvature and no upper bound, and IPOPT failed on such problems
+#: (Restoration_Failed); with this floor σ is unique and u is the same (≤ 3e-7 m/s²)
+SIGMA_MIN_WEIGHT = 1e-8
+
+#: OSQP's status at its iteration limit: the ``osqp`` backend then re-solves the QP with qpOASES
+OSQP_MAX_ITER = "maximum iterations reached"
+
 #: error texts of a CasADi call that mean the same (OSQP returns non-zero from osqp_solve only when
 #: interrupted once set up; CasADi's own check raises KeyboardInterruptException).
 _INTERRUPTED_ERRORS = ("KeyboardInterrupt", "Problem in osqp_solve", "User_Requested_Stop")
@@ -208,7 +218,7 @@ class LongitudinalMPC:
             dx = gap - (hd * vk + cfg.d0)
             J += Q * (vk - vd) ** 2
             if one_sided:  # only a gap shorter than h_d·v + d0 costs: has_obs·Δx_k + σ_k ≥ 0
-                J += Qh * sigma[k] ** 2
+                J += ca.fmax(Qh, SIGMA_MIN_WEIGHT) * sigma[k] ** 2
                 g += [has_obs * dx + sigma[k]]
                 lbg += [0.0]
                 ubg += [ca.inf]
@@ -255,6 +265,8 @@ class LongitudinalMPC:
                              "eps_prim_inf": 1e-9, "eps_dual_inf": 1e-9, "max_iter": 100_000,
                              "polish": False, "adaptive_rho": True}}
             self._solver = ca.qpsol(f"mpc_osqp_N{n}", "osqp", prob, opts)
+            self._prob = prob  # for the exact re-solve after OSQP's iteration limit
+        self._rescue = None
         self._z_prev: np.ndarray | None = None
         self._lam_g_prev: np.ndarray | None = None
         self._warmed = False
@@ -309,12 +321,32 @@ class LongitudinalMPC:
         check_stop()  # a signal whose exception the solver swallowed
         z = np.asarray(sol["x"], dtype=float).ravel()
         success = bool(stats.get("success", False)) and np.all(np.isfinite(z))
+        if not success and self.cfg.backend == "osqp" and status == OSQP_MAX_ITER:
+            sol, status, success = self._rescued(args, status)
+            z = np.asarray(sol["x"], dtype=float).ravel()
         if success:
             self._z_prev = z
             self._lam_g_prev = np.asarray(sol["lam_g"], dtype=float).ravel()
         return MPCResult(u0=float(z[0]), plan=z[:n].copy(), status=status, success=success,
                          solve_time=time.perf_counter() - t0,
                          slack=float(np.max(z[n:n + self._n_eps])) if success else np.nan)
+
+
+    def _rescued(self, args: dict, status: str):
+        """OSQP stopped at its iteration limit (first-order, 1e-9 tolerances: some valid θ with a
+        small R and the soft headway never converge, audit of 2026-12-21): the same QP solved
+        exactly by qpOASES from the same warm start, its status recorded after OSQP's."""
+        if self._rescue is None:
+            with _CASADI_LOCK, _quiet_stdout():
+                self._rescue = ca.qpsol(f"mpc_osqp_rescue_N{self.N}", "qpoases", self._prob,
+                                        {"printLevel": "none", "error_on_fail": False, "sparse": False})
+        args = {k: v for k, v in args.items() if k != "lam_g0"}
+        with _quiet_stdout():  # qpOASES prints its banner on a first solve
+            sol = self._rescue(**args)
+        stats = self._rescue.stats()
+        z = np.asarray(sol["x"], dtype=float).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(z)))
+        return sol, f"{status}; re-solved by qpoases: {stats.get('return_status', 'unknown')}", ok
 
 
 @dataclass

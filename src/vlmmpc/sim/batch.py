@@ -34,7 +34,7 @@ from vlmmpc.control.daqp_backend import DaqpMPC, WarmQP
 from vlmmpc.control.mpc import MPCConfig
 from vlmmpc.control.plant import discretize
 from vlmmpc.interrupts import check_stop
-from vlmmpc.sim.loop import _grid
+from vlmmpc.sim.loop import _grid, check_mpc_geometry
 from vlmmpc.sim.obstacles import LOOK_AHEAD_MARGIN, SceneTracks, _step_times, _view
 from vlmmpc.types import DrivingParams, Scene
 
@@ -177,6 +177,7 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
     why = batch_supported(mpc, cfg)
     if why:
         raise ValueError(f"simulate_states_batch: {why}; use vlmmpc.sim.simulate")
+    check_mpc_geometry(mpc, scene)
     thetas = [th.validated(mpc.v_max) for th in thetas]
     P = len(thetas)
     grid = _grid(scene, cfg.dt)

@@ -162,6 +162,19 @@ def _grid(scene: Scene, dt: float) -> np.ndarray:
     return np.arange(n) * dt
 
 
+def check_mpc_geometry(mpc: MPCConfig, scene: Scene) -> None:
+    """The MPC's gap is the simulator's: its ``front_offset`` (rear axle to front bumper) must be
+    the scene's ego geometry, or it optimises another gap than the one selected, recorded and
+    scored (an :class:`MPCConfig` left at its 3.8 m default on a scene of another ego)."""
+    if abs(mpc.front_offset - scene.ego.rear_axle_to_front) > 1e-9:
+        raise ValueError(
+            f"mpc.front_offset ({mpc.front_offset:g} m) differs from the ego geometry of scene "
+            f"{scene.name} (rear_axle_to_front {scene.ego.rear_axle_to_front:g} m): the MPC would keep another "
+            f"gap than the one simulated and scored; build it with "
+            f"MPCConfig(front_offset=scene.ego.rear_axle_to_front, ...) or pass mpc as a dict "
+            f"(vlmmpc.simulate takes the scene's)")
+
+
 def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy | None = None, *,
              mpc: MPCConfig | None = None, cfg: SimConfig | None = None,
              bank: MPCBank | None = None, tracks: SceneTracks | None = None,
@@ -177,7 +190,9 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     mpc = mpc or MPCConfig(dt=cfg.dt, front_offset=scene.ego.rear_axle_to_front)
     if abs(mpc.dt - cfg.dt) > 1e-12:
         raise ValueError(f"mpc.dt ({mpc.dt}) must equal sim.dt ({cfg.dt})")
+    check_mpc_geometry(mpc, scene)
     bank = bank or MPCBank(mpc)
+    check_mpc_geometry(bank.cfg, scene)
     bank.reset()
     policy = policy or FixedParamsPolicy()
     grid = _grid(scene, cfg.dt)
