@@ -278,14 +278,14 @@ class Run:
 
     def trajectory(self, scene: str, controller: str) -> "pd.DataFrame":
         """The control-rate trajectory of one scene × controller (units :data:`TRAJECTORY_UNITS`)."""
-        import pandas as pd
-
         from vlmmpc.cards import _stem
 
         p = self.path / "trajectories" / f"{_stem(scene, controller)}.parquet"
         if not p.is_file():
             raise KeyError(f"{self.path} has no trajectory of {scene} × {controller}")
-        return pd.read_parquet(p)
+        from vlmmpc.runstore import read_trajectory
+
+        return read_trajectory(p, out=self.path)
 
     def trajectories(self, controller: str | None = None, scenes: Iterable[str] | None = None) -> "pd.DataFrame":
         """The trajectories of ``controller`` (all when None) over ``scenes`` (all when None),

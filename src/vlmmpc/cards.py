@@ -663,7 +663,7 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
     scenes when at hand, else they are reloaded from the manifest's dataset (and the cards
     drawn without them if that fails, saying so in :attr:`CardSet.note`). ``workers``:
     processes drawing the cards (default: the CPUs this process may use, at most 8)."""
-    import pandas as pd
+    from vlmmpc.runstore import read_trajectory
 
     out = Path(out)
     manifest = manifest or {}
@@ -687,12 +687,15 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
     card_dir = out / "cards"
     jobs = []  # (key, draw_card's keyword arguments)
     kept = 0
+    in_run = set(zip(df["scene_name"].astype(str), df["controller"].astype(str)))
     for name in chosen:
         logged = None
         rw = out / "trajectories" / f"{_stem(name, 'real_world')}.parquet"
-        if rw.is_file():
-            logged = pd.read_parquet(rw)
+        if rw.is_file() and (name, "real_world") in in_run:
+            logged = read_trajectory(rw, out=out)
         for c in order:
+            if (name, c) not in in_run:  # a result the run does not list (stale, damaged): no card
+                continue
             tp = out / "trajectories" / f"{_stem(name, c)}.parquet"
             row = _read_json(out / "results" / f"{_stem(name, c)}.json")
             if not tp.is_file() or not row:
@@ -703,7 +706,7 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
                 cs.cards[(name, c)] = card
                 kept += 1
                 continue
-            traj = logged if c == "real_world" and logged is not None else pd.read_parquet(tp)
+            traj = logged if c == "real_world" and logged is not None else read_trajectory(tp, out=out)
             if not len(traj):
                 continue
             jobs.append(((name, c), dict(

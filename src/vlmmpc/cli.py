@@ -425,7 +425,7 @@ def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmm
            ) -> None:
     """Rebuild metrics.csv, tables, figures, report.md and report.html (with the scene cards,
     docs/reporting.md) from stored results (no re-simulation)."""
-    from vlmmpc.experiment import rebuild_report
+    from vlmmpc.experiment import RunStoreError, rebuild_report
 
     k = None if card_scenes.strip().lower() == "all" else card_scenes.strip()
     if k is not None and not k.isdigit():
@@ -435,7 +435,7 @@ def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmm
             warnings.simplefilter("always")
             df = rebuild_report(run_dir, card_scenes=None if k is None else int(k))
         _print_warnings(caught)
-    except (DataError, OutputError) as exc:
+    except (DataError, OutputError, RunStoreError) as exc:
         _fail(str(exc))
     except OSError as exc:
         if not is_file_system_error(exc):

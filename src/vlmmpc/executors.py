@@ -31,6 +31,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Literal, Sequence
 
+from vlmmpc.procs import die_with_parent
+
 ExecutorKind = Literal["serial", "thread", "process", "ray"]
 KINDS = ("serial", "thread", "process", "ray")
 
@@ -101,7 +103,9 @@ def _run_threads(fn, items, workers: int) -> Iterator[tuple[int, Any]]:
 
 def _run_processes(fn, items, workers: int) -> Iterator[tuple[int, Any]]:
     ctx = mp.get_context("spawn")  # no fork of a parent holding solver state or threads
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    # the workers end with this process, even if it is killed with SIGKILL (no orphan writes)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=die_with_parent,
+                               initargs=(os.getpid(),))
     futures = {pool.submit(_call, fn, item): i for i, item in enumerate(items)}
     try:
         for fut in as_completed(futures):

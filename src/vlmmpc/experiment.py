@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from contextlib import closing
 
+import contextlib
 import hashlib
 import json
 import platform
@@ -34,7 +35,8 @@ from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
 from vlmmpc.runstore import (KeyMaker, RunStoreError, check_same_experiment,  # noqa: F401 - the CLI's import
-                             read_result, remove_partial_files, result_paths, write_manifest, write_result)
+                             read_result, remove_partial_files, result_paths, run_lock, trajectory_intact,
+                             write_manifest, write_result)
 from vlmmpc.sim import SimConfig, SimResult
 from vlmmpc.sim.loop import logged_s
 from vlmmpc.sim.agents import IDMParams
@@ -761,9 +763,15 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out):  # one run (or report) on a folder at a time
+        return _run_locked(cfg, out, progress=progress, scenes=scenes, force=force)
+
+
+def _run_locked(cfg: RunConfig, out: Path, *, progress, scenes, force: bool) -> pd.DataFrame:
     h = cfg.config_hash()
     check_same_experiment(out, cfg.name, force=force)
     remove_partial_files(out)  # left by a run that was killed (SIGKILL) mid-write; never read
+    _drop_stale_summaries(out, h)
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
@@ -782,12 +790,31 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
         _release_worker_parts(token)
 
 
+#: the summaries of a run folder, rebuilt from its results at the end of every run
+SUMMARY_FILES = ("metrics.csv", "calls.csv", "report.md", "report.html")
+
+
+def _drop_stale_summaries(out: Path, h: str) -> None:
+    """A re-run with another config: the summaries of the previous config go before any result is
+    replaced, so an interrupted re-run does not leave them beside a manifest of the new config
+    (audit of 2026-12-21). The results stay; ``vlmmpc report`` rebuilds from those that match."""
+    try:
+        prev = json.loads((out / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return
+    if not isinstance(prev, dict) or prev.get("config_hash") in (None, h):
+        return
+    for name in SUMMARY_FILES:
+        with contextlib.suppress(OSError):
+            (out / name).unlink()
+
+
 def _mark_ended(out: Path, exc: BaseException) -> None:
-    """Set a manifest still "running" to "interrupted" (Ctrl-C, SIGTERM) or "failed", with the
-    error; a write that fails too (a full disk) leaves it as it is."""
+    """Set a manifest still "running" (or writing its report) to "interrupted" (Ctrl-C, SIGTERM)
+    or "failed", with the error; a write that fails too (a full disk) leaves it as it is."""
     try:
         man = json.loads((out / "manifest.json").read_text())
-        if not isinstance(man, dict) or man.get("status") != "running":
+        if not isinstance(man, dict) or man.get("status") not in ("running", "reporting"):
             return
         interrupted = isinstance(exc, (KeyboardInterrupt, SystemExit))
         man.update(status="interrupted" if interrupted else "failed", error=f"{type(exc).__name__}: {exc}"[:500],
@@ -829,13 +856,15 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
                            for s in scenes]}
     # scenes the loader left out for bad data (NaN poses...): in the manifest and the report too
     manifest["skipped_scenes"] = [{"name": n, "reason": r} for n, r in getattr(scenes, "skipped", {}).items()]
-    write_manifest(out, manifest)
     results: dict[tuple[int, str], dict] = {}
     todo: list[tuple[int, list[str]]] = []
     specs = {s.key: s for s in cfg.controllers}
     keymaker = KeyMaker(cfg, memory)
     rkeys = {(k, key): keymaker.key(specs.get(key) or ControllerSpec(name=key), scene)
              for k, scene in enumerate(scenes) for key in controllers}
+    # the key each result of this config must have: `vlmmpc report` takes no other
+    manifest["result_keys"] = {result_paths(out, scenes[k].name, key)[1].stem: rk for (k, key), rk in rkeys.items()}
+    write_manifest(out, manifest)
     unreached = 0
     for k, scene in enumerate(scenes):
         missing = []
@@ -894,12 +923,16 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
         raise RuntimeError("runs failed for: " + "; ".join(errors))
     rows = [results[(k, key)] for k in range(len(scenes)) for key in controllers]
     df = _write_tables_of_rows(out, rows)
-    manifest.update(status="complete", wall_s=round(time.perf_counter() - t0, 3),
+    # "reporting" until the report is written: a run stopped while drawing it is "interrupted",
+    # never "complete" without a report (audit of 2026-12-21)
+    manifest.update(status="reporting", wall_s=round(time.perf_counter() - t0, 3),
                     finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
     write_manifest(out, manifest)
     from vlmmpc.report import write_report
 
     write_report(out, df, list(controllers), scenes)
+    manifest.update(status="complete")
+    write_manifest(out, manifest)
     return df
 
 
@@ -912,7 +945,7 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
     calls = [{"scene_name": r["scene_name"], "controller": r["controller"], **c}
              for r in rows for c in r.get("calls", [])]
     df = pd.DataFrame([{k: v for k, v in r.items() if k not in ("calls", "events")} for r in rows])
-    df = df.drop(columns=["config_hash", "result_key"], errors="ignore")
+    df = df.drop(columns=["config_hash", "result_key", "trajectory_sha256"], errors="ignore")
     df.to_csv(out / "metrics.csv", index=False)
     calls_path = out / "calls.csv"
     if calls:
@@ -965,19 +998,49 @@ def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> p
         raise DataError(f"{man_path} lacks a list of `scenes` (each with a name) or of `controllers` — {rerun}")
     ensure_writable_dir(out, what="run folder", fix=f"copy it somewhere writable (cp -r {out} NEW) and run "
                                                     f"`vlmmpc report NEW`")
-    rows = []
+    with run_lock(out):  # not while a run writes into it
+        return _rebuild_locked(out, man, rerun, card_scenes, read_json, write_report)
+
+
+def _rebuild_locked(out: Path, man: dict, rerun: str, card_scenes, read_json, write_report) -> pd.DataFrame:
+    import warnings
+
+    expected = man.get("result_keys") if isinstance(man.get("result_keys"), dict) else None
+    rows, stale, damaged = [], [], []
     for sc in man["scenes"]:
         for key in man["controllers"]:
-            p = result_paths(out, sc["name"], key)[1]
+            traj_path, p = result_paths(out, sc["name"], key)
             if p.is_file():
                 fix = f"re-run `vlmmpc run --config <its config> --out {out}`, which recomputes that result only"
                 row = read_json(p, fix=fix)
                 if not {"scene_name", "controller"} <= set(row):
                     raise DataError(f"{p} lacks scene_name/controller: it is not a result — {fix}")
+                if expected is not None and row.get("result_key") != expected.get(p.stem):
+                    stale.append(p.stem)  # computed with another config, data or code than the manifest's
+                    continue
+                if not traj_path.is_file() or not trajectory_intact(row, traj_path):
+                    damaged.append(p.stem)
+                    continue
                 rows.append(row)
     if not rows:
-        raise DataError(f"{out}/results holds no finished result yet")
+        raise DataError(f"{out}/results holds no finished result of this run's config yet"
+                        + (f" ({len(stale)} of another config)" if stale else "") + f" — {rerun}")
     missing = len(man["scenes"]) * len(man["controllers"]) - len(rows)
+    status = str(man.get("status") or "")
+    notes = []
+    if stale:
+        notes.append(f"{len(stale)} of them computed with another config than the manifest's (e.g. {stale[0]}): "
+                     f"a re-run with a changed setting was stopped before it replaced them")
+    if damaged:
+        notes.append(f"{len(damaged)} with a damaged or missing trajectory file (e.g. {damaged[0]})")
+    if status in ("running", "reporting"):  # no run holds the folder (the lock is ours): it was killed
+        notes.append(f"the last `vlmmpc run` on this folder ended without finishing (killed while {status})")
+    elif status and status != "complete":
+        notes.append(f"the last `vlmmpc run` on this folder was {status}"
+                     + (f" ({str(man['error'])[:200]})" if man.get("error") else ""))
+    for n in notes:
+        warnings.warn(f"{out}: {n} — {rerun}", stacklevel=2)
     df = _write_tables_of_rows(out, rows)
-    write_report(out, df, man["controllers"], None, incomplete=missing, card_scenes=card_scenes)
+    write_report(out, df, man["controllers"], None, incomplete=missing, card_scenes=card_scenes,
+                 incomplete_notes=notes)
     return df

@@ -86,13 +86,23 @@ def _baseline(manifest: dict, controllers) -> str | None:
     return "mpc" if "mpc" in controllers else None
 
 
-def _trajectories(out: Path, cols=("scene_name", "controller", "t", "v", *FIELDS)) -> dict[tuple[str, str], pd.DataFrame]:
+def _trajectories(out: Path, metrics: pd.DataFrame | None = None,
+                  cols=("scene_name", "controller", "t", "v", *FIELDS)) -> dict[tuple[str, str], pd.DataFrame]:
+    """The trajectories of the run's results (``metrics``' scene × controller pairs; None: every
+    file in the folder, which may still hold scenes a narrowed re-run left out)."""
+    from vlmmpc.runstore import read_trajectory, result_paths
+
+    if metrics is None:
+        paths = sorted((Path(out) / "trajectories").glob("*.parquet"))
+    else:
+        paths = [result_paths(out, str(sn), str(c))[0] for sn, c in zip(metrics["scene_name"], metrics["controller"])]
+        paths = [p for p in paths if p.is_file()]
     trajs = {}
-    for p in sorted((Path(out) / "trajectories").glob("*.parquet")):
+    for p in paths:
         try:
             df = pd.read_parquet(p, columns=list(cols))
         except Exception:  # noqa: BLE001  (an older file without some column)
-            df = pd.read_parquet(p)
+            df = read_trajectory(p)
         if len(df):
             trajs[(str(df["scene_name"].iloc[0]), str(df["controller"].iloc[0]))] = df
     return trajs
@@ -144,7 +154,7 @@ def answers_table(out: Path, *, manifest: dict | None = None, metrics: pd.DataFr
     out = Path(out)
     manifest = _manifest(out) if manifest is None else manifest
     metrics = pd.read_csv(out / "metrics.csv") if metrics is None else metrics
-    trajs = _trajectories(out) if trajs is None else trajs
+    trajs = _trajectories(out, metrics) if trajs is None else trajs
     p = out / "calls.csv"
     if not p.is_file():
         return pd.DataFrame()
@@ -197,7 +207,7 @@ def closed_loop_table(out: Path, *, manifest: dict | None = None, metrics: pd.Da
     out = Path(out)
     manifest = _manifest(out) if manifest is None else manifest
     metrics = pd.read_csv(out / "metrics.csv") if metrics is None else metrics
-    trajs = _trajectories(out) if trajs is None else trajs
+    trajs = _trajectories(out, metrics) if trajs is None else trajs
     kinds = _kinds(manifest)
     names = set(metrics["controller"])
     if _baseline(manifest, names) is None:
@@ -236,7 +246,7 @@ def influence_table(out: Path, *, answers: pd.DataFrame | None = None, closed: p
     manifest = _manifest(out) if manifest is None else manifest
     if answers is None or closed is None:
         metrics = pd.read_csv(out / "metrics.csv")
-        trajs = _trajectories(out)
+        trajs = _trajectories(out, metrics)
         answers = answers_table(out, manifest=manifest, metrics=metrics, trajs=trajs) if answers is None else answers
         closed = closed_loop_table(out, manifest=manifest, metrics=metrics, trajs=trajs) if closed is None else closed
     order = list(manifest.get("controllers") or [])
@@ -307,7 +317,7 @@ def influence_headline(out: Path, df: pd.DataFrame | None = None, manifest: dict
         metrics = df if df is not None else pd.read_csv(out / "metrics.csv")
         if not (set(_kinds(manifest).values()) - NO_UPPER) and not (out / "calls.csv").is_file():
             return []
-        trajs = _trajectories(out)
+        trajs = _trajectories(out, metrics)
         answers = answers_table(out, manifest=manifest, metrics=metrics, trajs=trajs)
         closed = closed_loop_table(out, manifest=manifest, metrics=metrics, trajs=trajs)
         tab = influence_table(out, answers=answers, closed=closed, manifest=manifest)

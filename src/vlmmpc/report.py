@@ -129,13 +129,24 @@ def plot_scene(scene: Scene, path: str | Path, *, corridor_half_width: float = 1
 # --------------------------------------------------------------------------------------------
 # run report: tables, figures and report.md from what a run wrote to disk
 
-def load_trajectories(out: Path, controllers: list[str]) -> dict[str, "pd.DataFrame"]:
-    """All control-rate samples of each controller, concatenated over scenes."""
+def load_trajectories(out: Path, controllers: list[str], results=None) -> dict[str, "pd.DataFrame"]:
+    """All control-rate samples of each controller, concatenated over scenes. ``results``: the
+    run's metrics rows (``scene_name``, ``controller``): only their trajectories are read — the
+    folder may still hold those of scenes a narrowed re-run left out, or of an older config
+    (audit of 2026-12-21: Fig. 7 drew them). None: every trajectory in the folder."""
     import pandas as pd
 
+    from vlmmpc.runstore import read_trajectory, result_paths
+
     trajs: dict[str, list] = {c: [] for c in controllers}
-    for p in sorted((Path(out) / "trajectories").glob("*.parquet")):
-        df = pd.read_parquet(p, columns=["controller", "v", "a"])
+    if results is None:
+        paths = sorted((Path(out) / "trajectories").glob("*.parquet"))
+    else:
+        paths = [result_paths(out, str(sn), str(c))[0]
+                 for sn, c in zip(results["scene_name"], results["controller"]) if c in trajs]
+        paths = [p for p in paths if p.is_file()]
+    for p in paths:
+        df = read_trajectory(p, columns=["controller", "v", "a"], out=Path(out))
         c = str(df["controller"].iloc[0]) if len(df) else None
         if c in trajs:
             trajs[c].append(df)
@@ -143,9 +154,11 @@ def load_trajectories(out: Path, controllers: list[str]) -> dict[str, "pd.DataFr
 
 
 def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | None = None,
-                 *, incomplete: int = 0, card_scenes: int | None | str = "default") -> Path:
+                 *, incomplete: int = 0, card_scenes: int | None | str = "default",
+                 incomplete_notes: list[str] | None = None) -> Path:
     """TABLE 4 (min PET), TABLE 5 (RMS^a) and the minimum headway as CSV + Markdown, Fig. 7,
-    ``report.md`` and ``report.html`` (figures inline). ``incomplete``: results still missing.
+    ``report.md`` and ``report.html`` (figures inline). ``incomplete``: results still missing;
+    ``incomplete_notes``: why (stale or damaged results, the last run's status).
     ``card_scenes``: scene cards for the worst K scenes plus every flagged one (None: every
     scene; "default": :data:`vlmmpc.cards.DEFAULT_CARD_SCENES`)."""
     import json
@@ -178,7 +191,7 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
         T.write_table(tabs[stem][0], out / "tables", stem, title, row_label=label)
     counts = T.cell_counts(df, controllers=order[:1])
     fig7 = None
-    trajs = load_trajectories(out, order)
+    trajs = load_trajectories(out, order, df)
     if trajs:
         fig7 = T.plot_va_distribution(trajs, out / "figures" / "fig7_va.png",
                                       title="Fig. 7 — speed and acceleration distributions")
@@ -197,9 +210,10 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
                   f"- {manifest.get('n_scenes')} scenes × {len(order)} controllers; memory "
                   f"`{manifest.get('memory')}`; MPC backend `{manifest['config']['mpc']['backend']}`", ""]
     n_coll = int(df["collision"].sum())
-    if incomplete:
-        lines += [f"> **Incomplete run**: {incomplete} scene × controller results are missing; "
-                  f"re-run the same `vlmmpc run` command to finish it.", ""]
+    if incomplete or incomplete_notes:
+        why = "".join(f" {n[0].upper()}{n[1:]}." for n in incomplete_notes or [])
+        lines += [f"> **Incomplete run**: {incomplete} scene × controller results are missing.{why} "
+                  f"Re-run the same `vlmmpc run` command to finish it.", ""]
     lines += ["## Summary", "",
               f"- collisions (at fault, oriented boxes): **{n_coll}**" + (" — " + ", ".join(
                   f"{r.scene_name} ({r.controller}, t={r.collision_time:.1f} s, "

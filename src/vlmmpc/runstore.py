@@ -23,8 +23,10 @@ another experiment (a manifest with another ``name``), unless ``--force``.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -156,16 +158,58 @@ def _whole_parquet(path: Path) -> bool:
         return False
 
 
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def trajectory_intact(row: dict, traj_path: Path) -> bool:
+    """The trajectory file is the one written with ``row`` (its SHA-256, recorded in the row as
+    ``trajectory_sha256``): a Parquet file damaged inside or cut with its footer kept still has
+    its magic bytes at both ends (audit of 2026-12-21). Rows without the digest (older runs)
+    are checked by the magic bytes only."""
+    if not _whole_parquet(traj_path):
+        return False
+    want = row.get("trajectory_sha256")
+    if want is None:
+        return True
+    try:
+        return file_sha256(traj_path) == want
+    except OSError:
+        return False
+
+
 def read_result(row_path: Path, traj_path: Path, key: str) -> dict | None:
-    """A finished result with this key, or None (absent, partial, unreadable, truncated, or
-    stale). The trajectory is written before the row, so a row implies its trajectory."""
+    """A finished result with this key, or None (absent, partial, unreadable, truncated, damaged
+    or stale). The trajectory is written before the row, so a row implies its trajectory."""
     if not (row_path.is_file() and traj_path.is_file()) or not _whole_parquet(traj_path):
         return None
     try:
         row = json.loads(row_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError, OSError):
         return None
-    return row if isinstance(row, dict) and row.get("result_key") == key else None
+    if not (isinstance(row, dict) and row.get("result_key") == key):
+        return None
+    return row if trajectory_intact(row, traj_path) else None
+
+
+def read_trajectory(path: Path, columns: list[str] | None = None, *, out: Path | None = None):
+    """A stored trajectory; a damaged file raises :class:`~vlmmpc.fileio.CorruptFileError` naming
+    it and the fix (``vlmmpc run`` recomputes a result whose trajectory does not match its row)."""
+    import pandas as pd
+
+    from vlmmpc.fileio import CorruptFileError
+
+    try:
+        return pd.read_parquet(path, columns=columns)
+    except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+        where = f" --out {out}" if out is not None else ""
+        raise CorruptFileError(f"{path}: not a readable trajectory ({type(exc).__name__}: {str(exc)[:160]}) — "
+                               f"re-run `vlmmpc run --config <its config>{where}`, which recomputes that "
+                               f"result only") from None
 
 
 def check_same_experiment(out: Path, name: str, *, force: bool) -> None:
@@ -217,6 +261,7 @@ def write_result(out: Path, scene_name: str, controller: str, trajectory, row: d
     tr.insert(0, "controller", controller)
     tr.insert(0, "scene_name", scene_name)
     atomic_write(traj_path, lambda p: tr.to_parquet(p, index=False))
+    row["trajectory_sha256"] = file_sha256(traj_path)  # a damaged trajectory is not a finished result
     atomic_write_text(row_path, json.dumps(row, default=_json_default))
 
 
@@ -228,6 +273,39 @@ def remove_partial_files(out: Path) -> None:
                 p.unlink()
             except OSError:
                 pass
+
+
+LOCK_FILE = ".vlmmpc.lock"
+
+
+@contextlib.contextmanager
+def run_lock(out: Path):
+    """Hold the run folder for one ``vlmmpc run`` / ``vlmmpc report`` at a time: two runs on one
+    ``--out`` interleaved their results file by file, each reporting success (audit of
+    2026-12-21). A lock of a process that died is released with it. Where the OS has no
+    ``fcntl`` (Windows) nothing is locked."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    path = Path(out) / LOCK_FILE
+    f = open(path, "a+")
+    try:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "?"
+            raise RunStoreError(f"{out} is in use by another vlmmpc process (pid {holder}): wait for it to "
+                                f"finish, or use another --out") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        yield
+    finally:
+        f.close()  # releases the lock
 
 
 def write_manifest(out: Path, manifest: dict) -> None:
