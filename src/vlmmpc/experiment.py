@@ -7,9 +7,9 @@ figures, ``manifest.json`` and ``report.md`` are rebuilt from what is on disk.
 
 from __future__ import annotations
 
+import contextlib
 from contextlib import closing
 
-import contextlib
 import hashlib
 import json
 import platform

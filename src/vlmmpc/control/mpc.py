@@ -331,7 +331,6 @@ class LongitudinalMPC:
                          solve_time=time.perf_counter() - t0,
                          slack=float(np.max(z[n:n + self._n_eps])) if success else np.nan)
 
-
     def _rescued(self, args: dict, status: str):
         """OSQP stopped at its iteration limit (first-order, 1e-9 tolerances: some valid θ with a
         small R and the soft headway never converge, audit of 2026-12-21): the same QP solved
