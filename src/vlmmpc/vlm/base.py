@@ -291,11 +291,19 @@ def _number(name: str, v: Any) -> float:
     if isinstance(v, (int, float)):
         return v
     if isinstance(v, str):
-        m = re.fullmatch(r"\s*(" + _NUM + r")\s*(?:m/s|s|m)?\s*", v)
+        m = re.fullmatch(r"\s*(" + _NUM + r")\s*(m/s|s|m)?\s*", v)
         if m:
+            unit = m.group(2)
+            if unit is not None and unit != _UNITS.get(name):  # "h_d": "2 m" is not 2 s (audit of 2026-12-21)
+                want = f"in {_UNITS[name]}" if name in _UNITS else "without a unit"
+                raise AnswerError(f"{name} must be a number {want}, got {json.dumps(v)[:60]}")
             x = float(m.group(1))
             return int(x) if name == "N" and x.is_integer() else x
     raise AnswerError(f"{name} must be a number, got {json.dumps(v)[:60]}")
+
+
+#: the one unit a θ value may carry in an answer (SI, SPEC §4); the others take none
+_UNITS = {"v_d": "m/s", "h_d": "s"}
 
 
 def _from_values(vals: dict[str, Any]) -> DrivingParams:

@@ -170,9 +170,10 @@ class CachedClient:
             reset()
 
     def key(self, request: VLMRequest) -> str:
-        # where the answer comes from: a server's URL, or what else decides an embedded model's
-        # numbers (llama.cpp's thread count changes its kernels' summation order)
-        where = getattr(self.client, "base_url", "") or getattr(self.client, "cache_identity", "") or ""
+        # where the answer comes from: a server's URL, and what else decides the answer (an embedded
+        # model's weights and thread count, a server request's response format and extra fields)
+        where = ";".join(str(x) for x in (getattr(self.client, "base_url", ""),
+                                          getattr(self.client, "cache_identity", "")) if x)
         return request_key(self.name, self.model, request, send_image=self.supports_images, server=str(where))
 
     def complete(self, request: VLMRequest) -> VLMResponse:

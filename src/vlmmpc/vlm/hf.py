@@ -326,6 +326,14 @@ class HFVisionClient:
     # Call
     # -----------------------------------------------------------------------------------------
 
+    @property
+    def cache_identity(self) -> str:
+        """What besides the model name and the request decides an answer (part of the response
+        cache key): where the weights are (a local folder's full path — two folders of one name
+        are two models — or the hub id) and the device and dtype asked for."""
+        where = str(self.model_path) if self.model_path is not None else f"hub:{self.hub_id}"
+        return f"hf;weights={where};device={self.device};dtype={self.dtype}"
+
     def complete(self, request: VLMRequest) -> VLMResponse:
         with self._lock:
             return self._complete(request)

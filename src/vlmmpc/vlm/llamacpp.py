@@ -189,6 +189,24 @@ def _import_xllamacpp():
     return xllamacpp
 
 
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def file_digest(path: Path) -> str:
+    """The first 16 hex digits of a file's SHA-256, computed once a process per (path, size,
+    mtime): a model file in the response cache key."""
+    p = Path(path).resolve()
+    st = p.stat()
+    key = (str(p), st.st_size, st.st_mtime_ns)
+    if key not in _DIGESTS:
+        h = hashlib.sha256()
+        with open(p, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 22), b""):
+                h.update(chunk)
+        _DIGESTS[key] = h.hexdigest()[:16]
+    return _DIGESTS[key]
+
+
 class LlamaCppClient:
     """In-process llama.cpp chat completions (xllamacpp). The model loads on the first call."""
 
@@ -238,8 +256,10 @@ class LlamaCppClient:
         cache key): the thread count (llama.cpp's kernels split sums by thread), the projector,
         with prefix reuse the scheme that evaluates the fixed prefix once, and the answer decoding."""
         mm = self.mmproj.name if self.mmproj is not None else ""
+        # the weights themselves: two GGUFs of one file name (a requantized copy) answer differently
+        files = f";gguf={file_digest(self.model_path)}" + (f";mmproj_gguf={file_digest(self.mmproj)}" if mm else "")
         return (f"embedded;threads={self.n_threads};mmproj={mm}" + (";prefix=fixed-base" if self.prefix_reuse else "")
-                + (";decoding=fill_in-v2" if self.answer_decoding == "fill_in" else ""))
+                + (";decoding=fill_in-v2" if self.answer_decoding == "fill_in" else "") + files)
 
     def __getstate__(self):  # picklable for process workers: the model is loaded where it runs
         state = dict(self.__dict__)

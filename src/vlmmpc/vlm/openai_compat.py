@@ -178,6 +178,18 @@ class OpenAICompatClient:
     def url(self) -> str:
         return f"{self.base_url}/chat/completions"
 
+    @property
+    def cache_identity(self) -> str:
+        """What besides the URL, model and request decides an answer (part of the response cache
+        key): the response format asked for and any extra request fields (``top_p``...). Without
+        them a run with ``vlm.structured: json_object`` replayed the json_schema answers. The
+        fallback to the schema inside a json_object (:attr:`schema_format`) is the server's
+        capability, not another request, and is not part of it."""
+        if self.structured == "json_schema" and not self.extra_body:
+            return ""  # the keys of earlier runs stay valid for the default request
+        extra = json.dumps(self.extra_body, sort_keys=True, default=str) if self.extra_body else ""
+        return f"structured={self.structured}" + (f";extra={extra}" if extra else "")
+
     def body(self, request: VLMRequest, schema_format: str | None = None) -> dict:
         """The JSON body sent for ``request`` (exposed for tests and debugging).
         ``schema_format``: overrides :attr:`schema_format`."""
