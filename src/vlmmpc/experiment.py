@@ -982,8 +982,6 @@ def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> p
     from vlmmpc.fileio import ensure_writable_dir, read_json
 
     card_scenes = _card_scenes(card_scenes)
-    from vlmmpc.report import write_report
-
     out = Path(out)
     man_path = out / "manifest.json"
     if not out.exists():
@@ -999,11 +997,14 @@ def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> p
     ensure_writable_dir(out, what="run folder", fix=f"copy it somewhere writable (cp -r {out} NEW) and run "
                                                     f"`vlmmpc report NEW`")
     with run_lock(out):  # not while a run writes into it
-        return _rebuild_locked(out, man, rerun, card_scenes, read_json, write_report)
+        return _rebuild_locked(out, man, rerun, card_scenes)
 
 
-def _rebuild_locked(out: Path, man: dict, rerun: str, card_scenes, read_json, write_report) -> pd.DataFrame:
+def _rebuild_locked(out: Path, man: dict, rerun: str, card_scenes) -> pd.DataFrame:
     import warnings
+
+    from vlmmpc.fileio import read_json
+    from vlmmpc.report import write_report
 
     expected = man.get("result_keys") if isinstance(man.get("result_keys"), dict) else None
     rows, stale, damaged = [], [], []

@@ -86,19 +86,13 @@ def _baseline(manifest: dict, controllers) -> str | None:
     return "mpc" if "mpc" in controllers else None
 
 
-def _trajectories(out: Path, metrics: pd.DataFrame | None = None,
+def _trajectories(out: Path, metrics: pd.DataFrame,
                   cols=("scene_name", "controller", "t", "v", *FIELDS)) -> dict[tuple[str, str], pd.DataFrame]:
-    """The trajectories of the run's results (``metrics``' scene × controller pairs; None: every
-    file in the folder, which may still hold scenes a narrowed re-run left out)."""
-    from vlmmpc.runstore import read_trajectory, result_paths
+    """The trajectories of the run's results (``metrics``' scene × controller pairs)."""
+    from vlmmpc.runstore import read_trajectory, result_trajectory_paths
 
-    if metrics is None:
-        paths = sorted((Path(out) / "trajectories").glob("*.parquet"))
-    else:
-        paths = [result_paths(out, str(sn), str(c))[0] for sn, c in zip(metrics["scene_name"], metrics["controller"])]
-        paths = [p for p in paths if p.is_file()]
     trajs = {}
-    for p in paths:
+    for p in result_trajectory_paths(out, metrics):
         try:
             df = pd.read_parquet(p, columns=list(cols))
         except Exception:  # noqa: BLE001  (an older file without some column)

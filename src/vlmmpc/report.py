@@ -129,23 +129,15 @@ def plot_scene(scene: Scene, path: str | Path, *, corridor_half_width: float = 1
 # --------------------------------------------------------------------------------------------
 # run report: tables, figures and report.md from what a run wrote to disk
 
-def load_trajectories(out: Path, controllers: list[str], results=None) -> dict[str, "pd.DataFrame"]:
-    """All control-rate samples of each controller, concatenated over scenes. ``results``: the
-    run's metrics rows (``scene_name``, ``controller``): only their trajectories are read — the
-    folder may still hold those of scenes a narrowed re-run left out, or of an older config
-    (audit of 2026-12-21: Fig. 7 drew them). None: every trajectory in the folder."""
+def load_trajectories(out: Path, controllers: list[str], results) -> dict[str, "pd.DataFrame"]:
+    """All control-rate samples of each controller, concatenated over the scenes of ``results``
+    (the run's metrics rows: only their trajectories, :func:`~vlmmpc.runstore.result_trajectory_paths`)."""
     import pandas as pd
 
-    from vlmmpc.runstore import read_trajectory, result_paths
+    from vlmmpc.runstore import read_trajectory, result_trajectory_paths
 
     trajs: dict[str, list] = {c: [] for c in controllers}
-    if results is None:
-        paths = sorted((Path(out) / "trajectories").glob("*.parquet"))
-    else:
-        paths = [result_paths(out, str(sn), str(c))[0]
-                 for sn, c in zip(results["scene_name"], results["controller"]) if c in trajs]
-        paths = [p for p in paths if p.is_file()]
-    for p in paths:
+    for p in result_trajectory_paths(out, results[results["controller"].isin(controllers)]):
         df = read_trajectory(p, columns=["controller", "v", "a"], out=Path(out))
         c = str(df["controller"].iloc[0]) if len(df) else None
         if c in trajs:

@@ -253,6 +253,14 @@ def result_paths(out: Path, scene_name: str, controller: str) -> tuple[Path, Pat
     return Path(out) / "trajectories" / f"{stem}.parquet", Path(out) / "results" / f"{stem}.json"
 
 
+def result_trajectory_paths(out: Path, results) -> list[Path]:
+    """The trajectory files of a run's results (rows with ``scene_name`` and ``controller``, e.g.
+    its metrics), those that exist — never a glob of ``trajectories/``, which may still hold
+    scenes a narrowed re-run left out or results of an older config (audit of 2026-12-21)."""
+    paths = [result_paths(out, str(sn), str(c))[0] for sn, c in zip(results["scene_name"], results["controller"])]
+    return [p for p in paths if p.is_file()]
+
+
 def write_result(out: Path, scene_name: str, controller: str, trajectory, row: dict) -> None:
     """Write one result: the trajectory (with ``scene_name`` and ``controller`` columns first),
     then the row — each atomically, the row last, so a row on disk always has its trajectory."""
