@@ -192,7 +192,8 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         raise ValueError(f"mpc.dt ({mpc.dt}) must equal sim.dt ({cfg.dt})")
     check_mpc_geometry(mpc, scene)
     bank = bank or MPCBank(mpc)
-    check_mpc_geometry(bank.cfg, scene)
+    if bank.cfg is not mpc:  # a bank of the caller's solves with its own config
+        check_mpc_geometry(bank.cfg, scene)
     bank.reset()
     policy = policy or FixedParamsPolicy()
     grid = _grid(scene, cfg.dt)

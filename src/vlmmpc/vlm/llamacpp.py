@@ -199,11 +199,9 @@ def file_digest(path: Path) -> str:
     st = p.stat()
     key = (str(p), st.st_size, st.st_mtime_ns)
     if key not in _DIGESTS:
-        h = hashlib.sha256()
-        with open(p, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 22), b""):
-                h.update(chunk)
-        _DIGESTS[key] = h.hexdigest()[:16]
+        from vlmmpc.runstore import file_sha256
+
+        _DIGESTS[key] = file_sha256(p)[:16]
     return _DIGESTS[key]
 
 
