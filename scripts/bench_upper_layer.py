@@ -162,8 +162,10 @@ def _replay_part(args) -> list[tuple[int, str, float]]:
     from vlmmpc.vlm.llamacpp import LlamaCppClient
 
     v = VLMSection.model_validate(vlm)
+    # the run's answer decoding (it defaulted to grammar: a fill_in run was compared with another
+    # decoding as well as without reuse)
     client = LlamaCppClient(v.model_path, n_ctx=v.n_ctx, seed=v.seed, n_threads=threads, prefix_reuse=False,
-                            slots=1, timeout_s=600)
+                            slots=1, timeout_s=600, answer_decoding=v.answer_decoding)
     out = []
     for i, kind, system, user in rows:
         schema = plan_schema(reasoning=v.reasoning) if kind == "action" else theta_schema(v_max, reasoning=v.reasoning)

@@ -221,3 +221,32 @@ def test_plot_va_distribution_writes_png(tmp_path):
     assert float(img[..., :3].std()) > 0.05  # not a blank canvas
     with pytest.raises(ValueError):
         plot_va_distribution({}, tmp_path / "x.png")
+
+
+def test_a_near_miss_is_not_printed_as_the_zero_of_a_contact():
+    """A 0.0008 s PET without a contact (an MPC stopping millimetres behind a cut-in) printed
+    "0.00" in TABLE 4 and in the terminal table, indistinguishable from the exact 0 of an
+    at-fault collision; it prints "< 0.01" now, the collision's 0 stays "0.00"."""
+    from vlmmpc.tables import format_cell
+
+    df = _metrics_df()
+    df.loc[(df.scene_name == "s1") & (df.controller == "MPC"), "min_pet"] = 0.000815
+    lines = to_markdown(cell_table(df, "min_pet", "min"), title="T").splitlines()
+    assert lines[7].split("|")[3].strip() == "1.20"                 # VLM-MPC, cell ---
+    assert lines[8].split("|")[3].strip() == "< 0.01"               # MPC's near miss
+    assert lines[8].split("|")[6].strip() == "0.00"                 # MPC's collision (s4)
+    assert format_cell(-0.0004, ".2f") == "> −0.01" and format_cell(0.0004, ".3f") == "< 0.001"
+    assert format_cell(0.005, ".2f") == "0.01" and format_cell(float("nan"), ".2f") == "—"
+
+
+def test_the_terminal_table_prints_a_near_miss_and_no_pet_as_such(capsys):
+    from vlmmpc.cli import _print_summary
+
+    df = _metrics_df()
+    df["collision"] = False
+    df.loc[df.controller == "MPC", "min_pet"] = [0.000815, np.nan, np.nan, 0.3, 2.2]
+    df.loc[df.controller == "VLM-MPC", "min_pet"] = np.nan              # no car-following at all
+    _print_summary(df, "t")
+    out = {line.split("│")[1].strip(): line.split("│")[3].strip()
+           for line in capsys.readouterr().out.splitlines() if line.count("│") > 3}
+    assert out["MPC"] == "< 0.01" and out["VLM-MPC"] == "—"

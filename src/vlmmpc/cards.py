@@ -572,7 +572,9 @@ def _cell_code(k: int) -> str:
 
 
 def _fmt_pet(x) -> str:
-    return "—" if x is None or not np.isfinite(x) else f"{x:.2f}"
+    from vlmmpc.tables import format_cell  # "< 0.01" for a near miss, not the 0.00 of a contact
+
+    return "—" if x is None or not np.isfinite(x) else format_cell(float(x), ".2f")
 
 
 def _flag_text(d: dict) -> str:

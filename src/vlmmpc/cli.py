@@ -355,6 +355,8 @@ def _print_summary(df, title: str) -> None:
     """The end-of-run table, one row per controller: the safety numbers side by side, so a PET of
     0 reads with the contact it comes from (at fault, or not: hit from behind or the side, while
     stopped) and the red lights / crossings run are not only in the report."""
+    from vlmmpc.tables import format_cell
+
     def col(name):  # metrics.csv of an older run may lack a column
         return df[name] if name in df else 0
 
@@ -370,7 +372,8 @@ def _print_summary(df, title: str) -> None:
                      "overruns", "solver failures"):
         table.add_column(col_name)
     for name, r in summary.iterrows():
-        table.add_row(str(name), str(int(r.scenes)), f"{r.min_pet:.2f}", f"{r.rms_acc:.3f}", str(int(r.collisions)),
+        table.add_row(str(name), str(int(r.scenes)), format_cell(r.min_pet, ".2f"), format_cell(r.rms_acc, ".3f"),
+                      str(int(r.collisions)),
                       str(int(r.not_at_fault)), f"{int(r.red)} / {int(r.crossing)}", str(int(r.solver_failures)))
     Console(width=None if sys.stdout.isatty() else 150).print(table)
 

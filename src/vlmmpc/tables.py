@@ -24,7 +24,7 @@ import pandas as pd
 from vlmmpc.fileio import save_figure
 
 __all__ = [
-    "CELLS", "CELL_COLUMNS", "PAPER_CONTROLLERS", "cell_counts", "cell_number", "cell_table",
+    "CELLS", "CELL_COLUMNS", "PAPER_CONTROLLERS", "cell_counts", "cell_number", "cell_table", "format_cell",
     "paper_numbers", "plot_va_distribution", "to_markdown", "write_table",
 ]
 
@@ -131,7 +131,10 @@ def cell_counts(df: pd.DataFrame, value: str | None = None,
 # ---------------------------------------------------------------------------------------------
 
 
-def _fmt(x: object, floatfmt: str) -> str:
+def format_cell(x: object, floatfmt: str) -> str:
+    """A table cell: NaN/None "—", a positive (negative) number too small for ``floatfmt``
+    "< 0.01" ("> −0.01") rather than "0.00" — a 0.0008 s PET (a near miss) is not printed as the
+    0 of an at-fault contact."""
     if x is None:
         return DASH
     if isinstance(x, (bool, np.bool_)):
@@ -143,7 +146,11 @@ def _fmt(x: object, floatfmt: str) -> str:
             return DASH
         if np.isinf(x):
             return "∞" if x > 0 else "−∞"
-        return format(float(x), floatfmt)
+        text = format(float(x), floatfmt)
+        if x != 0 and float(text) == 0 and floatfmt.endswith("f"):
+            unit = format(10.0 ** -int(floatfmt[1:-1] or 6), floatfmt)
+            return f"< {unit}" if x > 0 else f"> −{unit}"
+        return text
     return str(x).replace("|", "\\|")
 
 
@@ -187,15 +194,15 @@ def to_markdown(table: pd.DataFrame, *, title: str, floatfmt: str = ".2f",
             lines.append(_row(["Scenario property" if k == 0 else "", prop,
                                *[str(int(x)) for x in cols.get_level_values(prop)]]))
         for k, (name, vals) in enumerate(table.iterrows()):
-            lines.append(_row([label if k == 0 else "", _fmt(name, floatfmt),
-                               *[_fmt(x, floatfmt) for x in vals.tolist()]]))
+            lines.append(_row([label if k == 0 else "", format_cell(name, floatfmt),
+                               *[format_cell(x, floatfmt) for x in vals.tolist()]]))
     else:
         cols = [" / ".join(map(str, c)) if isinstance(c, tuple) else str(c)
                 for c in table.columns]
         lines.append(_row([str(table.index.name or ""), *cols]))
         lines.append(_rule(1 + len(cols)))
         for name, vals in table.iterrows():
-            lines.append(_row([_fmt(name, floatfmt), *[_fmt(x, floatfmt) for x in vals.tolist()]]))
+            lines.append(_row([format_cell(name, floatfmt), *[format_cell(x, floatfmt) for x in vals.tolist()]]))
     if caption:
         lines += ["", caption]
     return "\n".join(lines) + "\n"
