@@ -27,6 +27,7 @@ sim:
   crossing_yield: true         # yield to crossing traffic (beyond the paper; SPEC §2)
   look_ahead: 2.0              # s
   stop_on_collision: false
+  follow_overtakers: false     # SPEC §2: a car that came from behind is never followed, even once ahead
 executor:
   kind: serial                 # serial | process (scenes spread over worker processes)
   workers: 2

@@ -146,6 +146,33 @@ def test_a_stopped_ego_hit_from_behind_is_not_at_fault():
     assert not hits["follower"]["at_fault"]
 
 
+@pytest.mark.parametrize("v_slow", [1.0, 3.0, 4.5])
+def test_a_car_that_came_through_from_behind_and_slows_ahead_is_the_egos_collision(v_slow):
+    """A replayed follower at 9 m/s drives through the 6 m/s ego (``active_rear``, not at fault),
+    comes out ahead and slows to ``v_slow``; the MPC never follows it (SPEC §2) and runs into its
+    rear seconds later: the ego's front into a slower car ahead, ``active_front``, at fault, PET 0
+    (audit of 2026-12-22: it was ``active_rear`` — the from-behind record was never cleared)."""
+    t = np.arange(0.0, 20.01, 0.5)
+    xf = np.where(t <= 9.0, -10.0 + 9.0 * t, 71.0 + v_slow * (t - 9.0))
+    sc = straight_scene(6.0, [car("overtaker", t, xf, 0.0)])
+    theta = DrivingParams(N=10, Q=1, R=1, Q_h=2, v_d=6.0, h_d=1.5)
+    res = simulate(sc, theta, mpc=MPCConfig(backend="qpoases", gap_cost="one_sided"))
+    classes = [c["cls"] for c in res.contacts]
+    assert classes[0] == "active_rear" and not res.contacts[0]["at_fault"]  # coming through
+    assert [c["cls"] for c in res.collisions] == ["active_front"]             # hit once it was ahead
+    hit = res.collisions[0]
+    assert hit["t"] > 9.0 and hit["speed"] > hit["object_speed"]
+    row = metrics_row(sc, "mpc", res)
+    assert row["collision"] is True and row["min_pet"] == 0.0 and row["contacts_not_at_fault"] == 1
+    # sim.follow_overtakers: the MPC follows it once it is wholly ahead, and stops short of it
+    follow = simulate(sc, theta, mpc=MPCConfig(backend="qpoases", gap_cost="one_sided"),
+                      cfg=SimConfig(follow_overtakers=True))
+    assert follow.collisions == [] and [c["cls"] for c in follow.contacts] == ["active_rear"]
+    tr = follow.trajectory
+    late = tr[tr.t > 9.0]
+    assert (late.obstacle_id == "overtaker").all() and late.gap.min() > 0.5
+
+
 def test_the_two_sided_gap_cost_drives_into_a_far_stopped_truck():
     """SPEC §3, issue item 8: eq. 15 as written pulls the ego towards a far stationary obstacle
     (+3 m/s², 12.5 m/s against v_d = 6) until it cannot stop — a real at-fault collision of the

@@ -197,3 +197,18 @@ def test_early_stopping_gives_the_same_fit(seed5_scenes):
         assert a["stopped_early"] == 0
         stopped += b["stopped_early"]
     assert stopped > 0  # it did stop trials
+
+
+def test_batch_equals_simulate_with_follow_overtakers_on_follower_scenes(tmp_path):
+    """``sim.follow_overtakers`` (a follower that came through the ego is followed once wholly
+    ahead) in the batched replay as in simulate, on scenes where followers do come through."""
+    from vlmmpc.data.scenarios import SynthMix
+
+    generate(tmp_path, n_scenes=40, seed=0, images=False,
+             mix=SynthMix.from_dict({"cells": {"---": 1, "r--": 1, "-n-": 1, "rn-": 1},
+                                     "scenarios": {"follower": 1}}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scenes = [s for s in load_scenes(tmp_path, cache_dir=tmp_path / "c") if "close behind" in s.description]
+    assert len(scenes) >= 6
+    _check(scenes[:6], {"gap_cost": "one_sided"}, {"follow_overtakers": True}, seed=3, per_scene=4)

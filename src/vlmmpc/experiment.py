@@ -83,6 +83,7 @@ class SimSection(_Model):
     stop_on_collision: bool = False
     agents: Literal["replay", "idm"] = "replay"
     idm: "IDMSection" = Field(default_factory=lambda: IDMSection())
+    follow_overtakers: bool = False
 
     def to_config(self, corridor_half_width: float) -> SimConfig:
         """The simulator's :class:`~vlmmpc.sim.SimConfig` (the corridor comes from ``scenes.build``)."""

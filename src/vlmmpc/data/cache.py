@@ -53,6 +53,10 @@ def dataset_key(dataroot: Path, version: str, settings: dict) -> str:
     for f in sorted((Path(dataroot).resolve() / "maps" / "expansion").glob("*.json")):
         st = f.stat()
         stats.append((f"maps/expansion/{f.name}", st.st_size, st.st_mtime_ns))
+    # and each CAN-bus speed file the loader reads: one edited in place kept its old speeds cached
+    for f in sorted((Path(dataroot).resolve() / "can_bus").glob("*_vehicle_monitor.json")):
+        st = f.stat()
+        stats.append((f"can_bus/{f.name}", st.st_size, st.st_mtime_ns))
     blob = json.dumps({"root": str(Path(dataroot).resolve()), "version": version, "stats": stats,
                        "settings": settings, "format": CACHE_FORMAT}, sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]

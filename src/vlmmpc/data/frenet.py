@@ -55,6 +55,13 @@ def build_path(x: np.ndarray, y: np.ndarray, yaw: np.ndarray | None = None, *,
             forward = 1.0
         if forward > 0:
             keep.append(i)
+    if len(keep) < 2 and yaw_ok:
+        travel = float(np.sum(np.hypot(np.diff(x), np.diff(y))))
+        if travel > 5.0:  # it moved, and every step ran against its own heading
+            raise PathError(f"every step of the logged ego poses ({travel:.0f} m in all) runs against the ego's "
+                            f"heading (ego_pose rotation): the ego reverses the whole scene, or the rotations "
+                            f"are not [w, x, y, z] quaternions of its heading (nuScenes order); a path "
+                            f"cannot be built along its motion")
     px, py = x[keep], y[keep]
     if ahead is not None and len(ahead):
         ax_, ay_ = [], []

@@ -66,8 +66,26 @@ TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", 
 MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
                  "boston-seaport")
 OBJECT_PREFIXES = ("vehicle.", "human.pedestrian.")
-LOADER_VERSION = 3  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
-#   3: CAN-bus speed only where vehicle_monitor covers the keyframe; a broken annotation drops its object
+#: flat category names of other nuScenes-format datasets (Lyft Level 5's: car, truck, bus,
+#: pedestrian, ...) read as the nuScenes class they name: ``vehicle.<name>`` / ``human.pedestrian.<name>``
+FLAT_CATEGORIES = {**{n: f"vehicle.{n}" for n in ("car", "truck", "bus", "motorcycle", "bicycle",
+                                                  "emergency_vehicle", "other_vehicle", "trailer", "van")},
+                   "pedestrian": "human.pedestrian.pedestrian"}
+#: categories that are no road user to follow or yield to (nuScenes' other classes, Lyft's animal)
+NON_ROAD_USER_PREFIXES = ("movable_object.", "static_object.", "animal", "flat.", "static.", "noise")
+
+LOADER_VERSION = 4  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
+#   3: CAN-bus speed only where vehicle_monitor covers the keyframe; a broken annotation drops its object;
+#   4: the chain ends at the scene's last sample, flat category names, two boxes of one instance dropped,
+#      the straightest lane past the last pose, a reversing ego noted
+
+
+def object_category(name: str) -> str | None:
+    """The category a road user is kept under (nuScenes ``vehicle.*`` / ``human.pedestrian.*``,
+    or a flat name of :data:`FLAT_CATEGORIES`), or None for an object that is left out."""
+    if name.startswith(OBJECT_PREFIXES):
+        return name
+    return FLAT_CATEGORIES.get(name.strip().lower())
 
 
 class SceneList(list):
@@ -198,6 +216,10 @@ def _find_bad_table(vdir: Path) -> str:
         if why:
             return why
         tables[t] = rows
+    for t, rows in tables.items():  # a duplicate first: the dangling references it leaves follow from it
+        why = _duplicate_in(rows, vdir / f"{t}.json")
+        if why:
+            return why
     return _schema_problem(vdir, tables) or f"a table under {vdir} is inconsistent"
 
 
@@ -237,7 +259,39 @@ def open_devkit(dataroot: Path, version: str, *, verbose: bool = False):
     why = _schema_problem(vdir, {"scene": nusc.scene, "log": nusc.log})  # small; read for every scene
     if why:
         raise TableError(f"{why} — {_table_fix(dataroot)}")
+    why = _duplicate_tokens(nusc, vdir)
+    if why:
+        raise TableError(f"{why} — {_table_fix(dataroot)}")
     return nusc
+
+
+def _duplicate_tokens(nusc, vdir: Path) -> str | None:
+    """Two records of one table with the same token, described, or None. The devkit indexes a
+    token to the last such record, so the first is lost wherever it is looked up: an instance
+    token shared by two cars made one track zig-zag between them, a scene token shared by two
+    scenes gave both the same cached scene (audit of 2026-12-22)."""
+    index = getattr(nusc, "_token2ind", None)
+    for t in TABLES:
+        rows = getattr(nusc, t)
+        if index is not None and t in index and len(index[t]) == len(rows):
+            continue
+        why = _duplicate_in(rows, vdir / f"{t}.json")
+        if why:
+            return why
+    return None
+
+
+def _duplicate_in(rows: list[dict], path: Path) -> str | None:
+    first: dict[str, int] = {}
+    for i, rec in enumerate(rows):
+        j = first.setdefault(rec["token"], i)
+        if j != i:
+            n = len(rows) - len({r["token"] for r in rows})
+            return (f"{path}: records #{j} and #{i} have the same token {rec['token']!r}"
+                    f"{f' ({n} duplicated tokens in all)' if n > 1 else ''}; tokens must be unique (the "
+                    f"devkit keeps only the last record of a token, so the scenes would mix records "
+                    f"silently) — give each record its own token")
+    return None
 
 
 class _Records:
@@ -413,14 +467,19 @@ def lane_extension(nmap, x: float, y: float, yaw: float, length: float = 120.0) 
             end_yaw = poses[-1, 2]
         else:
             end_yaw = yaw
-        outs = nmap.get_outgoing_lane_ids(lane)
-        best, best_dot = None, 0.5
-        for o in outs:
+        # the next lane: of those that start the ego's way, the one that goes on straightest (its
+        # end heading closest to this lane's). Every connector of a junction starts tangent to the
+        # lane, so choosing by the start heading took whichever the map listed first — a left turn
+        # as often as straight on, and a leader driving straight was lost off the path.
+        best, best_key = None, None
+        for o in nmap.get_outgoing_lane_ids(lane):
             oarc = nmap.arcline_path_3.get(o)
-            if oarc:
-                d = math.cos(oarc[0]["start_pose"][2] - end_yaw)
-                if d > best_dot:
-                    best, best_dot = o, d
+            if not oarc or math.cos(oarc[0]["start_pose"][2] - end_yaw) <= 0.5:
+                continue
+            end = oarc[-1].get("end_pose", oarc[0]["start_pose"])
+            key = (-round(math.cos(end[2] - end_yaw), 9), str(o))  # straightest, then by token
+            if best_key is None or key < best_key:
+                best, best_key = o, key
         lane = best
     return np.vstack(pts) if pts else np.zeros((0, 2))
 
@@ -435,7 +494,9 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     db.field("scene", scene_rec, "description", str)
     samples = []
     tok = db.field("scene", scene_rec, "first_sample_token", str)
+    last = scene_rec.get("last_sample_token")
     seen: set[str] = set()
+    notes = []
     while tok:
         if tok in seen:
             raise TableError(f"{db.vdir / 'sample.json'}: the samples of {name} form a loop at "
@@ -443,12 +504,32 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         seen.add(tok)
         s = db.get("sample", tok, db.ref("scene", scene_rec, "first_sample_token") if not samples
                    else db.ref("sample", samples[-1], "next"))
+        if samples and s.get("scene_token", scene_rec["token"]) != scene_rec["token"]:
+            # an export that links consecutive scenes: the chain runs on into the next scene
+            notes.append(f"sample.json: the sample chain of {name} runs on past its last sample into another "
+                         f"scene's ({s.get('scene_token')!r}, sample {tok!r}); read up to its own last sample")
+            break
         samples.append(s)
+        if tok == last:
+            nxt = s.get("next")
+            if nxt:
+                notes.append(f"sample.json: the chain of {name} goes on after its last_sample_token {last!r} "
+                             f"(next {nxt!r}); read up to the last sample")
+            break
         tok = db.field("sample", s, "next", str)
     if not samples:
         raise SceneDataError(f"{name} has no samples")
+    stamps = [db.field("sample", s, "timestamp", int) for s in samples]
+    back = [k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1]]
+    if back:
+        raise SceneDataError(f"{name}: sample.json timestamps do not increase along the sample chain (keyframe "
+                             f"{back[0]}: {stamps[back[0]]} after {stamps[back[0] - 1]} µs) — the chain's prev/next "
+                             f"links or the timestamps are wrong")
     ts, ex, ey, eyaw, images = [], [], [], [], []
     tracks: dict[str, dict] = {}
+    unknown_cats: dict[str, int] = {}  # category name -> annotations left out
+    twice: dict[str, str] = {}  # instance token -> the first sample that holds two of its annotations
+    flat_cats: set[str] = set()
     n_cam = 0  # keyframes with a CAM_FRONT sample_data (their file may still be missing)
     for s in samples:
         data = db.field("sample", s, "data", dict)
@@ -473,13 +554,20 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
             images.append(None)
         for ann_tok in db.field("sample", s, "anns", list):
             ann = db.get("sample_annotation", ann_tok, db.ref("sample", s, "anns"))
-            cat = db.field("sample_annotation", ann, "category_name", str)
-            if not cat.startswith(OBJECT_PREFIXES):
+            raw_cat = db.field("sample_annotation", ann, "category_name", str)
+            cat = object_category(raw_cat)
+            if cat is None:
+                if not raw_cat.startswith(NON_ROAD_USER_PREFIXES):
+                    unknown_cats[raw_cat] = unknown_cats.get(raw_cat, 0) + 1
                 continue
+            if cat != raw_cat:
+                flat_cats.add(raw_cat)
             inst = db.field("sample_annotation", ann, "instance_token", str)
             size = db.numbers("sample_annotation", ann, "size", 3)
             tr = tracks.setdefault(inst, {"category": cat, "size": size, "t": [], "x": [], "y": [], "yaw": []})
             ax, ay, _ = db.numbers("sample_annotation", ann, "translation", 3)
+            if tr["t"] and tr["t"][-1] == int(s["timestamp"]):
+                twice.setdefault(inst, s["token"])  # two boxes of one instance in one sample
             tr["t"].append(int(s["timestamp"]))
             tr["x"].append(ax)
             tr["y"].append(ay)
@@ -490,7 +578,6 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     bad_tr = [inst for inst, tr in tracks.items()
               if not (np.all(np.isfinite(tr["x"])) and np.all(np.isfinite(tr["y"]))
                       and all(math.isfinite(v) and v > 0 for v in tr["size"]))]
-    notes = []
     if bad_tr:  # one broken annotation loses that object, not the scene
         notes.append(f"{len(bad_tr)} object(s) left out: sample_annotation.json gives NaN/inf translations or "
                      f"a size ≤ 0 for instance(s) "
@@ -498,6 +585,23 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                      f"{' ...' if len(bad_tr) > 5 else ''} — they are neither obstacles nor contacts")
         for inst in bad_tr:
             del tracks[inst]
+    if twice:  # two objects under one instance token: its track would zig-zag between them
+        notes.append(f"{len(twice)} object(s) left out: sample_annotation.json has two annotations of one instance in "
+                     f"one sample (instance {', '.join(f'{i} in sample {k}' for i, k in list(twice.items())[:3])}"
+                     f"{' ...' if len(twice) > 3 else ''}) — two objects share an instance token, so neither their "
+                     f"positions nor a speed can be told apart; give each object its own instance")
+        for inst in twice:
+            del tracks[inst]
+    if unknown_cats:
+        notes.append(f"{sum(unknown_cats.values())} annotation(s) left out, of categories that are neither nuScenes "
+                     f"road users (vehicle.*, human.pedestrian.*) nor known flat names "
+                     f"({', '.join(sorted(FLAT_CATEGORIES))}): "
+                     f"{', '.join(f'{k!r} ({n})' for k, n in sorted(unknown_cats.items())[:8])} — no leader, "
+                     f"obstacle or contact comes from them; rename them in category.json (and "
+                     f"sample_annotation.json) if they are vehicles or pedestrians")
+    if flat_cats:  # expected of such a dataset, not a flaw of this scene's data: logged, not a data note
+        log.info("%s: flat category names read as nuScenes classes: %s", name,
+                 ", ".join(f"{c} → {FLAT_CATEGORIES[c.strip().lower()]}" for c in sorted(flat_cats)))
     image_note = _image_note(len(samples), len(samples) - n_cam,
                              sum(1 for im in images if im is None) - (len(samples) - n_cam),
                              n_cam, Path(dataroot) / "samples" / "CAM_FRONT")

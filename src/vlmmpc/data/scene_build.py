@@ -163,6 +163,11 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
     ev = np.maximum(ev, 0.0)
     speed_source = "savgol"
     notes: tuple[str, ...] = ()
+    back = np.diff(es) < -0.5  # keyframe steps backwards along the path (m): the ego reverses
+    if back.any():
+        notes += (f"the ego reverses: its position along the path falls by {float(-np.diff(es)[back].sum()):.1f} m "
+                  f"over {int(back.sum())} keyframe step(s) ({_spans(t[1:][back])}); the path follows its forward "
+                  f"motion only and the plant cannot reverse, so the logged speed reads 0 there",)
     if can_speed is not None:
         ct, cv = (np.asarray(a, dtype=float) for a in can_speed)
         bracketed, nearest = can_coverage(t, ct)
@@ -174,7 +179,7 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
             ea = np.where(bracketed, np.interp(t, ct, ca), np.where(nearest >= 0, ca[j], ea))
             speed_source = "can_bus"
         if not covered.all():
-            notes = (f"CAN-bus speed: the vehicle_monitor messages ({ct[0]:.1f}–{ct[-1]:.1f} s) cover "
+            notes += (f"CAN-bus speed: the vehicle_monitor messages ({ct[0]:.1f}–{ct[-1]:.1f} s) cover "
                      f"{int(covered.sum())} of {len(t)} keyframes (none within {CAN_MAX_EDGE:g} s, or a "
                      f"silence over {CAN_MAX_SPACING:g} s); the speed at the other "
                      f"{int((~covered).sum())} ({_spans(t[~covered])}) is the Savitzky–Golay fit of s(t)",)

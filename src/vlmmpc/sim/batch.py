@@ -216,6 +216,7 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
     centre_back = 0.5 * scene.ego.length  # the ego's centre lies this far behind its front bumper
     was_ahead = np.zeros((P, n_obj), dtype=bool)
     from_behind = np.zeros((P, n_obj), dtype=bool)
+    passed = np.zeros((P, n_obj), dtype=bool)
     binding = [sl for sl in scene.stop_lines if sl.binds]
     lin17 = np.arange(17, dtype=float)
     x = np.tile(np.array([scene.ego_s[0], scene.ego_v[0], scene.ego_a[0]], dtype=float), (P, 1))
@@ -245,8 +246,10 @@ def simulate_states_batch(scene: Scene, thetas: list[DrivingParams], *, mpc: MPC
             behind = vw.lane[k] & ~gt
             # as select_obstacle_tuples (vlmmpc.sim.obstacles): the same rules, per run
             from_behind |= behind & ~was_ahead & (s_k[None, :] < (front - centre_back)[:, None])
-            reached = behind & ~from_behind & ((s_k + hp_k)[None, :] > front[:, None]) & vw.body[k]
-            cand = (ahead & vw.relevant[k] & ~from_behind) | reached
+            passed |= from_behind & ahead
+            unfollowed = from_behind & ~passed if cfg.follow_overtakers else from_behind
+            reached = behind & ~unfollowed & ((s_k + hp_k)[None, :] > front[:, None]) & vw.body[k]
+            cand = (ahead & vw.relevant[k] & ~unfollowed) | reached
             was_ahead |= ahead
             crossing_k = vw.crossing[k]
             cross = cand & crossing_k

@@ -26,7 +26,10 @@ An object that came from behind — in the corridor behind the ego's front bumpe
 behind the ego's, before ever being ahead of it (:class:`~vlmmpc.sim.obstacles.SelectionMemory`):
 a replayed follower, which cannot react, driving into or through a slower ego — is
 ``active_rear`` in every contact with the moving ego while it moves, even once it is past the
-front bumper (it is never followed, SPEC §2). Stopped, it hits nobody: the moving ego running
+front bumper (it is never followed, SPEC §2) — until it has been wholly ahead of the front bumper:
+a contact that begins after that is classified like any other (the ego's front running into
+the rear of a slower car that overtook it, or drove through it, is ``active_front``, at fault,
+although the MPC never follows such a car). Stopped, it hits nobody: the moving ego running
 into it is ``stopped_track``, the ego's fault.
 
 One event changes class later: a ``stopped_ego`` contact (the ego at rest when it began, e.g.
@@ -142,10 +145,13 @@ class Contact:
 class ContactMonitor:
     """Collects contact events step by step (call :meth:`check` once per control step)."""
 
-    def __init__(self, scene: Scene, tracks: SceneTracks, *, from_behind: np.ndarray | None = None):
+    def __init__(self, scene: Scene, tracks: SceneTracks, *, from_behind: np.ndarray | None = None,
+                 passed: np.ndarray | None = None):
         self.scene, self.tracks = scene, tracks
-        #: (n_objects,) bool, shared with the run's SelectionMemory: objects that came from behind
+        #: (n_objects,) bool, shared with the run's SelectionMemory: objects that came from behind,
+        #: and those of them that have since been wholly ahead of the front bumper
         self.from_behind = from_behind
+        self.passed = passed
         self.events: list[Contact] = []
         self._open: dict[str, Contact] = {}
         g = scene.ego
@@ -242,10 +248,12 @@ class ContactMonitor:
                         ev.cls, ev.at_fault, ev.t, ev.speed = "stopped_track", True, float(t), float(v_ego)
                     continue
                 if (self.from_behind is not None and self.from_behind[i] and v_ego >= STOPPED_SPEED
-                        and tr.speed[i, k] >= STOPPED_SPEED):
-                    # a replayed follower that drove into (or through) the ego: whatever the boxes'
+                        and tr.speed[i, k] >= STOPPED_SPEED and not (self.passed is not None and self.passed[i])):
+                    # a replayed follower that drives into (or through) the ego: whatever the boxes'
                     # geometry now — it may already be past the front bumper — it hit from behind
-                    # (a stopped one hit nobody: the moving ego ran into it, ``stopped_track``)
+                    # (a stopped one hit nobody: the moving ego ran into it, ``stopped_track``). Once it
+                    # has been wholly ahead (it overtook, or came out in front), a new contact is the
+                    # geometry's: the ego's front running into its rear is ``active_front``
                     cls = "active_rear"
                 else:
                     cls = classify(self.scene, s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],

@@ -39,7 +39,11 @@ class SimConfig:
     the *minimum* crossing-traffic look-ahead: the one used is never shorter than the ego's
     stopping time (:func:`~vlmmpc.sim.obstacles.yield_look_ahead`). ``stop_on_collision`` ends
     the run at the first at-fault contact. ``agents``: ``replay`` (other road users from the
-    log) or ``idm`` (the vehicles in the ego's lane react, :mod:`vlmmpc.sim.agents`)."""
+    log) or ``idm`` (the vehicles in the ego's lane react, :mod:`vlmmpc.sim.agents`).
+    ``follow_overtakers``: an object that came from behind (a replayed follower that overtakes or
+    drives through the ego) is followed once it has been wholly ahead of the front bumper; off by
+    default, as SPEC §2 says it is never taken for the leader — then the MPC may run into such a
+    car as it slows ahead (an at-fault ``active_front`` contact, counted)."""
 
     dt: float = 0.1
     upper_dt: float = 5.0
@@ -52,6 +56,7 @@ class SimConfig:
     stop_on_collision: bool = False
     agents: Literal["replay", "idm"] = "replay"
     idm: IDMParams = field(default_factory=IDMParams)
+    follow_overtakers: bool = False
 
 
 @dataclass
@@ -231,14 +236,15 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     coll = np.zeros(n, dtype=bool)
     rears: list[float] = [math.nan] * n
     seen_before = SelectionMemory.empty(len(tracks))
-    contacts = ContactMonitor(scene, tracks, from_behind=seen_before.from_behind)
+    contacts = ContactMonitor(scene, tracks, from_behind=seen_before.from_behind, passed=seen_before.passed)
     next_call = 0
     n_calls = len(call_times)
     last = n - 1
     front_offset = scene.ego.rear_axle_to_front
     dt = cfg.dt
     sel = dict(corridor_half_width=cfg.corridor_half_width, crossing_yield=cfg.crossing_yield,
-               crossing_angle_deg=cfg.crossing_angle_deg, memory=seen_before)
+               crossing_angle_deg=cfg.crossing_angle_deg, memory=seen_before,
+               follow_overtakers=cfg.follow_overtakers)
     look_min, brake, tau = float(cfg.look_ahead), max(abs(mpc.u_min), 1e-6), float(mpc.tau)
     control, check = bank.control, contacts.check
     check_contacts = not states_only or cfg.stop_on_collision
@@ -357,7 +363,7 @@ def obstacles_at(tracks: SceneTracks, k: int, t: float, front: float, v: float, 
     return select_obstacles(tracks, k, t, front, scene, corridor_half_width=cfg.corridor_half_width,
                             crossing_yield=cfg.crossing_yield, crossing_angle_deg=cfg.crossing_angle_deg,
                             look_ahead=yield_look_ahead(v, cfg.look_ahead, mpc.u_min, mpc.tau),
-                            memory=memory)
+                            memory=memory, follow_overtakers=cfg.follow_overtakers)
 
 
 def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.ndarray,
@@ -476,7 +482,7 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None
     coll = np.zeros(n, dtype=bool)
     front_s = s + scene.ego.rear_axle_to_front
     seen_before = SelectionMemory.empty(len(tracks))
-    contacts = ContactMonitor(scene, tracks, from_behind=seen_before.from_behind)
+    contacts = ContactMonitor(scene, tracks, from_behind=seen_before.from_behind, passed=seen_before.passed)
     for k, t in enumerate(grid):
         obs = obstacles_at(tracks, k, float(t), float(front_s[k]), float(v[k]), scene, cfg, mpc, seen_before)
         if obs:

@@ -123,14 +123,21 @@ class SelectionMemory:
     rear bumper has been ahead of the ego's front bumper; ``from_behind`` — it came from behind
     (in the corridor behind the front bumper, its centre behind the ego's, before ever being
     ahead): never followed; its contacts with the moving ego are ``active_rear`` while it moves
-    (:class:`~vlmmpc.sim.contacts.ContactMonitor`)."""
+    until ``passed`` — it came from behind and has since been wholly ahead of the front bumper
+    (an overtaker, or a follower that drove through the ego): a contact that begins after that
+    is classified by its geometry, like any other (:class:`~vlmmpc.sim.contacts.ContactMonitor`)."""
 
     was_ahead: np.ndarray
     from_behind: np.ndarray
+    passed: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.passed is None:
+            self.passed = np.zeros(len(self.from_behind), dtype=bool)
 
     @classmethod
     def empty(cls, n: int) -> "SelectionMemory":
-        return cls(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
+        return cls(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
 
 
 def yield_look_ahead(v: float, minimum: float, u_min: float, tau: float) -> float:
@@ -182,7 +189,8 @@ ObstacleTuple = tuple[str, str, float, float, float]
 
 def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, scene: Scene, *,
                            corridor_half_width: float, crossing_yield: bool, crossing_angle_deg: float,
-                           look_ahead: float, memory: SelectionMemory | None = None) -> list[ObstacleTuple]:
+                           look_ahead: float, memory: SelectionMemory | None = None,
+                           follow_overtakers: bool = False) -> list[ObstacleTuple]:
     """:func:`select_obstacles` as ``(id, kind, rear, v, gap)`` tuples (the closed loop's fast
     path: no objects built per step). Same selection, same order, same numbers."""
     out: list[ObstacleTuple] = []
@@ -197,19 +205,23 @@ def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, 
             if memory is None:
                 cand = ahead & vw.relevant[k]
             else:
-                was_ahead, from_behind = memory.was_ahead, memory.from_behind
+                was_ahead, from_behind, passed = memory.was_ahead, memory.from_behind, memory.passed
                 behind = vw.lane[k] & ~gt  # lane ⊆ seen: = lane & ~ahead
                 if behind.any():
                     # came from behind: in the lane behind the front bumper, never ahead, and its
                     # centre behind the ego's (a car level with the ego or ahead of its centre —
                     # a cut-in, a car already touching at the start — is not a follower)
                     from_behind |= behind & ~was_ahead & (s_k < front - 0.5 * g.length)
+                passed |= from_behind & ahead  # it came from behind and is now wholly ahead
+                # never followed (SPEC §2); with follow_overtakers, only until it has been ahead
+                unfollowed = from_behind & ~passed if follow_overtakers else from_behind
+                if behind.any():
                     # reached: its rear behind the front bumper, its front still ahead, and beside
                     # the ego's own body (a contact): stays an obstacle with a gap ≤ 0
-                    reached = behind & ~from_behind & (s_k + hp_k > front) & vw.body[k]
-                    cand = (ahead & vw.relevant[k] & ~from_behind) | reached
+                    reached = behind & ~unfollowed & (s_k + hp_k > front) & vw.body[k]
+                    cand = (ahead & vw.relevant[k] & ~unfollowed) | reached
                 else:
-                    cand = ahead & vw.relevant[k] & ~from_behind
+                    cand = ahead & vw.relevant[k] & ~unfollowed
                 was_ahead |= ahead
             idx = cand.nonzero()[0]
             if len(idx):
@@ -243,16 +255,20 @@ def stop_line_holds(sl, front: float) -> bool:
 
 def select_obstacles(tracks: SceneTracks, k: int, t: float, front: float, scene: Scene, *,
                      corridor_half_width: float, crossing_yield: bool, crossing_angle_deg: float,
-                     look_ahead: float, memory: SelectionMemory | None = None) -> list[ObstacleView]:
+                     look_ahead: float, memory: SelectionMemory | None = None,
+                     follow_overtakers: bool = False) -> list[ObstacleView]:
     """Every obstacle the ego must respect at grid index ``k`` (time ``t``, s), with the ego front
     bumper at ``front`` (m along the path); ``look_ahead`` (s) is the crossing-traffic horizon
     (see :func:`yield_look_ahead`). ``memory``: the run's :class:`SelectionMemory`, updated in
     place (without it every step is judged alone: objects behind the front bumper are never
     obstacles). Crossing points have ``gap > 0``; a road user the ego has reached, or a binding
-    stop line whose entry edge it has passed short of the overrun point, may have ``gap ≤ 0``."""
+    stop line whose entry edge it has passed short of the overrun point, may have ``gap ≤ 0``.
+    ``follow_overtakers``: an object that came from behind is followed once it has been wholly
+    ahead of the front bumper (``SimConfig.follow_overtakers``; SPEC §2: never, the default)."""
     return [ObstacleView(*o) for o in select_obstacle_tuples(
         tracks, k, t, front, scene, corridor_half_width=corridor_half_width, crossing_yield=crossing_yield,
-        crossing_angle_deg=crossing_angle_deg, look_ahead=look_ahead, memory=memory)]
+        crossing_angle_deg=crossing_angle_deg, look_ahead=look_ahead, memory=memory,
+        follow_overtakers=follow_overtakers)]
 
 
 _STEPS: dict[tuple[int, float], np.ndarray] = {}
