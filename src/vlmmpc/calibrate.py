@@ -384,7 +384,9 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
          "(scenes.tags_table) to use its fit" if not tagged else
          f"our fit's loss {r:.2f} > max_rmse {max_rmse} (the optimiser's best within "
          f"calibration.popsize/maxiter: a better θ may exist, or the closed loop cannot follow this log)"
-         if r > max_rmse else "no parameter identifiable from this scene" if not ident else "")
+         if r > max_rmse else "no parameter identifiable from this scene" if not ident else
+         "the fit's loss is not a number (NaN/inf: the closed loop or the log gave no finite error)"
+         if not np.isfinite(r) else "")
         for tagged, r, ident in zip(df["tagged"], df["rmse"], df["identified_any"])]
     return df
 
@@ -485,8 +487,8 @@ def unidentified_note(kept: pd.DataFrame, p: str, cal: CalibrationSection) -> st
     n = len(kept)
     col = f"sensitive_{p}"
     n_sens = int(kept[col].astype(bool).sum()) if col in kept else 0
-    text = (f"no kept scene identifies it: the mean of all {n} kept fits, in every cell (its rows of "
-            f"factor_tests.csv test these values too)")
+    text = (f"no kept scene identifies it: the mean of all {n} kept fits, in every cell (not tested: its "
+            f"rows of factor_tests.csv hold counts and means only)")
     if n_sens:
         what = "free driving" if p == "v_d" else "following a moving vehicle"
         text += (f"; the loss reacts to it on {n_sens} of them, but none has {cal.min_excitation_s:g} s of {what} "
@@ -523,13 +525,14 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
         if not (stats_df["kept"] & stats_df[col]).any() and stats_df["kept"].any():
             stats_df[col] = True
             unidentified.append(p)
-    tests = CS.factor_tests(stats_df)
+    tests = CS.factor_tests(stats_df, unidentified)  # arbitrary values: not tested, pooled everywhere
     tests.to_csv(out / "factor_tests.csv", index=False)
     dropped = [f"{r.scene_name}: {r.drop_reason}" for r in df.itertuples() if not r.kept]
     dataset = f"{cfg.scenes.source}:{cfg.scenes.resolved_dataroot()}:{cfg.scenes.version}"
     memory = CS.build_memory(stats_df, alpha=cfg.statistics.alpha, test=cfg.statistics.test, name=cfg.name,
                              source=f"vlmmpc build-memory (git {git_sha()})", dataset=dataset,
-                             config_hash=cfg.config_hash(), dropped=dropped)
+                             config_hash=cfg.config_hash(), dropped=dropped, untestable=unidentified,
+                             Q=cfg.calibration.Q)
     # the lower layer the fits hold for (a memory fitted with one gap cost is not the other's)
     memory.meta["fitted_with_mpc"] = {"gap_cost": cfg.mpc.gap_cost, "min_time_headway": cfg.mpc.min_time_headway,
                                       "soft_min_gap": cfg.mpc.soft_min_gap}
@@ -538,8 +541,10 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
                                                  for p in unidentified}
     mem_path = memory.save(memory_path or out / "memory.yaml")
     figs = out / "figures"
-    CS.plot_pvalue_heatmap(tests, figs / "fig4_pvalues.png", alpha=cfg.statistics.alpha)
-    CS.plot_cell_histograms(df, figs / "cell_histograms.png")
+    CS.plot_pvalue_heatmap(tests, figs / "fig4_pvalues.png", alpha=cfg.statistics.alpha, Q=cfg.calibration.Q)
+    # the scenes the tests and the memory use (an unidentified parameter pooled from every kept fit)
+    CS.plot_cell_histograms(stats_df, figs / "cell_histograms.png",
+                            merged=CS.merged_cells(stats_df, tests, cfg.statistics.alpha, cfg.statistics.test))
     comp = _write_authors_comparison(cfg, df, scenes, out)
     manifest = {"name": cfg.name, "config_hash": cfg.config_hash(), "config": json.loads(cfg.model_dump_json()),
                 "versions": versions(), "git_sha": git_sha(), "wall_s": round(time.perf_counter() - t0, 2),

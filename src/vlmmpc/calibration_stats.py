@@ -134,7 +134,10 @@ def _two_sample(x0: np.ndarray, x1: np.ndarray) -> tuple[float, float, float, fl
 
 # --------------------------------------------------------------------------- tests
 
-def factor_tests(df: pd.DataFrame) -> pd.DataFrame:
+UNIDENTIFIED_NOTE = "identified by no kept scene (any value fits as well): not tested, pooled over every cell"
+
+
+def factor_tests(df: pd.DataFrame, untestable: tuple[str, ...] | list[str] = ()) -> pd.DataFrame:
     """One row per (param, factor), params in :data:`PARAMS` order, factors in
     :data:`FACTORS` order.
 
@@ -145,7 +148,9 @@ def factor_tests(df: pd.DataFrame) -> pd.DataFrame:
     factor) and ``note`` (empty, or why a statistic is missing / special). Fewer than 2 usable
     scenes on a side → NaN statistics and a note such as ``"n < 2 without rain"``. Zero
     variance on both sides: equal constants → t = 0, p = 1 for both tests; different constants
-    → Welch t = ±inf, p = 0 (noted), Mann–Whitney computed as usual.
+    → Welch t = ±inf, p = 0 (noted), Mann–Whitney computed as usual. ``untestable``:
+    parameters no scene identifies (their fitted values are arbitrary): counts and means, but no
+    test — a chance p < α would split their pool by cell (:data:`UNIDENTIFIED_NOTE`).
     """
     rows = []
     for p in PARAMS:
@@ -163,7 +168,9 @@ def factor_tests(df: pd.DataFrame) -> pd.DataFrame:
             }
             short = [f"n < 2 {side} {f}" for side, x in (("without", x0), ("with", x1))
                      if len(x) < 2]
-            if short:
+            if p in untestable:
+                row["note"] = UNIDENTIFIED_NOTE
+            elif short:
                 row["note"] = "; ".join(short)
             else:
                 (row["welch_t"], row["welch_p"], row["mwu_u"], row["mwu_p"],
@@ -280,7 +287,8 @@ def _yaml_float(x: Any) -> float | None:
 
 def build_memory(df: pd.DataFrame, *, alpha: float = 0.05, test: str = "welch", name: str,
                  source: str, dataset: str, config_hash: str,
-                 dropped: list[str]) -> ReferenceMemory:
+                 dropped: list[str], untestable: tuple[str, ...] | list[str] = (),
+                 Q: float = 1.0) -> ReferenceMemory:
     """The reference memory of a calibration table (SPEC §6).
 
     Cells whose θ̄ exists for every parameter get ``DrivingParams(N, Q=1, R, Q_h, v_d, h_d)``
@@ -293,10 +301,11 @@ def build_memory(df: pd.DataFrame, *, alpha: float = 0.05, test: str = "welch", 
     ``empty_cells`` (readable names, as :meth:`ReferenceMemory.lookup` prints them),
     ``empty_cell_missing`` (name → parameters without a usable scene) and ``dropped_scenes``.
     Empty cells are omitted, so ``lookup`` on them raises ``KeyError``. Everything is plain
-    Python, so ``save()`` / ``load()`` round-trips.
+    Python, so ``save()`` / ``load()`` round-trips. ``untestable``: see :func:`factor_tests`
+    (pooled over every cell). ``Q``: the fixed speed weight the fits used (SPEC §6: 1).
     """
     _check_test(test)
-    tests = factor_tests(df)
+    tests = factor_tests(df, untestable)
     merged = merged_cells(df, tests, alpha, test)
     cells: dict[Cell, DrivingParams] = {}
     extra: dict[Cell, dict] = {}
@@ -304,7 +313,7 @@ def build_memory(df: pd.DataFrame, *, alpha: float = 0.05, test: str = "welch", 
         if cell in merged["missing"]:
             continue
         per = merged["cells"][cell]
-        th = DrivingParams(N=int(per["N"]["value"]), Q=1.0, R=float(per["R"]["value"]),
+        th = DrivingParams(N=int(per["N"]["value"]), Q=float(Q), R=float(per["R"]["value"]),
                            Q_h=float(per["Q_h"]["value"]), v_d=float(per["v_d"]["value"]),
                            h_d=float(per["h_d"]["value"]))
         cells[cell] = th.validated()
@@ -353,7 +362,7 @@ def _fmt_p(p: float) -> str:
     return f"{p:.1e}" if p < 1e-3 else f"{p:.3f}"
 
 
-def plot_pvalue_heatmap(tests: pd.DataFrame, path: str | Path, *, alpha: float = 0.05) -> Path:
+def plot_pvalue_heatmap(tests: pd.DataFrame, path: str | Path, *, alpha: float = 0.05, Q: float = 1.0) -> Path:
     """Paper Fig. 4: p-values of each parameter (rows; Q greyed, "fixed at 1") against each
     factor (columns), Welch t | Mann–Whitney U side by side. Colour is log10 p (small p dark),
     each cell shows p and asterisks (* < α, ** < α/5, *** < α/50); a missing p is hatched grey
@@ -395,7 +404,7 @@ def plot_pvalue_heatmap(tests: pd.DataFrame, path: str | Path, *, alpha: float =
                         color="white" if lum < 0.5 else "black",
                         fontweight="bold" if pv < alpha else "normal")
             if p == "Q":
-                ax.text(len(FACTORS) / 2, i + 0.5, "fixed at 1 (not tested)", ha="center",
+                ax.text(len(FACTORS) / 2, i + 0.5, f"fixed at {Q:g} (not tested)", ha="center",
                         va="center", fontsize=9.5, color="0.35", style="italic")
         ax.set_xlim(0, len(FACTORS))
         ax.set_ylim(len(rows), 0)

@@ -635,8 +635,11 @@ def build_memory_cmd(
     Console(width=None if sys.stdout.isatty() else 150).print(table)
     for d in res["dropped"]:
         console.print(f"[yellow]dropped[/] {d}", highlight=False, soft_wrap=True)
+    missing = mem.meta.get("empty_cell_missing", {})
     for e in mem.meta.get("empty_cells", []):
-        console.print(f"[yellow]empty cell[/] {e} (no usable scene; not in the memory)", highlight=False, soft_wrap=True)
+        params = missing.get(e) or []
+        why = (f"no usable scene for {', '.join(params)} in its merged pool" if params else "no usable scene")
+        console.print(f"[yellow]empty cell[/] {e} ({why}; not in the memory)", highlight=False, soft_wrap=True)
     borrowed = [" ".join(str(int(c)) for c in cell) for cell in sorted(mem.cells)
                 if not mem.extra.get(cell, {}).get("n_scenes")]
     if borrowed:

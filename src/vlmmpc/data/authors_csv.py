@@ -165,7 +165,29 @@ def _ego_rows(df: pd.DataFrame, csv: Path) -> pd.DataFrame:
         ts = ego.loc[dup, "timestamp"].tolist()
         raise AuthorsSceneError(f"{csv}: duplicate ego timestamps {ts[:10]}; each keyframe must "
                                 f"have one ego row")
+    _check_seconds(ego["timestamp"].to_numpy(dtype=float), csv)
     return ego
+
+
+#: the spacing of the ego keyframes (s) a scene in seconds can have: nuScenes keyframes are
+#: ≈ 0.5 s apart; a median outside this range is another unit
+KEYFRAME_SPACING_S = (0.05, 5.0)
+
+
+def _check_seconds(ts: np.ndarray, csv: Path) -> None:
+    """The ego ``timestamp`` column must be in seconds (the authors' scripts divide nuScenes' µs
+    by 1e6): in µs the times overflowed to one value (duration 0) and the run failed far away; in
+    ms or relative µs every speed came out 1000× too small, PET 1000× too large, silently."""
+    if len(ts) < 2:
+        return
+    step = float(np.median(np.diff(np.sort(ts))))
+    lo, hi = KEYFRAME_SPACING_S
+    if not (lo <= step <= hi) or float(np.max(np.abs(ts))) > 1e11:
+        unit = "µs" if step > 1e4 else "ms" if step > 50 else "another unit"
+        raise AuthorsSceneError(
+            f"{csv}: the ego rows' timestamp column is not in seconds: its keyframes are a median "
+            f"{step:g} apart (≈ 0.5 s expected for nuScenes keyframes; this looks like {unit}) — "
+            f"write timestamp in seconds (nuScenes µs / 1e6), as the authors' scripts do")
 
 
 def _timestamps_us(ts: np.ndarray) -> np.ndarray:
@@ -289,6 +311,13 @@ def load_authors_dir(root: str | Path, *, tags_table: str | Path | None = None,
         raise DatasetNotFoundError(f"{root} holds no authors' scene folder (a folder with "
                                    f"{CSV_NAME}) — point scenes.dataroot at "
                                    f"shared/data/authors-example-scenes or one scene in it")
+    if folders != [root]:  # sub-folders that look like scenes but lack the trajectory file
+        lacking = sorted(p.name for p in root.iterdir() if p.is_dir() and not (p / CSV_NAME).is_file()
+                         and (any((p / n).exists() for n in ("vehs_trj.csv", "best_MPC_parameter.csv", "cam_front"))))
+        if lacking and not names or any(n in lacking for n in names):
+            shown = [n for n in lacking if not names or n in names]
+            warnings.warn(f"authors' scene folder(s) {', '.join(shown[:5])}{' …' if len(shown) > 5 else ''} under "
+                          f"{root} have no {CSV_NAME} (the trajectories the loader reads): not loaded", stacklevel=2)
     if tags_table is not None:
         table_path: Path | None = Path(tags_table)
     else:
@@ -314,6 +343,10 @@ def load_authors_dir(root: str | Path, *, tags_table: str | Path | None = None,
         if notes:
             scene = dataclasses.replace(scene, data_notes=tuple(notes) + scene.data_notes)
         out.append(scene)
+    unmatched = sorted(set(table) - {f.name for f in folders})
+    if unmatched and not names:
+        warnings.warn(f"the tags table {table_path} lists scene(s) {', '.join(unmatched[:5])}"
+                      f"{' …' if len(unmatched) > 5 else ''} that are no scene folder under {root}", stacklevel=2)
     return out
 
 
