@@ -177,6 +177,8 @@ def test_terminal_summary_agrees_with_metrics_csv(mpc_run):
     """The end-of-run table carries the safety numbers of metrics.csv per controller: at-fault
     collisions, contacts not at fault, red lights / crossings run (a min PET of 0 reads with the
     contact it comes from)."""
+    from vlmmpc.tables import format_cell  # "< 0.01" for scene-0103's 0.0008 s near miss
+
     out, res = mpc_run
     df = pd.read_csv(out / "metrics.csv")
     assert "other contacts" in res.stdout and "overruns" in res.stdout and "not at fault" in res.stdout
@@ -189,7 +191,7 @@ def test_terminal_summary_agrees_with_metrics_csv(mpc_run):
     for ctl, g in df.groupby("controller"):
         c = rows[ctl]
         assert int(c[1]) == len(g)
-        assert c[2] == f"{g.min_pet.min():.2f}" and c[3] == f"{g.rms_acc.mean():.3f}"
+        assert c[2] == format_cell(g.min_pet.min(), ".2f") and c[3] == format_cell(g.rms_acc.mean(), ".3f")
         assert int(c[4]) == int(g.collision.sum())
         assert int(c[5]) == int(g.contacts_not_at_fault.sum())
         assert c[6] == f"{int(g.stop_line_overrun.sum())} / {int(g.crossing_overrun.sum())}"

@@ -181,3 +181,34 @@ def test_workers_take_the_scene_tags_directly_once_clip_fell_back():
     assert w.environment.kind == "scene_tags" and cfg.environment.kind == "clip"
     assert E._worker_config(cfg, SimpleNamespace(env_encoder=E._SharedEncoder(SceneTagsEncoder()))) is cfg
     assert E._worker_config(cfg, None) is cfg
+
+
+@pytest.mark.parametrize("images,send", [(False, True), (True, False), (True, True)])
+def test_the_report_says_when_no_camera_frame_reached_the_model(synth_root, tmp_path, monkeypatch, images, send):
+    """SPEC §4: a run that does not send the image (a text-only model, or vlm.send_image: false)
+    says so. The report never did (Fig. 8 was "image-input controllers" over 192 calls of a
+    text-only SmolLM2 without a frame), and calls.csv's image_note was empty for both causes."""
+    monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([GOOD], cycle=True, supports_images=images))
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+                              "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
+                              "--set", "environment.kind=scene_tags", "--set", f"controllers=[{{name: vlm_mpc, vlm: {{send_image: {str(send).lower()}}}}}]"])
+    assert res.exit_code == 0, res.output
+    calls = pd.read_csv(tmp_path / "calls.csv", keep_default_na=False)
+    report = (tmp_path / "report.md").read_text()
+    line = [ln for ln in report.splitlines() if "no camera frame reached the model" in ln]
+    if images and send:
+        assert calls.image_sent.astype(str).eq("True").all() and not line
+        assert "(no frame was sent in this run)" not in report
+        return
+    why = "vlm.send_image: false" if not send else "scripted-model takes no image"
+    assert (calls.image_note == why if not send else calls.image_note.str.startswith(why)).all()
+    assert line == [f"> **`vlm_mpc`: no camera frame reached the model in 4 of 4 calls** ({calls.image_note.iloc[0]}) "
+                    "— those answers come from the prompt's text alone (E_t, S_t, the memory), not from the image"]
+    assert "Fig. 8 — response times, image-input controllers (no frame was sent in this run)" in report
+
+
+def test_influence_shares_are_never_rounded_to_0_or_100_percent():
+    from vlmmpc.influence import _pct
+
+    assert [_pct(x) for x in (0.0, 1 / 320, 0.004, 0.5, 0.994, 0.997, 1.0)] == [
+        "0 %", "< 1 %", "< 1 %", "50 %", "99 %", "> 99 %", "100 %"]

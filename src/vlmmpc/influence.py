@@ -272,7 +272,15 @@ def influence_table(out: Path, *, answers: pd.DataFrame | None = None, closed: p
 
 
 def _pct(x: float) -> str:
-    return "n/a" if not np.isfinite(x) else f"{100 * x:.0f} %"
+    """A share as a whole percentage, but never 0 % or 100 % for one that is not exactly that
+    (1 answer of 320 is "< 1 %", not "0 %")."""
+    if not np.isfinite(x):
+        return "n/a"
+    if 0 < x < 0.005:
+        return "< 1 %"
+    if 0.995 <= x < 1:
+        return "> 99 %"
+    return f"{100 * x:.0f} %"
 
 
 def headline_of(tab: pd.DataFrame, base: str | None) -> list[str]:

@@ -104,8 +104,10 @@ class _PolicyBase:
 
     def _image(self, ctx: UpperLayerContext) -> tuple[str | None, str]:
         """(image to attach or None, note)."""
-        if not self.send_image or not getattr(self.client, "supports_images", False):
-            return None, ""
+        if not self.send_image:
+            return None, "vlm.send_image: false"
+        if not getattr(self.client, "supports_images", False):
+            return None, f"{self.client.model or self.client.name} takes no image (a text-only model)"
         if ctx.image is None:
             return None, "no camera frame"
         if not Path(ctx.image).is_file():

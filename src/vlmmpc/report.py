@@ -598,6 +598,23 @@ def split_ablations(order: list[str], kinds: dict[str, str]) -> tuple[list[str],
 TEXT_ONLY = ("llm_mpc", "llm_to_action")
 
 
+def _frames_not_sent(calls) -> dict[str, tuple[int, int, str]]:
+    """Per image-input controller whose calls went out without the camera frame in some calls:
+    (calls without it, calls made, the reasons recorded in ``image_note``). SPEC §4: a run that
+    does not send the image (``vlm.send_image: false``, a text-only model) says so."""
+    if "image_sent" not in calls:
+        return {}
+    made = _made(calls)
+    out = {}
+    for ctl, g in made.groupby(made["controller"].astype(str), sort=False):
+        sent = g["image_sent"].astype(str).str.strip().str.lower().isin(["true", "1", "1.0"])
+        if (~sent).any():
+            notes = g.loc[~sent, "image_note"].fillna("").astype(str) if "image_note" in g else []
+            why = "; ".join(dict.fromkeys(n for n in notes if n and n != "nan"))
+            out[ctl] = (int((~sent).sum()), int(len(g)), why)
+    return out
+
+
 def upper_layer_section(out: Path, main: list[str], ablation: list[str], *, manifest: dict,
                         paper: dict) -> list[str]:
     """Report lines for the upper layer: TABLE 6 (completion and response time per controller
@@ -652,8 +669,16 @@ def upper_layer_section(out: Path, main: list[str], ablation: list[str], *, mani
             lines += [T.to_markdown(pt, title=f"### TABLE {pub[5]} as published (paper)"), ""]
     kinds = controller_kinds(manifest)
     text_only = calls["controller"].map(lambda c: kinds.get(c, c) in TEXT_ONLY).astype(bool)
-    for sub, stem, title in ((calls[~text_only], "fig8_response_time_vlm",
-                              "Fig. 8 — response times, image-input controllers"),
+    blind = _frames_not_sent(calls[~text_only])
+    lines[2:2] = [x for ctl, (n_not, n, why) in blind.items() for x in (
+        f"> **`{ctl}`: no camera frame reached the model in {n_not} of {n} calls**"
+        f"{f' ({why})' if why else ''} — those answers come from the prompt's text alone "
+        f"(E_t, S_t, the memory), not from the image", "")]
+    fig8 = "Fig. 8 — response times, image-input controllers"
+    if blind and all(n_not == n for n_not, n, _ in blind.values()) and set(blind) == set(
+            calls.loc[~text_only, "controller"].astype(str)):
+        fig8 += " (no frame was sent in this run)"
+    for sub, stem, title in ((calls[~text_only], "fig8_response_time_vlm", fig8),
                              (calls[text_only], "fig9_response_time_llm",
                               "Fig. 9 — response times, text-only controllers")):
         if len(sub):
