@@ -18,7 +18,7 @@ scenes:
     corridor_half_width: 1.5   # m; an object is in the corridor when |d| - w/2 is below it
     stop_speed: 0.5            # m/s; the logged ego counts as stopped below it
     queue_distance: 25.0       # m; a stop this far before a stop line counts as a stop for it
-    overshoot: 1.5             # m; tolerance past the stop line's entry edge
+    overshoot: 1.5             # m; tolerance past the stop line polygon's exit edge
     track_speed_window: 1.6    # s; local fit giving an object's own along-path speed
     ego_speed_window: 2.5      # s; Savitzky-Golay window when there is no CAN bus
   ego: {length: 4.8, rear_axle_to_front: 3.8, width: 1.9}

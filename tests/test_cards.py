@@ -120,6 +120,12 @@ def test_report_scenes_option_keeps_the_worst_and_flagged(card_run, tmp_path):
     assert res.exit_code == 0, res.output
     assert len(list((run / "cards").glob("*.png"))) == 6
     assert runner.invoke(app, ["report", str(run), "--scenes", "many"]).exit_code == 2
+    # back to the flagged scene only: the other scene's cards of the run before are removed (they
+    # stayed on disk, beside a report that no longer showed them)
+    res = runner.invoke(app, ["report", str(run), "--scenes", "0"])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (run / "cards").glob("*.png")) == [f"scene-0553__{c}.png" for c in
+                                                                       sorted(CONTROLLERS)]
 
 
 CHECK = """<script>

@@ -725,6 +725,12 @@ def write_cards(out: Path, df: "pd.DataFrame", controllers: list[str], scenes: "
             cs.note += (f"; {kept} card{'s' if kept != 1 else ''} drawn with the scenes before (newer than "
                         f"their results) kept as they were, {len(jobs)} drawn from the run's files")
         warnings.warn(f"scene cards: {cs.note}", stacklevel=2)  # the CLI prints it (run and report)
+    # the folder holds this report's cards only (a `report --scenes 5` after 12 left 7 old ones)
+    current = {Path(p).name for p in cs.cards.values()}
+    if card_dir.is_dir():
+        for old in card_dir.glob("*.png"):
+            if old.name not in current:
+                old.unlink(missing_ok=True)
     return cs
 
 

@@ -185,7 +185,7 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log more.
 
 @app.command()
 def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Dataset root to write."),
-          scenes: int = typer.Option(16, "--scenes", min=1, help="Number of scenes (16 = the default set; up to ~860)."),
+          scenes: int = typer.Option(16, "--scenes", min=1, help="Number of scenes (16 = the default set; up to about 900 with the default mix: a larger N is refused saying where the maps filled up)."),
           seed: int = typer.Option(0, "--seed", help="Seed: same seed, byte-identical output."),
           version: str = typer.Option("v1.0-mini", "--version", help="Table folder name."),
           noise: float = typer.Option(1.0, "--noise", min=0.0, help="Driver/annotation noise scale (0 = none)."),

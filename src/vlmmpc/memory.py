@@ -63,7 +63,7 @@ class ReferenceMemory:
                               f"(e.g. {path / 'memory.yaml'}, what `vlmmpc build-memory` writes)")
         if not path.is_file():
             raise ConfigError(f"memory file {path} does not exist — set `memory:` to an existing memory "
-                              f"YAML (a relative path is read from the config file's folder), leave it "
+                              f"YAML (a relative path in a config file is read from its folder, one given with --set from the current directory), leave it "
                               f"unset for the paper's TABLE 2, or write one with `vlmmpc build-memory`")
         try:
             raw = yaml.safe_load(path.read_text())
