@@ -191,9 +191,11 @@ def test_the_report_says_when_no_camera_frame_reached_the_model(synth_root, tmp_
     monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([GOOD], cycle=True, supports_images=images))
     res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
                               "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
-                              "--set", "environment.kind=scene_tags", "--set", f"controllers=[{{name: vlm_mpc, vlm: {{send_image: {str(send).lower()}}}}}]"])
+                              "--set", "environment.kind=scene_tags", "--set", f"controllers=[{{name: vlm_mpc, vlm: {{send_image: {str(send).lower()}}}}}, {{name: llm_mpc}}]"])
     assert res.exit_code == 0, res.output
     calls = pd.read_csv(tmp_path / "calls.csv", keep_default_na=False)
+    assert (calls[calls.controller == "llm_mpc"].image_note == "").all()  # text-only by design: no reason to give
+    calls = calls[calls.controller == "vlm_mpc"]
     report = (tmp_path / "report.md").read_text()
     line = [ln for ln in report.splitlines() if "no camera frame reached the model" in ln]
     if images and send:

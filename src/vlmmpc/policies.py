@@ -104,8 +104,8 @@ class _PolicyBase:
 
     def _image(self, ctx: UpperLayerContext) -> tuple[str | None, str]:
         """(image to attach or None, note)."""
-        if not self.send_image:
-            return None, "vlm.send_image: false"
+        if not self.send_image:  # a text-only controller by design (llm_mpc) records no reason
+            return None, "" if getattr(self, "text_only", False) else "vlm.send_image: false"
         if not getattr(self.client, "supports_images", False):
             return None, f"{self.client.model or self.client.name} takes no image (a text-only model)"
         if ctx.image is None:
@@ -217,6 +217,8 @@ class LLMMPCPolicy(VLMMPCPolicy):
     """``llm_mpc`` (SPEC §5): text only (no image), memory yes, θ set once at t = 0
     (``update_interval=None``). ``env_encoder`` is None by default: a text-only model has no
     camera; pass one to give it the CLIP description."""
+
+    text_only = True
 
     def __init__(self, client: VLMClient, generator: PromptGenerator, memory: ReferenceMemory | None = None, *,
                  env_encoder: EnvironmentEncoderLike | None = None, memory_key: MemoryKey = "ground_truth",
