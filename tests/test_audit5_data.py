@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from test_audit_loader_quirks import T, W  # the edited-copy helpers of the earlier loader audit
+from test_audit_loader_quirks import copy as copy_as
 from vlmmpc.data.errors import TableError
 from vlmmpc.data.nuscenes import lane_extension, load_scenes
 from vlmmpc.data.synthetic import generate
@@ -33,17 +35,7 @@ def src(tmp_path_factory) -> Path:
 
 
 def copy(src: Path, tmp_path: Path) -> Path:
-    dst = tmp_path / "ds"
-    shutil.copytree(src, dst)
-    return dst
-
-
-def T(root: Path, name: str) -> list:
-    return json.loads((root / V / f"{name}.json").read_text())
-
-
-def W(root: Path, name: str, rows) -> None:
-    (root / V / f"{name}.json").write_text(json.dumps(rows))
+    return copy_as(src, tmp_path, "ds")
 
 
 def load(root: Path, **kw):
