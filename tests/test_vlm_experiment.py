@@ -214,3 +214,17 @@ def test_influence_shares_are_never_rounded_to_0_or_100_percent():
 
     assert [_pct(x) for x in (0.0, 1 / 320, 0.004, 0.5, 0.994, 0.997, 1.0)] == [
         "0 %", "< 1 %", "< 1 %", "50 %", "99 %", "> 99 %", "100 %"]
+
+
+def test_a_partly_failed_llm_to_action_keeps_its_plan_not_a_theta(tmp_path):
+    """The report said "the θ in force was kept" for LLM-to-Action, which has no θ: the plan in
+    force is followed on (the MPC with θ̄ before the first valid plan)."""
+    from vlmmpc.report import headline_lines
+
+    df = pd.DataFrame([{"controller": c, "scene_name": "s", "n_calls": 4, "calls_valid": 2,
+                        "calls_transport_error": 0} for c in ("llm_to_action", "vlm_mpc")])
+    manifest = {"config": {"controllers": [{"name": "llm_to_action"}, {"name": "vlm_mpc"}]}}
+    lines = {ln.split("`")[1]: ln for ln in headline_lines(df, tmp_path, manifest) if "calls failed" in ln}
+    assert "2 of 4 upper-layer calls failed" in lines["llm_to_action"]
+    assert "the plan in force was followed on" in lines["llm_to_action"] and "θ in force" not in lines["llm_to_action"]
+    assert "the θ in force was kept for them" in lines["vlm_mpc"]

@@ -331,8 +331,11 @@ def headline_lines(df, out: Path, manifest: dict) -> list[str]:
                          f"{f['n_calls']}, {f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}): its results equal the "
                          f"fallback's (the memory θ̄ with the MPC) and say nothing about the model.**{err}")
         else:
+            plan = controller_kinds(manifest).get(f["controller"], f["controller"]) == "llm_to_action"
+            kept = ("the plan in force was followed on (the MPC with the memory θ̄ before the first valid plan)"
+                    if plan else "the θ in force was kept for them")
             lines.append(f"> `{f['controller']}`: {f['n_failed']} of {f['n_calls']} upper-layer calls failed "
-                         f"({f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}); the θ in force was kept for them.{err}")
+                         f"({f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}); {kept}.{err}")
     uses_images = any(k in IMAGE_CONTROLLERS for k in controller_kinds(manifest).values())
     noted = [(sc.get("name", "?"), n) for sc in manifest.get("scenes") or []
              for n in relevant_notes(sc.get("notes") or [], uses_images=uses_images)]
