@@ -525,7 +525,8 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         raise SceneDataError(f"{name}: sample.json timestamps do not increase along the sample chain (keyframe "
                              f"{back[0]}: {stamps[back[0]]} after {stamps[back[0] - 1]} µs) — the chain's prev/next "
                              f"links or the timestamps are wrong")
-    ts, ex, ey, eyaw, images = [], [], [], [], []
+    ts = stamps  # checked above, read once
+    ex, ey, eyaw, images = [], [], [], []
     tracks: dict[str, dict] = {}
     unknown_cats: dict[str, int] = {}  # category name -> annotations left out
     twice: dict[str, str] = {}  # instance token -> the first sample that holds two of its annotations
@@ -539,7 +540,6 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         sd = db.get("sample_data", data["LIDAR_TOP"], db.ref("sample", s, "data.LIDAR_TOP"))
         pose = db.get("ego_pose", db.field("sample_data", sd, "ego_pose_token", str),
                       db.ref("sample_data", sd, "ego_pose_token"))
-        ts.append(db.field("sample", s, "timestamp", int))
         px, py, _ = db.numbers("ego_pose", pose, "translation", 3)
         ex.append(px)
         ey.append(py)
