@@ -228,3 +228,24 @@ def test_a_partly_failed_llm_to_action_keeps_its_plan_not_a_theta(tmp_path):
     assert "2 of 4 upper-layer calls failed" in lines["llm_to_action"]
     assert "the plan in force was followed on" in lines["llm_to_action"] and "θ in force" not in lines["llm_to_action"]
     assert "the θ in force was kept for them" in lines["vlm_mpc"]
+
+
+def test_the_terminal_warning_of_a_partly_failed_llm_to_action_names_its_plan(tmp_path, monkeypatch):
+    """The end-of-run terminal warning said "the θ in force was kept" for LLM-to-Action too
+    (the report's headline had been mended): both now say what stays in force by controller kind."""
+    from types import SimpleNamespace
+
+    from rich.console import Console
+
+    from vlmmpc import cli
+    from vlmmpc.experiment import ControllerSpec
+
+    rec = Console(record=True, width=400)
+    monkeypatch.setattr(cli, "console", rec)
+    df = pd.DataFrame([{"controller": c, "scene_name": "s", "n_calls": 4, "calls_valid": 2,
+                        "calls_transport_error": 0} for c in ("l2a", "vlm_mpc")])
+    cfg = SimpleNamespace(controllers=[ControllerSpec(name="llm_to_action", label="l2a"), ControllerSpec(name="vlm_mpc")])
+    assert cli._end_of_run_warnings(df, tmp_path, [], cfg) == []
+    lines = {ln.split(":")[1].strip(): ln for ln in rec.export_text().splitlines() if "calls failed" in ln}
+    assert "the plan in force was followed on" in lines["l2a"] and "θ in force" not in lines["l2a"]
+    assert "the θ in force was kept for them" in lines["vlm_mpc"]

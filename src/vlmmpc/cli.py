@@ -391,8 +391,10 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
     """Say loudly which controllers' upper layer failed (every call: their results equal the
     fallback's) and which scenes have data problems; returns the controllers whose every call
     failed."""
-    from vlmmpc.report import IMAGE_CONTROLLERS, busy_slots, relevant_notes, scene_notes, upper_layer_failures
+    from vlmmpc.report import (IMAGE_CONTROLLERS, busy_slots, failed_calls_consequence, relevant_notes, scene_notes,
+                               upper_layer_failures)
 
+    kinds = {c.label or c.name: c.name for c in cfg.controllers}
     all_failed = []
     for f in upper_layer_failures(df, out_dir):
         err = f" First error: {f['error'][:300]}" if f["error"] else ""
@@ -404,7 +406,8 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
                           highlight=False, soft_wrap=True)
         else:
             console.print(f"[yellow]warning:[/] {f['controller']}: {f['n_failed']} of {f['n_calls']} upper-layer "
-                          f"calls failed ({f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}); the θ in force was kept.{err}",
+                          f"calls failed ({f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}); "
+                          f"{failed_calls_consequence(kinds.get(f['controller'], f['controller']))}.{err}",
                           highlight=False, soft_wrap=True)
     for ctl, (n, slots) in busy_slots(df).items():
         console.print(f"[yellow]warning:[/] {ctl}: {n} of {slots} upper-layer slots skipped because the model was "

@@ -319,6 +319,14 @@ def _short(text: str, limit: int = 200) -> str:
     return text if len(text) <= limit else text[:limit - 1] + "…"
 
 
+def failed_calls_consequence(kind: str) -> str:
+    """What a failed upper-layer call leaves in force, by controller kind (the report's headline
+    and the terminal's end-of-run warning say the same)."""
+    if kind == "llm_to_action":
+        return "the plan in force was followed on (the MPC with the memory θ̄ before the first valid plan)"
+    return "the θ in force was kept for them"
+
+
 def headline_lines(df, out: Path, manifest: dict) -> list[str]:
     """The report's first lines: controllers whose every upper-layer call failed (their results
     are the fallback's, not the model's), partial failures, and scenes with data problems
@@ -331,9 +339,7 @@ def headline_lines(df, out: Path, manifest: dict) -> list[str]:
                          f"{f['n_calls']}, {f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}): its results equal the "
                          f"fallback's (the memory θ̄ with the MPC) and say nothing about the model.**{err}")
         else:
-            plan = controller_kinds(manifest).get(f["controller"], f["controller"]) == "llm_to_action"
-            kept = ("the plan in force was followed on (the MPC with the memory θ̄ before the first valid plan)"
-                    if plan else "the θ in force was kept for them")
+            kept = failed_calls_consequence(controller_kinds(manifest).get(f["controller"], f["controller"]))
             lines.append(f"> `{f['controller']}`: {f['n_failed']} of {f['n_calls']} upper-layer calls failed "
                          f"({f['n_transport']} transport error{'' if f['n_transport'] == 1 else 's'}); {kept}.{err}")
     uses_images = any(k in IMAGE_CONTROLLERS for k in controller_kinds(manifest).values())
