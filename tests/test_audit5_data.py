@@ -214,11 +214,11 @@ def test_a_can_bus_file_edited_in_place_is_read_again(src, tmp_path):
     assert by[LEAD].speed_source == "can_bus"
     p = root / "can_bus" / f"{LEAD}_vehicle_monitor.json"
     msgs = json.loads(p.read_text())
-    for m in msgs:
-        m["vehicle_speed"] *= 0.5
+    for m in msgs:  # 0.9×: a speed 0.5× the poses' is refused as another unit (test_audit6_datasets)
+        m["vehicle_speed"] *= 0.9
     p.write_text(json.dumps(msgs))
     by, _, _ = load(root, use_cache=True, cache_dir=cache)
-    np.testing.assert_allclose(by[LEAD].ego_v, 0.5 * v0, rtol=0.02, atol=0.02)
+    np.testing.assert_allclose(by[LEAD].ego_v, 0.9 * v0, rtol=0.02, atol=0.02)
 
 
 # --- the lane beyond the last pose -------------------------------------------------------------------

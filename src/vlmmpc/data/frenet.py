@@ -121,7 +121,9 @@ def local_poly_derivatives(t: np.ndarray, z: np.ndarray, *, window: float = 2.5,
     """Savitzky–Golay fit for non-uniform samples: value, first and second derivative.
 
     At each sample a polynomial of ``order`` is least-squares fitted to the samples within
-    ``±window/2`` s (at least ``order + 2`` nearest ones), and evaluated there. ``t`` in s,
+    ``±window/2`` s, and evaluated there. Where the window holds fewer than ``order + 2`` (sparse
+    samples; at an end), it takes the ``(order + 2) // 2`` nearest on each side (more on one side at
+    an end) — unless it already holds ``order + 1`` around the sample on both sides. ``t`` in s,
     ``z`` any quantity; returns three arrays of the shape of ``t``.
     """
     t = np.asarray(t, dtype=float)
@@ -136,8 +138,16 @@ def local_poly_derivatives(t: np.ndarray, z: np.ndarray, *, window: float = 2.5,
     need = min(n, order + 2)
     for i in range(n):
         idx = np.flatnonzero(np.abs(t - t[i]) <= window / 2)
-        if len(idx) < need:
-            idx = np.argsort(np.abs(t - t[i]))[:need]
+        both_sides = len(idx) > order and t[idx[0]] < t[i] < t[idx[-1]]
+        if len(idx) < need and not both_sides:
+            # sparse samples (1 Hz keyframes): as many neighbours on each side as the data allow, not
+            # the `need` nearest (a tie broken to one side skewed the fit: a sine's a 31 % off)
+            left, right = np.flatnonzero(t < t[i])[::-1], np.flatnonzero(t > t[i])
+            per_side = need // 2
+            n_left = min(len(left), max(per_side, need - 1 - len(right)))
+            n_right = min(len(right), max(per_side, need - 1 - n_left))
+            near = np.argsort(np.abs(t - t[i]))  # nearest first, as before (same sums where the same set)
+            idx = near[np.isin(near, np.concatenate([left[:n_left], [i], right[:n_right]]))]
         tau = t[idx] - t[i]
         coef = np.polynomial.polynomial.polyfit(tau, z[idx], order)
         val[i] = coef[0]

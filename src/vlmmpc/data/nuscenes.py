@@ -52,6 +52,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from vlmmpc.data.authors_csv import UNTAGGED_NOTE
 from vlmmpc.data.cache import SceneCache, dataset_key, default_cache_dir
 from vlmmpc.data.errors import DatasetNotFoundError, SceneDataError, TableError
 from vlmmpc.data.frenet import PathError
@@ -74,10 +75,20 @@ FLAT_CATEGORIES = {**{n: f"vehicle.{n}" for n in ("car", "truck", "bus", "motorc
 #: categories that are no road user to follow or yield to (nuScenes' other classes, Lyft's animal)
 NON_ROAD_USER_PREFIXES = ("movable_object.", "static_object.", "animal", "flat.", "static.", "noise")
 
-LOADER_VERSION = 4  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
+#: an object whose annotated box length or width varies more than this over its track (m) is noted
+SIZE_SPREAD = 0.5
+#: plausible median keyframe spacing, s (nuScenes 0.5; converted sets 0.05–1): outside it the
+#: timestamps are not µs (ms give 0.0005 s, ns 500 s — speeds 1000× off without a word; ns of
+#: 20 Hz keyframes 50 s)
+KEYFRAME_SPACING = (0.01, 30.0)
+
+LOADER_VERSION = 5  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
 #   3: CAN-bus speed only where vehicle_monitor covers the keyframe; a broken annotation drops its object;
 #   4: the chain ends at the scene's last sample, flat category names, two boxes of one instance dropped,
-#      the straightest lane past the last pose, a reversing ego noted
+#      the straightest lane past the last pose, a reversing ego noted;
+#   5: an object's box is its median annotated size (was the first); keyframe times in ms/ns refused;
+#      an empty description makes the scene untagged; a CAN-bus speed in another unit is not used; the
+#      Savitzky–Golay fit of sparse (1 Hz) keyframes takes neighbours on both sides
 
 
 def object_category(name: str) -> str | None:
@@ -525,6 +536,13 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         raise SceneDataError(f"{name}: sample.json timestamps do not increase along the sample chain (keyframe "
                              f"{back[0]}: {stamps[back[0]]} after {stamps[back[0] - 1]} µs) — the chain's prev/next "
                              f"links or the timestamps are wrong")
+    spacing = float(np.median(np.diff(stamps))) / 1e6 if len(stamps) > 1 else 0.5
+    if not KEYFRAME_SPACING[0] <= spacing <= KEYFRAME_SPACING[1]:
+        unit = "milliseconds" if spacing < KEYFRAME_SPACING[0] else "nanoseconds"
+        raise SceneDataError(f"{name}: sample.json timestamps are {spacing * 1e6:.6g} apart (median), read as µs "
+                             f"{spacing:.6g} s between keyframes (nuScenes: ≈ 0.5 s; {KEYFRAME_SPACING[0]:g}–"
+                             f"{KEYFRAME_SPACING[1]:g} s accepted) — they look like {unit}: the timestamps of "
+                             f"sample.json, sample_data.json and ego_pose.json must be integer microseconds")
     ts = stamps  # checked above, read once
     ex, ey, eyaw, images = [], [], [], []
     tracks: dict[str, dict] = {}
@@ -564,7 +582,8 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                 flat_cats.add(raw_cat)
             inst = db.field("sample_annotation", ann, "instance_token", str)
             size = db.numbers("sample_annotation", ann, "size", 3)
-            tr = tracks.setdefault(inst, {"category": cat, "size": size, "t": [], "x": [], "y": [], "yaw": []})
+            tr = tracks.setdefault(inst, {"category": cat, "size": [], "t": [], "x": [], "y": [], "yaw": []})
+            tr["size"].append(size)
             ax, ay, _ = db.numbers("sample_annotation", ann, "translation", 3)
             if tr["t"] and tr["t"][-1] == int(s["timestamp"]):
                 twice.setdefault(inst, s["token"])  # two boxes of one instance in one sample
@@ -577,7 +596,7 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         raise SceneDataError(f"{name}: ego_pose.json has NaN/inf translations at keyframes {bad}")
     bad_tr = [inst for inst, tr in tracks.items()
               if not (np.all(np.isfinite(tr["x"])) and np.all(np.isfinite(tr["y"]))
-                      and all(math.isfinite(v) and v > 0 for v in tr["size"]))]
+                      and all(math.isfinite(v) and v > 0 for size in tr["size"] for v in size))]
     if bad_tr:  # one broken annotation loses that object, not the scene
         notes.append(f"{len(bad_tr)} object(s) left out: sample_annotation.json gives NaN/inf translations or "
                      f"a size ≤ 0 for instance(s) "
@@ -609,12 +628,32 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         notes.append(image_note)
     t0 = ts[0]
     raw_tracks = []
+    resized = {}  # instance -> (min, max) box length over its track, where the size changes
+    wide = []  # vehicles wider than long: a size written [length, width, height]
     for inst, tr in tracks.items():
-        w, length, _ = tr["size"]
+        # one box size per track (the gap is bumper to bumper): the median of its annotations, not
+        # the first (other exports re-fit the box in every sample; a first, distant one is the worst)
+        sizes = np.array(tr["size"])
+        w, length = float(np.median(sizes[:, 0])), float(np.median(sizes[:, 1]))
+        if np.ptp(sizes[:, 0]) > SIZE_SPREAD or np.ptp(sizes[:, 1]) > SIZE_SPREAD:
+            resized[inst] = (float(sizes[:, 1].min()), float(sizes[:, 1].max()))
+        if tr["category"].startswith("vehicle.") and w > length + SIZE_SPREAD:
+            wide.append(f"instance {inst} ({tr['category']}: {w:.2f} m wide, {length:.2f} m long)")
         tt = (np.array(tr["t"]) - t0) / 1e6
         raw_tracks.append(RawTrack(instance_token=inst, category=tr["category"], length=float(length),
                                    width=float(w), t=tt, x=np.array(tr["x"]), y=np.array(tr["y"]),
                                    yaw=np.array(tr["yaw"])))
+    if resized:
+        notes.append(f"{len(resized)} object(s) change their box size over the track by more than {SIZE_SPREAD:g} m "
+                     f"(sample_annotation.json size; "
+                     f"{', '.join(f'instance {i}: length {a:.2f}–{b:.2f} m' for i, (a, b) in list(resized.items())[:3])}"
+                     f"{' ...' if len(resized) > 3 else ''}); each is one box of its median size, so a bumper gap "
+                     f"to it can be off by up to half that change")
+    if wide:
+        notes.append(f"{len(wide)} vehicle(s) are wider than long in sample_annotation.json ({', '.join(wide[:3])}"
+                     f"{' ...' if len(wide) > 3 else ''}): nuScenes' size is [width, length, height] — an export that "
+                     f"wrote [length, width, height] puts cars of the next lane into the ego corridor and gets "
+                     f"every bumper gap wrong; fix the sizes")
     can_speed = None
     if use_can_bus:
         can_speed, reason = can.speed(name, t0)
@@ -635,6 +674,11 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         sl_polys, map_inter = _map_layers(nmap, xs, ys)
         ahead = lane_extension(nmap, xs[-1], ys[-1], eyaw[-1]) if extend_with_lanes else None
     tags = tags_from(scene_rec["description"], map_intersection=map_inter)
+    if not scene_rec["description"].strip():  # other exports (Lyft Level 5's) leave it empty
+        notes.append(f"{UNTAGGED_NOTE}: scene.json gives {name} an empty description, so whether it is a rain, "
+                     f"night or parking-lot scene is unknown (all false; intersection "
+                     f"{'from the map' if nmap is not None else 'unknown, also false'}) — its memory cell is "
+                     f"unknown; write its conditions into scene.description (e.g. 'Night, rain, ...')")
     try:
         scene = assemble_scene(token=scene_rec["token"], name=name, location=location,
                                description=scene_rec["description"], tags=tags,

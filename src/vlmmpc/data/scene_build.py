@@ -172,17 +172,25 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
         ct, cv = (np.asarray(a, dtype=float) for a in can_speed)
         bracketed, nearest = can_coverage(t, ct)
         covered = bracketed | (nearest >= 0)
-        if covered.any():
-            _, ca, _ = local_poly_derivatives(ct, cv, window=1.0, order=1)
-            j = np.maximum(nearest, 0)  # beside a silence or an end: the nearest message, not a bridge
-            ev = np.where(bracketed, np.interp(t, ct, cv), np.where(nearest >= 0, cv[j], ev))
-            ea = np.where(bracketed, np.interp(t, ct, ca), np.where(nearest >= 0, ca[j], ea))
-            speed_source = "can_bus"
-        if not covered.all():
-            notes += (f"CAN-bus speed: the vehicle_monitor messages ({ct[0]:.1f}–{ct[-1]:.1f} s) cover "
-                     f"{int(covered.sum())} of {len(t)} keyframes (none within {CAN_MAX_EDGE:g} s, or a "
-                     f"silence over {CAN_MAX_SPACING:g} s); the speed at the other "
-                     f"{int((~covered).sum())} ({_spans(t[~covered])}) is the Savitzky–Golay fit of s(t)",)
+        # a file in another unit (m/s or mph written for km/h) is 3.6× / 1.6× off the poses' speed
+        moving = bracketed & (ev > CAN_CHECK_SPEED)
+        ratio = float(np.interp(t[moving], ct, cv).sum() / ev[moving].sum()) if moving.sum() >= 3 else 1.0
+        if not 1 / CAN_MAX_RATIO <= ratio <= CAN_MAX_RATIO:
+            notes += (f"CAN-bus speed not used: the vehicle_monitor speeds are {ratio:.2f}× the speed of the ego "
+                      f"poses (over {int(moving.sum())} keyframes while moving; 0.28× would be m/s, 0.62× mph "
+                      f"written for km/h) — the speed is the Savitzky–Golay fit of s(t); fix vehicle_speed (km/h)",)
+        else:
+            if covered.any():
+                _, ca, _ = local_poly_derivatives(ct, cv, window=1.0, order=1)
+                j = np.maximum(nearest, 0)  # beside a silence or an end: the nearest message, not a bridge
+                ev = np.where(bracketed, np.interp(t, ct, cv), np.where(nearest >= 0, cv[j], ev))
+                ea = np.where(bracketed, np.interp(t, ct, ca), np.where(nearest >= 0, ca[j], ea))
+                speed_source = "can_bus"
+            if not covered.all():
+                notes += (f"CAN-bus speed: the vehicle_monitor messages ({ct[0]:.1f}–{ct[-1]:.1f} s) cover "
+                         f"{int(covered.sum())} of {len(t)} keyframes (none within {CAN_MAX_EDGE:g} s, or a "
+                         f"silence over {CAN_MAX_SPACING:g} s); the speed at the other "
+                         f"{int((~covered).sum())} ({_spans(t[~covered])}) is the Savitzky–Golay fit of s(t)",)
     obstacles = tuple(project_track(r, path, params) for r in tracks)
     front = es + ego.rear_axle_to_front
     leaders: list[str | None] = []
@@ -211,6 +219,10 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
 #: late or has a hole would otherwise hold or bridge a wrong speed over seconds)
 CAN_MAX_EDGE = 0.6
 CAN_MAX_SPACING = 1.5
+#: the CAN-bus speed is not used when it is more than this factor off the poses' speed (summed over
+#: the keyframes it brackets where the poses give above CAN_CHECK_SPEED m/s): another unit, not wheel slip
+CAN_MAX_RATIO = 1.4  # m/s or mph written for km/h: 0.28× or 0.62×
+CAN_CHECK_SPEED = 2.0  # a creeping ego's fitted pose speed is too uncertain to compare
 
 
 def can_coverage(t: np.ndarray, ct: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
