@@ -8,7 +8,9 @@ yaw, interpolated to the control rate). Frenet bands alone are too coarse: they 
 passing 0.35 m to the side.
 
 Each contact *event* (a contiguous stretch of overlap with one object) is classified at its
-first step, following nuPlan's ``no_ego_at_fault_collisions`` metric:
+onset (bisected between the control steps, the states interpolated: the class does not depend on
+how deep into the contact the next step falls), following nuPlan's ``no_ego_at_fault_collisions``
+metric:
 
 ===================  ==========================================================  ========
 class                rule (checked in this order)                                at fault
@@ -31,6 +33,13 @@ a contact that begins after that is classified like any other (the ego's front r
 the rear of a slower car that overtook it, or drove through it, is ``active_front``, at fault,
 although the MPC never follows such a car). Stopped, it hits nobody: the moving ego running
 into it is ``stopped_track``, the ego's fault.
+
+Between two control steps the boxes are tested too (:meth:`ContactMonitor.check`): an object
+whose bounding circle the ego's may reach during the step is tested at sub-steps no more than
+``SWEEP_STEP`` apart in their relative motion (ego position, object pose interpolated linearly),
+so a contact that begins and ends between two steps — the ego's corner clipping a crossing car,
+a fast pass through a pedestrian at a coarse ``sim.dt`` — is an event like any other (its
+``t_end`` the last sub-step in overlap), whatever the step.
 
 One event changes class later: a ``stopped_ego`` contact (the ego at rest when it began, e.g.
 touching a stopped car at the start of a scene) becomes ``stopped_track``, at fault from that
@@ -56,6 +65,10 @@ from vlmmpc.types import Scene
 STOPPED_SPEED = 0.05  # m/s, nuPlan's stopped-speed threshold
 CREEP_SPEED = 1e-3  # m/s: an ego slower than STOPPED_SPEED but faster than this still moves
 BEHIND_ANGLE_DEG = 150.0  # nuPlan's is_agent_behind tolerance
+#: m, the largest relative displacement of the two boxes between the sub-steps at which a contact
+#: is tested between two control steps: only an overlap shorter than that along the relative
+#: motion (a graze under ≈ 5 cm) can pass unseen, whatever ``sim.dt``
+SWEEP_STEP = 0.05
 AT_FAULT = {"stopped_ego": False, "stopped_track": True, "active_rear": False,
             "active_front": True, "active_lateral": False}
 
@@ -93,6 +106,25 @@ def boxes_overlap(ego: tuple[float, float, float, float, float], x: np.ndarray, 
     return ~sep
 
 
+def boxes_overlap_pairs(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> np.ndarray:
+    """:func:`boxes_overlap` pair by pair: box ``a[j]`` against box ``b[j]``, each given as
+    (x, y, yaw, length, width) arrays (P,) (m, rad). Returns (P,) bool."""
+    ax, ay, ayaw, al, aw = (np.asarray(v, dtype=float) for v in a)
+    bx, by, byaw, bl, bw = (np.asarray(v, dtype=float) for v in b)
+    dx, dy = bx - ax, by - ay
+    au = np.stack([np.cos(ayaw), np.sin(ayaw)], axis=-1)
+    av = np.stack([-au[:, 1], au[:, 0]], axis=-1)
+    bu = np.stack([np.cos(byaw), np.sin(byaw)], axis=-1)
+    bv = np.stack([-bu[:, 1], bu[:, 0]], axis=-1)
+    sep = np.zeros(len(dx), dtype=bool)
+    for ax_ in (au, av, bu, bv):
+        dist = np.abs(dx * ax_[:, 0] + dy * ax_[:, 1])
+        ra = 0.5 * al * np.abs(np.sum(au * ax_, axis=1)) + 0.5 * aw * np.abs(np.sum(av * ax_, axis=1))
+        rb = 0.5 * bl * np.abs(np.sum(bu * ax_, axis=1)) + 0.5 * bw * np.abs(np.sum(bv * ax_, axis=1))
+        sep |= dist >= ra + rb
+    return ~sep
+
+
 def ego_box(scene: Scene, s_ego: float) -> tuple[float, float, float, float, float]:
     """(x, y, yaw, length, width) of the ego box with the rear axle at ``s_ego`` on the path."""
     g = scene.ego
@@ -125,8 +157,10 @@ def classify(scene: Scene, s_ego: float, v_ego: float, obj_xy: tuple[float, floa
 @dataclass
 class Contact:
     """One contact event: ``t`` its onset (s, bisected between the 10 Hz steps), ``t_end`` the
-    last step of the overlap (s), ``speed`` the ego's at the onset and ``object_speed`` the
-    object's at the first overlapping step (m/s), ``cls`` its nuPlan class."""
+    last step of the overlap (s; the last sub-step for a contact that began and ended between two
+    steps), ``speed`` the ego's at the onset and ``object_speed`` the object's at the first
+    overlapping step (m/s; at the onset for a contact between two steps), ``cls`` its nuPlan class
+    (at the onset)."""
 
     object: str
     kind: str
@@ -169,21 +203,32 @@ class ContactMonitor:
             lat = (tracks.seen & tracks.valid[:, None] & (np.abs(tracks.d) < self._band[:, None])).T
             cache[key] = [row.nonzero()[0].tolist() for row in lat]
         self._lat_idx = cache[key]
+        swept_key = (*key, "swept")
+        if swept_key not in cache:  # lateral band reached at some moment between steps k-1 and k
+            d = tracks.d
+            both = tracks.seen[:, 1:] & tracks.seen[:, :-1] & tracks.valid[:, None]
+            near = np.minimum(np.abs(d[:, 1:]), np.abs(d[:, :-1]))
+            near = np.where(d[:, 1:] * d[:, :-1] < 0, 0.0, near)  # crossed the path in the step
+            sw = (both & (near < self._band[:, None])).T
+            cache[swept_key] = [[]] + [row.nonzero()[0].tolist() for row in sw]
+        self._swept_idx = cache[swept_key]
+        self._swept_fault = False  # an at-fault contact began and ended between the last two steps
         self._band_list = self._band.tolist()
         self._prev: tuple[int, float, float, float] | None = None  # (k, t, s_ego, v_ego) of the last check
 
-    def _onset(self, i: int, k: int, t: float, s_ego: float, v_ego: float) -> tuple[float, float]:
-        """(time, ego speed) at which the overlap with object ``i`` found at step ``k`` began:
-        bisected between the previous checked step and this one (the ego's position and speed and
-        the object's pose interpolated linearly), so a contact's time does not depend on where
-        the 10 Hz grid falls, like an overrun's. The step's own values without a previous step."""
+    def _onset(self, i: int, k: int, t: float, s_ego: float, v_ego: float) -> tuple[float, float, float]:
+        """(time, ego speed, fraction of the step) at which the overlap with object ``i`` found at
+        step ``k`` began: bisected between the previous checked step and this one (the ego's
+        position and speed and the object's pose interpolated linearly), so a contact's time does
+        not depend on where the 10 Hz grid falls, like an overrun's. The step's own values (and
+        fraction 1) without a previous step."""
         prev = self._prev
         if prev is None or prev[0] != k - 1 or not t > prev[1]:
-            return float(t), float(v_ego)
+            return float(t), float(v_ego), 1.0
         _, t0, s0, v0 = prev
         tr = self.tracks
         if not (tr.seen[i, k - 1] and tr.seen[i, k]):
-            return float(t), float(v_ego)
+            return float(t), float(v_ego), 1.0
         yaw0, yaw1 = tr.yaw_global[i, k - 1], tr.yaw_global[i, k]
         dyaw = (yaw1 - yaw0 + math.pi) % (2 * math.pi) - math.pi
 
@@ -195,7 +240,7 @@ class ContactMonitor:
                                       tr.length[i:i + 1], tr.width[i:i + 1])[0])
 
         if overlap(0.0):  # already touching at the previous step (entered the corridor then)
-            return float(t), float(v_ego)
+            return float(t), float(v_ego), 1.0
         lo, hi = 0.0, 1.0
         for _ in range(12):  # ≈ 0.025 ms at a 0.1 s step
             mid = 0.5 * (lo + hi)
@@ -203,20 +248,23 @@ class ContactMonitor:
                 hi = mid
             else:
                 lo = mid
-        return float(t0 + hi * (t - t0)), float(v0 + hi * (v_ego - v0))
+        return float(t0 + hi * (t - t0)), float(v0 + hi * (v_ego - v0)), hi
 
     def check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
-        """Contacts at grid step ``k`` (time ``t``); returns the events that *started* here (their
-        ``t`` and ``speed`` those of the onset between the previous step and this one)."""
+        """Contacts at grid step ``k`` (time ``t``) and since the previous step; returns the events
+        that *started* here, in time order (their ``t`` and ``speed`` those of the onset between
+        the previous step and this one), including those that also ended before this step."""
         try:
             return self._check(k, t, s_ego, v_ego)
         finally:
             self._prev = (k, t, s_ego, v_ego)
 
     def _check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
+        self._swept_fault = False
         tr = self.tracks
         if not len(tr):
             return []
+        was_open = set(self._open)
         lat = self._lat_idx[k]
         if lat:
             g = self.scene.ego
@@ -226,7 +274,7 @@ class ContactMonitor:
         if not lat:  # nothing within the bounding circles: no contact, every open event ends
             if self._open:
                 self._open.clear()
-            return []
+            return self._record(self._between(k, t, s_ego, v_ego, was_open))
         idx = np.array(lat, dtype=np.intp)
         hits: set[str] = set()
         started: list[Contact] = []
@@ -247,32 +295,125 @@ class ContactMonitor:
                         # from this step (time and speed of the contact are this step's)
                         ev.cls, ev.at_fault, ev.t, ev.speed = "stopped_track", True, float(t), float(v_ego)
                     continue
-                if (self.from_behind is not None and self.from_behind[i] and v_ego >= STOPPED_SPEED
-                        and tr.speed[i, k] >= STOPPED_SPEED and not (self.passed is not None and self.passed[i])):
-                    # a replayed follower that drives into (or through) the ego: whatever the boxes'
-                    # geometry now — it may already be past the front bumper — it hit from behind
-                    # (a stopped one hit nobody: the moving ego ran into it, ``stopped_track``). Once it
-                    # has been wholly ahead (it overtook, or came out in front), a new contact is the
-                    # geometry's: the ego's front running into its rear is ``active_front``
-                    cls = "active_rear"
+                t_on, v_on, w = self._onset(int(i), k, t, s_ego, v_ego)
+                if w < 1.0:  # classified at the onset, the states interpolated to it
+                    s0 = self._prev[2]
+                    _, (xo, yo, yaw, _, _) = self._poses(int(i), k, np.array([w]), s0, s_ego)
+                    cls = self._class_of(int(i), s0 + w * (s_ego - s0), v_on, (xo[0], yo[0]), yaw[0],
+                                         tr.speed[i, k - 1] + w * (tr.speed[i, k] - tr.speed[i, k - 1]))
                 else:
-                    cls = classify(self.scene, s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],
-                                   (tr.length[i], tr.width[i]), tr.speed[i, k])
-                t_on, v_on = self._onset(int(i), k, t, s_ego, v_ego)
+                    cls = self._class_of(int(i), s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],
+                                         tr.speed[i, k])
                 ev = Contact(object=oid, kind=str(tr.kind[i]), category=tr.category[i], t=t_on,
                              t_end=float(t), speed=v_on, object_speed=float(tr.speed[i, k]),
                              cls=cls, at_fault=AT_FAULT[cls])
                 self._open[oid] = ev
-                self.events.append(ev)
                 started.append(ev)
         for oid in [o for o in self._open if o not in hits]:
             del self._open[oid]
+        return self._record(started + self._between(k, t, s_ego, v_ego, was_open | hits))
+
+    def _record(self, started: list[Contact]) -> list[Contact]:
+        """Add the events that started since the last step to :attr:`events`, in time order."""
+        started.sort(key=lambda e: e.t)
+        self.events.extend(started)
         return started
+
+    def _class_of(self, i: int, s_ego: float, v_ego: float, obj_xy, obj_yaw: float, obj_speed: float) -> str:
+        """The class of a new contact with object ``i`` (see the module docstring)."""
+        tr = self.tracks
+        if (self.from_behind is not None and self.from_behind[i] and v_ego >= STOPPED_SPEED
+                and obj_speed >= STOPPED_SPEED and not (self.passed is not None and self.passed[i])):
+            # a replayed follower that drives into (or through) the ego: whatever the boxes'
+            # geometry now — it may already be past the front bumper — it hit from behind
+            # (a stopped one hit nobody: the moving ego ran into it, ``stopped_track``). Once it
+            # has been wholly ahead (it overtook, or came out in front), a new contact is the
+            # geometry's: the ego's front running into its rear is ``active_front``
+            return "active_rear"
+        return classify(self.scene, s_ego, v_ego, (float(obj_xy[0]), float(obj_xy[1])), float(obj_yaw),
+                        (tr.length[i], tr.width[i]), float(obj_speed))
+
+    def _between(self, k: int, t: float, s_ego: float, v_ego: float, skip: set[str]) -> list[Contact]:
+        """Contact events that began *and* ended between the previous step and step ``k``, with
+        objects in none of ``skip`` (those in contact at either step): each object whose bounding
+        circle the ego's may reach during the step is tested at sub-steps at most
+        :data:`SWEEP_STEP` apart in the boxes' relative motion (see the module docstring)."""
+        prev = self._prev
+        cand = self._swept_idx[k] if 0 < k < len(self._swept_idx) else []
+        if not cand or prev is None or prev[0] != k - 1 or not t > prev[1]:
+            return []
+        _, t0, s0, v0 = prev
+        g = self.scene.ego
+        off = g.rear_axle_to_front - g.length / 2
+        tr = self.tracks
+        s_prev, s_now, band, ids = self._s[k - 1], self._s[k], self._band_list, tr.ids
+        out = []
+        for i in cand:
+            if ids[i] in skip:
+                continue
+            r0, r1 = s_prev[i] - (s0 + off), s_now[i] - (s_ego + off)  # along the path, centre to centre
+            if (0.0 if r0 * r1 < 0 else min(abs(r0), abs(r1))) >= band[i]:
+                continue
+            # barely moved relative to the ego in its path frame (a car followed at its speed): the
+            # two steps, neither in contact, already bound the step
+            if (math.hypot(r1 - r0, tr.d[i, k] - tr.d[i, k - 1]) + abs(tr.yaw[i, k] - tr.yaw[i, k - 1])
+                    * self._band_list[i] < 0.5 * SWEEP_STEP):
+                continue
+            ev = self._between_one(i, k, t0, s0, v0, t, s_ego, v_ego)
+            if ev is not None:
+                out.append(ev)
+                self._swept_fault |= ev.at_fault
+        return out
+
+    def _poses(self, i: int, k: int, w: np.ndarray, s0: float, s1: float):
+        """(ego boxes, object boxes) at the fractions ``w`` (P,) of the step from ``k − 1`` to ``k``
+        (ego position and object pose interpolated linearly, as in :meth:`_onset`)."""
+        tr, g = self.tracks, self.scene.ego
+        sc = s0 + w * (s1 - s0) + g.rear_axle_to_front - g.length / 2
+        xy = self.scene.path.point_at(sc)
+        ones = np.ones_like(w)
+        yaw0 = tr.yaw_global[i, k - 1]
+        dyaw = (tr.yaw_global[i, k] - yaw0 + math.pi) % (2 * math.pi) - math.pi
+        obj = (tr.x[i, k - 1] + w * (tr.x[i, k] - tr.x[i, k - 1]), tr.y[i, k - 1] + w * (tr.y[i, k] - tr.y[i, k - 1]),
+               yaw0 + w * dyaw, tr.length[i] * ones, tr.width[i] * ones)
+        return (xy[:, 0], xy[:, 1], self.scene.path.heading_at(sc), g.length * ones, g.width * ones), obj
+
+    def _between_one(self, i: int, k: int, t0: float, s0: float, v0: float, t: float, s1: float,
+                     v1: float) -> Contact | None:
+        tr, g = self.tracks, self.scene.ego
+        w01 = np.array([0.0, 1.0])
+        ego, obj = self._poses(i, k, w01, s0, s1)
+        disp = math.hypot(float(np.diff(obj[0])[0] - np.diff(ego[0])[0]), float(np.diff(obj[1])[0] - np.diff(ego[1])[0]))
+        disp += abs(float(obj[2][1] - obj[2][0])) * 0.5 * math.hypot(tr.length[i], tr.width[i])
+        disp += abs(float((ego[2][1] - ego[2][0] + math.pi) % (2 * math.pi) - math.pi)) * 0.5 * math.hypot(g.length, g.width)
+        n = int(math.ceil(disp / SWEEP_STEP))
+        if n < 2:  # the two steps (neither in contact) are at most SWEEP_STEP apart
+            return None
+        w = np.arange(1, n) / n
+        over = boxes_overlap_pairs(*self._poses(i, k, w, s0, s1))
+        if not over.any():
+            return None
+        j = np.flatnonzero(over)
+        lo, hi = (float(w[j[0] - 1]) if j[0] > 0 else 0.0), float(w[j[0]])
+        for _ in range(12):  # the onset, bisected as in _onset
+            mid = 0.5 * (lo + hi)
+            if boxes_overlap_pairs(*self._poses(i, k, np.array([mid]), s0, s1))[0]:
+                hi = mid
+            else:
+                lo = mid
+        _, (xo, yo, yaw, _, _) = self._poses(i, k, np.array([hi]), s0, s1)
+        s_on, v_on = s0 + hi * (s1 - s0), v0 + hi * (v1 - v0)
+        speed = float(tr.speed[i, k - 1] + hi * (tr.speed[i, k] - tr.speed[i, k - 1]))
+        cls = self._class_of(i, s_on, v_on, (xo[0], yo[0]), yaw[0], speed)
+        return Contact(object=tr.ids[i], kind=str(tr.kind[i]), category=tr.category[i], t=float(t0 + hi * (t - t0)),
+                       t_end=float(t0 + w[j[-1]] * (t - t0)), speed=float(v_on), object_speed=speed,
+                       cls=cls, at_fault=AT_FAULT[cls])
 
     @property
     def in_at_fault_contact(self) -> bool:
-        """Whether an at-fault contact is going on at the last checked step."""
-        return bool(self._open) and any(e.at_fault for e in self._open.values())
+        """Whether an at-fault contact is going on at the last checked step, or began and ended
+        between it and the step before."""
+        return self._swept_fault or (bool(self._open) and any(e.at_fault for e in self._open.values()))
 
     @property
     def at_fault(self) -> list[Contact]:

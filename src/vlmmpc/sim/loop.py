@@ -388,7 +388,7 @@ def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.
             continue
         for tc, k in line_crossings(t, front_s, np.full(m, sl.overrun_s)):
             if sl.binding_at(tc):
-                out.append({"kind": "stop_line", "object": sl.token, "t": tc, "speed": float(v[k])})
+                out.append({"kind": "stop_line", "object": sl.token, "t": tc, "speed": _speed_at(t, v, tc, k)})
     if len(tracks) and m:
         sin_min = math.sin(math.radians(cfg.crossing_angle_deg))
         active = (tracks.seen[:, :m] & tracks.valid[:, None]
@@ -411,9 +411,19 @@ def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.
                 hp_c = (1.0 - w) * tracks.half_perp[i, k] + w * tracks.half_perp[i, k + 1]
                 at_tc = bool((active[i, k] or active[i, k + 1]) and abs(d_c) - hp_c < cfg.corridor_half_width)
                 if at_tc or (j < m and alongside[j] and active[i, j]):
-                    out.append({"kind": "crossing", "object": tracks.ids[i], "t": tc, "speed": float(v[k])})
+                    out.append({"kind": "crossing", "object": tracks.ids[i], "t": tc, "speed": _speed_at(t, v, tc, k)})
                     break
     return sorted(out, key=lambda o: o["t"])
+
+
+def _speed_at(t: np.ndarray, v: np.ndarray, tc: float, k: int) -> float:
+    """The speed (m/s) at the crossing time ``tc`` (s) between steps ``k`` and ``k + 1``, interpolated
+    like the crossing itself (the step's own speed was up to |a|·Δt off: 0.9 m/s braking at a
+    ``sim.dt`` of 0.25 s)."""
+    if k + 1 >= len(t) or not t[k + 1] > t[k]:
+        return float(v[k])
+    w = (tc - t[k]) / (t[k + 1] - t[k])
+    return float(v[k] + w * (v[k + 1] - v[k]))
 
 
 def _plan_from(plan, t_call: float, s_call: float):
