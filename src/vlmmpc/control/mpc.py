@@ -26,7 +26,7 @@ an obstacle the constraint is void and σ = 0; the weight is at least ``SIGMA_MI
 Backends: ``ipopt`` (CasADi ``nlpsol``, the reference), ``qpoases`` and ``osqp`` (CasADi
 ``qpsol``; OSQP with tight 1e-9 tolerances — polishing is off: it prints to stdout on every
 solve, and the test agreement with IPOPT holds without it; a solve that reaches OSQP's iteration
-limit is solved again by qpOASES, the status says so), and ``daqp`` (the same QP condensed
+limit, or ends "solved inaccurate", is solved again by qpOASES, the status says so), and ``daqp`` (the same QP condensed
 by hand and solved by DAQP, :mod:`vlmmpc.control.daqp_backend`). Each call warm-starts from the
 shifted previous solution.
 
@@ -67,6 +67,11 @@ SIGMA_MIN_WEIGHT = 1e-8
 
 #: OSQP's status at its iteration limit: the ``osqp`` backend then re-solves the QP with qpOASES
 OSQP_MAX_ITER = "maximum iterations reached"
+#: OSQP statuses re-solved by qpOASES: the iteration limit, and "solved inaccurate" (OSQP's
+#: tolerances not met, which CasADi reports as no success: a warm-started one-sided/headway QP with
+#: Q_h = 0 at sim.dt 0.2 fell back to the shifted plan 12 times in a scene, Δv 0.18 m/s from the
+#: other backends, although its u₀ was within 1e-10 of theirs)
+OSQP_RESCUED = frozenset({OSQP_MAX_ITER, "solved inaccurate"})
 
 #: error texts of a CasADi call that mean the same (OSQP returns non-zero from osqp_solve only when
 #: interrupted once set up; CasADi's own check raises KeyboardInterruptException).
@@ -107,6 +112,10 @@ class MPCConfig:
                              "input-bound violations for gap violations (up to −10 m/s²)")
         if self.backend not in BACKENDS:
             raise ValueError(f"unknown MPC backend {self.backend!r}: use {', '.join(BACKENDS)}")
+        if not 0.0 <= self.v_min < self.v_max:
+            # the plant never reverses (SPEC §2: v ≥ 0): a negative bound plans speeds it cannot
+            # drive; one at or above v_max leaves no speed inside the bounds
+            raise ValueError(f"mpc.v_min must be in [0, mpc.v_max) = [0, {self.v_max:g}) m/s, got {self.v_min:g}")
         if self.gap_cost not in ("two_sided", "one_sided"):
             raise ValueError(f"unknown mpc.gap_cost {self.gap_cost!r}: use two_sided (eq. 15 as written) "
                              f"or one_sided (penalise only a gap shorter than h_d·v + d0)")
@@ -321,7 +330,7 @@ class LongitudinalMPC:
         check_stop()  # a signal whose exception the solver swallowed
         z = np.asarray(sol["x"], dtype=float).ravel()
         success = bool(stats.get("success", False)) and np.all(np.isfinite(z))
-        if not success and self.cfg.backend == "osqp" and status == OSQP_MAX_ITER:
+        if not success and self.cfg.backend == "osqp" and status in OSQP_RESCUED:
             sol, status, success = self._rescued(args, status)
             z = np.asarray(sol["x"], dtype=float).ravel()
         if success:
@@ -333,7 +342,8 @@ class LongitudinalMPC:
 
     def _rescued(self, args: dict, status: str):
         """OSQP stopped at its iteration limit (first-order, 1e-9 tolerances: some valid θ with a
-        small R and the soft headway never converge, audit of 2026-12-21): the same QP solved
+        small R and the soft headway never converge, audit of 2026-12-21) or "solved inaccurate"
+        (:data:`OSQP_RESCUED`): the same QP solved
         exactly by qpOASES from the same warm start, its status recorded after OSQP's."""
         if self._rescue is None:
             with _CASADI_LOCK, _quiet_stdout():
