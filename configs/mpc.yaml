@@ -21,7 +21,7 @@ mpc:
   rho: 10000.0                 # quadratic slack weight
   soft_min_gap: false          # optional gap_k >= d_min (off in the paper configuration)
 sim:
-  dt: 0.1                      # s, control step (Δt^l)
+  dt: 0.1                      # s, control step (Δt^l); at most 0.5 s and at most upper_dt
   upper_dt: 5.0                # s, upper-layer period (Δt^u)
   latency: measured            # measured | fixed | none
   crossing_yield: true         # yield to crossing traffic (beyond the paper; SPEC §2)

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from vlmmpc import resources
 from vlmmpc.data.scene_build import SceneBuildParams
@@ -64,6 +64,13 @@ class EgoConfig(_Model):
     length: float = Field(4.8, gt=0)
     rear_axle_to_front: float = Field(3.8, gt=0)
     width: float = Field(1.9, gt=0)
+
+    @model_validator(mode="after")
+    def _front_within_length(self) -> "EgoConfig":
+        if self.rear_axle_to_front > self.length:  # the rear axle would lie behind the rear bumper
+            raise ValueError(f"ego.rear_axle_to_front ({self.rear_axle_to_front:g} m) must be at most "
+                             f"ego.length ({self.length:g} m): it is the rear axle to front bumper distance")
+        return self
 
     def geometry(self) -> EgoGeometry:
         return EgoGeometry(**self.model_dump())

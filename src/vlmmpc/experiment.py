@@ -12,6 +12,7 @@ from contextlib import closing
 
 import hashlib
 import json
+import math
 import platform
 import subprocess
 import sys
@@ -74,7 +75,7 @@ class MPCSection(_Model):
 class SimSection(_Model):
     """Closed loop (SPEC §2, §4)."""
 
-    dt: float = Field(0.1, gt=0)
+    dt: float = Field(0.1, gt=0, le=0.5)  # s: no coarser than the ~2 Hz keyframes it replays
     upper_dt: float = Field(5.0, gt=0)
     latency: Literal["measured", "fixed", "none"] = "measured"
     fixed_latency: float = Field(1.0, ge=0)
@@ -84,6 +85,13 @@ class SimSection(_Model):
     agents: Literal["replay", "idm"] = "replay"
     idm: "IDMSection" = Field(default_factory=lambda: IDMSection())
     follow_overtakers: bool = False
+
+    @model_validator(mode="after")
+    def _upper_not_faster(self) -> "SimSection":
+        if self.upper_dt < self.dt:  # one call per control step at most: the call times would drift
+            raise ValueError(f"sim.upper_dt ({self.upper_dt:g} s) must be at least sim.dt ({self.dt:g} s): "
+                             f"the upper layer is called at most once per control step")
+        return self
 
     def to_config(self, corridor_half_width: float) -> SimConfig:
         """The simulator's :class:`~vlmmpc.sim.SimConfig` (the corridor comes from ``scenes.build``)."""
@@ -376,7 +384,7 @@ def build_controllers(cfg: RunConfig, *, memory: ReferenceMemory | None = None,
             if upper is None:
                 upper = UpperLayerFactory(cfg)
             v = cfg.vlm_for(spec)
-            policy = upper.policy(spec.name, spec.key, memory, v, cfg.sim_for(spec))
+            policy = upper.policy(spec.name, spec.key, memory, v, cfg.sim_for(spec), cfg.mpc_for(spec))
             own = bool(spec.sim and "fixed_latency" in spec.sim)  # the controller's own value wins
             sim_c = sim if v.fixed_latency_s is None or own else replace(sim, fixed_latency=v.fixed_latency_s)
             out[spec.key] = UpperLayerMPC(memory=memory, policy=policy, mpc=mpc, sim=sim_c, name=spec.key)
@@ -431,19 +439,21 @@ class UpperLayerFactory:
                 reset()
 
     def policy(self, kind: str, label: str, memory: ReferenceMemory, vlm: VLMSection | None = None,
-               sim: SimSection | None = None):
-        """The policy of one controller; ``vlm``, ``sim``: its own sections (default the run's)."""
+               sim: SimSection | None = None, mpc: MPCSection | None = None):
+        """The policy of one controller; ``vlm``, ``sim``, ``mpc``: its own sections (default the
+        run's; the prompt states its control step, v_max, d0 and input limits)."""
         from vlmmpc.policies import LLMMPCPolicy, VLMMPCPolicy
         from vlmmpc.prompting.generator import PromptGenerator
 
-        v, sim = (vlm or self.cfg.vlm), (sim or self.cfg.sim)
+        v, sim, m = (vlm or self.cfg.vlm), (sim or self.cfg.sim), (mpc or self.cfg.mpc)
         client = self.client_for(v)
-        common = dict(retries=v.retries, v_max=self.cfg.mpc.v_max, clamp=v.clamp,
+        common = dict(retries=v.retries, v_max=m.v_max, clamp=v.clamp,
                       structured=v.structured != "none", temperature=v.temperature, seed=v.seed,
                       max_tokens=v.max_tokens, timeout_s=v.timeout_s, name=label)
         no_mem, no_env = kind == "vlm_mpc_no_memory", kind == "vlm_mpc_no_env"
         gen = PromptGenerator(self.cfg.prompts, include_memory=not no_mem, include_environment=not no_env,
-                              v_max=self.cfg.mpc.v_max, upper_dt=sim.upper_dt, reasoning=v.reasoning)
+                              v_max=m.v_max, upper_dt=sim.upper_dt, reasoning=v.reasoning,
+                              dt=sim.dt, d0=m.d0, u_min=m.u_min, u_max=m.u_max)
         if kind == "llm_mpc":
             return LLMMPCPolicy(client, gen, memory, **common)
         if kind == "llm_to_action":
@@ -546,6 +556,16 @@ def _never_reached_the_model(row: dict) -> bool:
     return n > 0 and bad >= n
 
 
+def _planned_span(scene: Scene, t: np.ndarray) -> np.ndarray:
+    """``[t[0], end]`` (s): the start of a run's grid ``t`` and the last step of the whole grid
+    of its step (the last multiple at or before the last keyframe), also where the run was cut
+    short (``sim.stop_on_collision``); one sample: to the last keyframe."""
+    if len(t) < 2:
+        return np.array([t[0], scene.t[-1]], dtype=float)
+    dt = float(t[1] - t[0])
+    return np.array([t[0], t[0] + math.floor((scene.t[-1] - t[0]) / dt + 1e-9) * dt], dtype=float)
+
+
 def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     """One row of metrics.csv for a scene × controller result."""
     tr = res.trajectory
@@ -556,9 +576,11 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
             **({"lead_gap": tr["lead_gap"].to_numpy(), "lead_v": tr["lead_v"].to_numpy()} if "lead_gap" in tr
                else {"lead_v": tr["obstacle_v"].to_numpy()}),
             "leaders": res.leader_segments,
-            # the log over the simulated span (the 10 Hz grid may end up to a step before the
-            # last keyframe), interpolated as replay_log does: the logged drive has a progress of 1
-            "s_log": logged_s(scene, t) if len(t) else scene.ego_s,
+            # the log over the span the run was to simulate (the 10 Hz grid may end up to a step
+            # before the last keyframe), interpolated as replay_log does: the logged drive has a
+            # progress of 1, and a run ended at its collision (sim.stop_on_collision) is compared
+            # with the whole drive, not with the log up to the collision
+            "s_log": logged_s(scene, _planned_span(scene, t)) if len(t) else scene.ego_s,
             "collision_at": (res.collisions[0]["t"], res.collisions[0]["speed"]) if res.collisions else None}
     row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}

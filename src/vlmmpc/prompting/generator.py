@@ -18,8 +18,8 @@ per-call state last (time, S_t), closed by a one-line reminder to answer with th
 
 Variables available to every template: ``t``, ``state`` (S_t text), ``state_dict``,
 ``environment`` (E_t text or None), ``memory`` (θ̄ dict or None), ``memory_note``,
-``theta_prev`` (dict or None), ``image_attached``, ``v_max``, ``upper_dt``, ``d0``, ``u_min``,
-``u_max``, ``b`` (the bounds: ``N_min``, ``N_max``, ``R_max``, ``Q_h_max``, ``h_d_min``,
+``theta_prev`` (dict or None), ``image_attached``, ``v_max``, ``upper_dt``, ``dt`` (the MPC's
+step, s), ``d0``, ``u_min``, ``u_max``, ``b`` (the bounds: ``N_min``, ``N_max``, ``R_max``, ``Q_h_max``, ``h_d_min``,
 ``h_d_max``), ``horizons`` (action prompts) and the filter ``num`` (compact number). Undefined
 variables are errors (StrictUndefined), so a typo in an edited template fails loudly.
 
@@ -105,14 +105,15 @@ class PromptGenerator:
     """Renders the prompts from ``template_dir`` (default: the shipped templates; ``package:NAME``
     names a folder shipped in the package).
 
-    ``v_max``, ``upper_dt``, ``d0``, ``u_min``, ``u_max`` are stated to the model (they should
-    match the MPC and simulator configuration). ``reasoning``: the answer format (and the JSON
+    ``v_max``, ``upper_dt``, ``dt``, ``d0``, ``u_min``, ``u_max`` are stated to the model (they
+    should match the MPC and simulator configuration: ``vlmmpc run`` passes its own). ``reasoning``: the answer format (and the JSON
     schema the policies send with it) starts with a short ``"reasoning"`` string; switch it off
     for small models, which otherwise ramble in it up to ``max_tokens``."""
 
     def __init__(self, template_dir: str | Path | None = None, *, include_memory: bool = True,
                  include_environment: bool = True, v_max: float = 20.0, upper_dt: float = 5.0,
-                 d0: float = 2.0, u_min: float = -3.5, u_max: float = 3.0, reasoning: bool = True):
+                 d0: float = 2.0, u_min: float = -3.5, u_max: float = 3.0, reasoning: bool = True,
+                 dt: float = 0.1):
         self.template_dir = resources.resolve(template_dir) if template_dir is not None else DEFAULT_TEMPLATE_DIR
         if not self.template_dir.is_dir():
             raise PromptTemplateError(f"prompt template directory {self.template_dir} does not exist — "
@@ -124,6 +125,7 @@ class PromptGenerator:
                                       f"{', '.join(missing)} (copy them from {DEFAULT_TEMPLATE_DIR})")
         self.include_memory, self.include_environment = include_memory, include_environment
         self.v_max, self.upper_dt, self.d0, self.u_min, self.u_max = v_max, upper_dt, d0, u_min, u_max
+        self.dt = dt
         self.reasoning = reasoning
         self.env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(self.template_dir)),
                                       undefined=jinja2.StrictUndefined, keep_trailing_newline=False,
@@ -131,7 +133,7 @@ class PromptGenerator:
         self.env.filters["num"] = num
         self._args = {"template_dir": self.template_dir, "include_memory": include_memory,
                       "include_environment": include_environment, "v_max": v_max, "upper_dt": upper_dt,
-                      "d0": d0, "u_min": u_min, "u_max": u_max, "reasoning": reasoning}
+                      "d0": d0, "u_min": u_min, "u_max": u_max, "reasoning": reasoning, "dt": dt}
 
     def __getstate__(self):  # picklable for process workers (the Jinja environment is rebuilt)
         return dict(self._args)
@@ -147,7 +149,7 @@ class PromptGenerator:
                 "state_dict": state.as_dict() if hasattr(state, "as_dict") else None,
                 "environment": _text(env) if self.include_environment else None,
                 "image_attached": image is not None, "v_max": self.v_max, "upper_dt": self.upper_dt,
-                "d0": self.d0, "u_min": self.u_min, "u_max": self.u_max,
+                "dt": self.dt, "d0": self.d0, "u_min": self.u_min, "u_max": self.u_max,
                 "b": {"N_min": 5, "N_max": 30, "R_max": 10, "Q_h_max": 10, "h_d_min": 0.5, "h_d_max": 5},
                 "memory": None, "memory_note": None, "theta_prev": None, "horizons": list(ACTION_HORIZONS),
                 "reasoning": self.reasoning}
