@@ -5,7 +5,8 @@
 ``sleep_s``), HTTP 500/503, invalid JSON (``badjson``), an envelope without choices
 (``nochoices``), an Ollama error body (``ollama_error``) and llama-cpp-python's refusal of
 ``response_format.type = json_schema`` (``reject_json_schema``: HTTP 500 with its validation
-message; ``json_object`` with or without ``schema`` is answered). The message content is
+message; ``json_object`` with or without ``schema`` is answered) and a rate limit (``429``: the
+first ``httpd.n429`` requests get HTTP 429, with ``Retry-After: httpd.retry_after`` when set). The message content is
 ``httpd.answers.pop(0)`` while that list is not empty, else ``httpd.answer``.
 """
 
@@ -29,8 +30,10 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, *args):  # keep pytest output clean
         pass
 
-    def _send(self, code: int, body: bytes, ctype="application/json"):
+    def _send(self, code: int, body: bytes, ctype="application/json", headers: dict | None = None):
         self.send_response(code)
+        for k, v in (headers or {}).items():
+            self.send_header(k, v)
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
@@ -52,6 +55,13 @@ class _Handler(BaseHTTPRequestHandler):
         mode = srv.mode
         if mode == "sleep":
             srv.release.wait(srv.sleep_s)  # bounded; released at teardown
+        if mode == "429":
+            with srv.lock:
+                limited = srv.n429 > 0
+                srv.n429 -= limited
+            if limited:
+                return self._send(429, b'{"error": {"message": "Rate limit reached for requests", "type": "requests"}}',
+                                  headers={"Retry-After": srv.retry_after} if srv.retry_after is not None else None)
         if mode == "500":
             return self._send(500, b'{"error": "internal kaboom"}')
         if mode == "503":
@@ -88,6 +98,7 @@ class FakeServer:
         self.httpd.requests, self.httpd.mode, self.httpd.answer = [], "ok", GOOD
         self.httpd.answers, self.httpd.lock = [], threading.Lock()
         self.httpd.release, self.httpd.sleep_s = threading.Event(), 5.0
+        self.httpd.n429, self.httpd.retry_after = 0, None  # mode "429": that many HTTP 429 first
         self.port = self.httpd.server_address[1]
         self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
         self.thread.start()

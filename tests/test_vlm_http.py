@@ -156,6 +156,34 @@ def test_bad_answers_map_to_errors(server, mode, exc, match):
         assert ei.value.status == 500
 
 
+def test_a_rate_limit_is_waited_out_inside_the_timeout(server, monkeypatch):
+    """An HTTP 429 (GPT-4o's rate limit) was a transport error at once: the slot's answer was
+    lost and θ kept. It is asked again after Retry-After (or 1, 2, 4 … s) while that fits in the
+    timeout, the waits counted in the latency; past it, an error saying how long it waited."""
+    from vlmmpc.vlm import openai_compat
+
+    monkeypatch.setattr(openai_compat, "RATE_LIMIT_BACKOFF_S", 0.05)
+    server.httpd.mode, server.httpd.n429, server.httpd.retry_after = "429", 2, "0.2"
+    c = OpenAICompatClient(server.url + "/v1", "m", timeout_s=5)
+    resp = c.complete(_req())
+    assert resp.text == GOOD and len(server.httpd.requests) == 3 and resp.latency_s >= 0.4
+    # no Retry-After: the backoff doubles (0.05, 0.1 s)
+    server.httpd.n429, server.httpd.retry_after = 2, None
+    t0 = time.perf_counter()
+    assert c.complete(_req()).text == GOOD and 0.15 <= time.perf_counter() - t0 < 2.0
+    # a Retry-After past the timeout: no wait, a 429 error that says so
+    server.httpd.n429, server.httpd.retry_after = 1, "30"
+    t0 = time.perf_counter()
+    with pytest.raises(VLMProtocolError, match=r"rate limited: 1 answer\(s\) HTTP 429.*30\.0 s, Retry-After.*5 s timeout") as ei:
+        c.complete(_req())
+    assert ei.value.status == 429 and time.perf_counter() - t0 < 1.0 and ei.value.latency_s is not None
+    # an HTTP date works as Retry-After too
+    from email.utils import formatdate
+
+    assert openai_compat.retry_after_s(formatdate(time.time() + 10, usegmt=True)) == pytest.approx(10, abs=1.5)
+    assert openai_compat.retry_after_s("soon") is None and openai_compat.retry_after_s(None) is None
+
+
 def test_wrong_path_is_a_protocol_error_with_status(server):
     with pytest.raises(VLMProtocolError, match="HTTP 404") as ei:
         OpenAICompatClient(server.url, "m", timeout_s=5).complete(_req())  # forgot /v1

@@ -13,6 +13,12 @@ when a server answers a ``json_schema`` request with an error that names ``json_
 client resends it once as ``{"type": "json_object", "schema": ...}`` within the same timeout
 and, if that is accepted, keeps using that form (``schema_format``).
 
+Rate limits: an HTTP 429 (GPT-4o's tokens-per-minute limit, a busy vLLM queue) is asked again
+after the server's ``Retry-After`` (seconds or an HTTP date; else 1, 2, 4 … s), as long as the
+wait stays inside the request's timeout; the waits count in the call's latency (what the caller
+waited). Past the timeout it is a :class:`VLMProtocolError` (status 429) saying how often and how
+long it waited.
+
 Errors: connection refused/reset, DNS failure, HTTP 502/503/504 → :class:`VLMUnavailable`;
 no answer within the timeout → :class:`VLMTimeout`; any other non-200 status, a body that is
 not JSON or lacks ``choices`` → :class:`VLMProtocolError` with the status and a snippet.
@@ -30,6 +36,7 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from email.utils import parsedate_to_datetime
 from typing import Literal
 
 from vlmmpc.vlm.base import (VLMConfigError, VLMError, VLMProtocolError, VLMRequest, VLMResponse, VLMTimeout,
@@ -38,6 +45,25 @@ from vlmmpc.vlm.base import (VLMConfigError, VLMError, VLMProtocolError, VLMRequ
 Structured = Literal["json_schema", "json_object", "none"]
 MAX_RESPONSE_BYTES = 16 * 1024 * 1024
 _SNIPPET = 300
+#: s, the first wait after an HTTP 429 without a Retry-After (doubled at each further one)
+RATE_LIMIT_BACKOFF_S = 1.0
+
+
+def retry_after_s(value: str | None, now: float | None = None) -> float | None:
+    """Seconds to wait from a ``Retry-After`` header (delta-seconds or an HTTP date); None when
+    absent or unreadable."""
+    if not value:
+        return None
+    value = value.strip()
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        when = parsedate_to_datetime(value).timestamp()
+    except (TypeError, ValueError, IndexError, OverflowError):
+        return None
+    return max(0.0, when - (time.time() if now is None else now))
 
 
 def _is_loopback(url: str) -> bool:
@@ -94,7 +120,10 @@ def post_json(url: str, body: dict, *, timeout_s: float, headers: dict[str, str]
             raise fail(VLMUnavailable, msg) from exc
         if exc.code in (401, 403):
             msg += " (check the API key)"
-        raise fail(VLMProtocolError, msg, exc.code) from exc
+        err = fail(VLMProtocolError, msg, exc.code)
+        if exc.code == 429:
+            err.retry_after_s = retry_after_s(exc.headers.get("Retry-After") if exc.headers else None)
+        raise err from exc
     except urllib.error.URLError as exc:
         reason = exc.reason
         if isinstance(reason, (socket.timeout, TimeoutError)):
@@ -225,14 +254,40 @@ class OpenAICompatClient:
                 and self.schema_format == "json_schema" and exc.status in (400, 422, 500)
                 and "json_schema" in str(exc).split(" from ", 1)[-1])
 
+    def _post_waiting_out_rate_limits(self, body: dict, timeout: float, headers: dict, t0: float):
+        """:func:`post_json`, asked again after an HTTP 429 while the wait fits in ``timeout``
+        (the module docstring); the latency returned is from ``t0``, the waits included."""
+        waits: list[float] = []
+        while True:
+            left = timeout - (time.perf_counter() - t0)
+            try:
+                data, _ = post_json(self.url, body, timeout_s=max(left, 1e-3), headers=headers,
+                                    use_env_proxy=self.use_env_proxy)
+                return data, time.perf_counter() - t0
+            except VLMError as exc:
+                exc.latency_s = time.perf_counter() - t0
+                if not (isinstance(exc, VLMProtocolError) and exc.status == 429):
+                    raise
+                asked = getattr(exc, "retry_after_s", None)
+                wait = asked if asked is not None else RATE_LIMIT_BACKOFF_S * 2 ** len(waits)
+                if time.perf_counter() - t0 + wait >= timeout:
+                    final = VLMProtocolError(
+                        f"{exc} — rate limited: {len(waits) + 1} answer(s) HTTP 429 over {exc.latency_s:.1f} s"
+                        f"{f' (waited {sum(waits):.1f} s)' if waits else ''}, and the next wait "
+                        f"({wait:.1f} s{', Retry-After' if asked is not None else ''}) would pass the {timeout:g} s "
+                        f"timeout; raise vlm.timeout_s, lower executor.concurrency or the server's load", 429)
+                    final.latency_s = exc.latency_s
+                    raise final from exc
+                waits.append(wait)
+                time.sleep(wait)
+
     def complete(self, request: VLMRequest) -> VLMResponse:
         body = self.body(request)
         headers = {"Authorization": f"Bearer {self._key}"} if self._key else {}
         timeout = float(request.timeout_s or self.timeout_s)
         t0 = time.perf_counter()
         try:
-            data, latency = post_json(self.url, body, timeout_s=timeout, headers=headers,
-                                      use_env_proxy=self.use_env_proxy)
+            data, latency = self._post_waiting_out_rate_limits(body, timeout, headers, t0)
         except VLMProtocolError as exc:
             if not self._rejects_json_schema(request, exc):
                 raise
