@@ -136,6 +136,7 @@ def test_osqp_solved_inaccurate_is_solved_again_not_a_failure():
     ("sim.dt=30", "sim.dt"), ("sim.dt=2", "sim.dt"), ("sim.upper_dt=0.05", "sim.upper_dt"),
     ("mpc.v_min=-1", "mpc.v_min"), ("mpc.v_min=25", "mpc.v_min"),
     ("scenes.ego.rear_axle_to_front=6", "rear_axle_to_front"),
+    ("scenes.build.corridor_half_width=0.5", "scenes.build.corridor_half_width"),
 ])
 def test_settings_that_cannot_work_are_refused_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

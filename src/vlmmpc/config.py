@@ -131,6 +131,15 @@ class ScenesConfig(_Model):
     build: SceneBuildConfig = SceneBuildConfig()
     ego: EgoConfig = EgoConfig()
 
+    @model_validator(mode="after")
+    def _corridor_holds_the_ego(self) -> "ScenesConfig":
+        if self.build.corridor_half_width < self.ego.width / 2:  # a car overlapping the ego's body
+            # just outside the corridor would not be followed (and the contact counted)
+            raise ValueError(f"scenes.build.corridor_half_width ({self.build.corridor_half_width:g} m) must be at "
+                             f"least half of scenes.ego.width ({self.ego.width:g} m): the corridor is the lane "
+                             f"the ego's body sweeps")
+        return self
+
     def resolved_dataroot(self) -> Path:
         """``dataroot``, or for the synthetic source left unset: :meth:`default_synthetic_root`."""
         if self.dataroot is not None:
