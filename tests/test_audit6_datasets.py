@@ -34,7 +34,7 @@ def _quat(yaw: float) -> list[float]:
 def write_scene(root: Path, t: np.ndarray, ego_s: np.ndarray, *, lead_x: np.ndarray | None = None,
                 lead_size: np.ndarray | None = None, name: str = "scene-0201",
                 stamp=lambda us: us, description: str = "Audit six",
-                can_kmh: np.ndarray | None = None) -> Path:
+                can_kmh: np.ndarray | None = None, lead_annotated: np.ndarray | None = None) -> Path:
     """One scene driving east from (X0, Y0): ego rear axle at ``X0 + ego_s``, an optional car at
     centre ``lead_x`` with per-sample ``lead_size`` rows [w, l, h]. ``stamp`` maps the true µs
     timestamp to the one written (to write other units)."""
@@ -69,15 +69,18 @@ def write_scene(root: Path, t: np.ndarray, ego_s: np.ndarray, *, lead_x: np.ndar
         "instance": [], "sample_annotation": [],
     }
     if lead_x is not None:
-        anns = [_tok("ann", i) for i in range(n)]
-        tables["instance"].append({"token": _tok("lead"), "category_token": _tok("car"), "nbr_annotations": n,
+        if lead_size is None:
+            lead_size = np.tile([1.9, 4.5, 1.6], (n, 1))
+        keep = np.flatnonzero(np.ones(n, bool) if lead_annotated is None else lead_annotated)
+        anns = [_tok("ann", i) for i in keep]
+        tables["instance"].append({"token": _tok("lead"), "category_token": _tok("car"), "nbr_annotations": len(keep),
                                    "first_annotation_token": anns[0], "last_annotation_token": anns[-1]})
         tables["sample_annotation"] = [
-            {"token": anns[i], "sample_token": samples[i], "instance_token": _tok("lead"), "attribute_tokens": [],
+            {"token": anns[j], "sample_token": samples[i], "instance_token": _tok("lead"), "attribute_tokens": [],
              "visibility_token": "4", "translation": [float(lead_x[i]), Y0, 0.8],
              "size": [float(z) for z in lead_size[i]], "rotation": _quat(0.0), "num_lidar_pts": 9,
-             "num_radar_pts": 0, "prev": anns[i - 1] if i else "", "next": anns[i + 1] if i < n - 1 else ""}
-            for i in range(n)]
+             "num_radar_pts": 0, "prev": anns[j - 1] if j else "", "next": anns[j + 1] if j < len(keep) - 1 else ""}
+            for j, i in enumerate(keep)]
     for k, rows in tables.items():
         (v / f"{k}.json").write_text(json.dumps(rows))
     (root / "can_bus").mkdir()
@@ -183,3 +186,20 @@ def test_a_can_bus_speed_in_another_unit_is_not_used(tmp_path, factor, used):
     assert (scene.speed_source == "can_bus") is used
     np.testing.assert_allclose(scene.ego_v, 8.0 * factor if used else 8.0, atol=1e-6)
     assert any("CAN-bus speed not used" in n for n in scene.data_notes) is not used
+
+
+def test_an_annotation_gap_over_1_5_s_is_noted():
+    # a leader unannotated for 5 s inside its track was interpolated linearly without a word (it may
+    # have braked meanwhile: the gap read up to 5 m low in the fifth audit)
+    import tempfile
+
+    t = np.arange(0.0, 20.001, 0.5)
+    for hole, noted in ((slice(10, 20), True), (slice(10, 12), False)):  # 5.5 s and 1.5 s unannotated
+        mask = np.ones(len(t), bool)
+        mask[hole] = False
+        with tempfile.TemporaryDirectory() as d:
+            (scene,) = load(write_scene(Path(d), t, 8.0 * t, lead_x=X0 + 30 + 8.0 * t, lead_annotated=mask))
+        notes = [n for n in scene.data_notes if "not annotated for a while" in n]
+        assert bool(notes) is noted, scene.data_notes
+        if noted:
+            assert "5.5 s from t = 4.5 s" in notes[0] and "interpolated linearly" in notes[0]

@@ -77,6 +77,9 @@ NON_ROAD_USER_PREFIXES = ("movable_object.", "static_object.", "animal", "flat."
 
 #: an object whose annotated box length or width varies more than this over its track (m) is noted
 SIZE_SPREAD = 0.5
+#: an object unannotated inside its track for longer than this (s, and than 3 keyframe spacings) is
+#: noted: its pose is interpolated linearly over the gap (as nuScenes' tracking evaluation does)
+ANNOTATION_GAP = 1.5
 #: plausible median keyframe spacing, s (nuScenes 0.5; converted sets 0.05–1): outside it the
 #: timestamps are not µs (ms give 0.0005 s, ns 500 s — speeds 1000× off without a word; ns of
 #: 20 Hz keyframes 50 s)
@@ -87,6 +90,7 @@ LOADER_VERSION = 5  # 2: scenes without CAM_FRONT keyframes or without their map
 #   4: the chain ends at the scene's last sample, flat category names, two boxes of one instance dropped,
 #      the straightest lane past the last pose, a reversing ego noted;
 #   5: an object's box is its median annotated size (was the first); keyframe times in ms/ns refused;
+#      an annotation gap over 1.5 s noted;
 #      an empty description makes the scene untagged; a CAN-bus speed in another unit is not used; the
 #      Savitzky–Golay fit of sparse (1 Hz) keyframes takes neighbours on both sides
 
@@ -630,6 +634,7 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     raw_tracks = []
     resized = {}  # instance -> (min, max) box length over its track, where the size changes
     wide = []  # vehicles wider than long: a size written [length, width, height]
+    gaps = []  # (longest gap s, instance, its start s) of tracks with an annotation gap
     for inst, tr in tracks.items():
         # one box size per track (the gap is bumper to bumper): the median of its annotations, not
         # the first (other exports re-fit the box in every sample; a first, distant one is the worst)
@@ -640,9 +645,18 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         if tr["category"].startswith("vehicle.") and w > length + SIZE_SPREAD:
             wide.append(f"instance {inst} ({tr['category']}: {w:.2f} m wide, {length:.2f} m long)")
         tt = (np.array(tr["t"]) - t0) / 1e6
+        if len(tt) > 1 and float(np.diff(tt).max()) > max(ANNOTATION_GAP, 3 * spacing):
+            j = int(np.argmax(np.diff(tt)))
+            gaps.append((float(tt[j + 1] - tt[j]), inst, float(tt[j])))
         raw_tracks.append(RawTrack(instance_token=inst, category=tr["category"], length=float(length),
                                    width=float(w), t=tt, x=np.array(tr["x"]), y=np.array(tr["y"]),
                                    yaw=np.array(tr["yaw"])))
+    if gaps:
+        gaps.sort(reverse=True)
+        notes.append(f"{len(gaps)} object(s) are not annotated for a while inside their track ("
+                     f"{', '.join(f'instance {i}: {g:.1f} s from t = {a:.1f} s' for g, i, a in gaps[:3])}"
+                     f"{' ...' if len(gaps) > 3 else ''}); each is interpolated linearly over its gap, so a "
+                     f"leader that braked or turned meanwhile is placed where it was not")
     if resized:
         notes.append(f"{len(resized)} object(s) change their box size over the track by more than {SIZE_SPREAD:g} m "
                      f"(sample_annotation.json size; "
