@@ -162,6 +162,13 @@ def test_an_empty_description_makes_the_scene_untagged(tmp_path):
     t = np.arange(0.0, 5.001, 0.5)
     (scene,) = load(write_scene(tmp_path / "empty", t, 8.0 * t, description=" "))
     assert is_untagged(scene) and any("empty description" in n for n in scene.data_notes)
+    # build-memory leaves it out saying how to fix it for a nuScenes-format scene (the hint named
+    # the authors' tags table)
+    from vlmmpc.calibrate import BuildMemoryConfig, calibrate
+
+    cfg = BuildMemoryConfig(calibration={"popsize": 2, "maxiter": 1, "max_rmse": 100.0}, executor={"kind": "serial"})
+    (reason,) = calibrate(cfg, [scene], tmp_path / "cal").drop_reason
+    assert reason.startswith("untagged") and "scene.description" in reason and "tags_table" not in reason
     (scene,) = load(write_scene(tmp_path / "given", t, 8.0 * t, description="Night, rain"))
     assert not is_untagged(scene) and scene.tags.night and scene.tags.rain
 

@@ -379,15 +379,17 @@ def calibrate(cfg: BuildMemoryConfig, scenes: list[Scene], out: Path, *,
     df["tagged"] = [not is_untagged(sc) for sc in scenes]
     max_rmse = cfg.calibration.max_rmse
     df["kept"] = (df["rmse"] <= max_rmse) & df["identified_any"] & df["tagged"]
+    how = {sc.token: ("give it tags (scenes.tags_table) to use its fit" if sc.source == "authors_csv" else
+                      "write its conditions into scene.description (e.g. 'Night, rain') to use its fit")
+           for sc in scenes}
     df["drop_reason"] = [
-        ("untagged (no row in the tags table): its memory cell is unknown — give it tags "
-         "(scenes.tags_table) to use its fit" if not tagged else
+        (f"untagged: its memory cell is unknown — {how[tok]}" if not tagged else
          f"our fit's loss {r:.2f} > max_rmse {max_rmse} (the optimiser's best within "
          f"calibration.popsize/maxiter: a better θ may exist, or the closed loop cannot follow this log)"
          if r > max_rmse else "no parameter identifiable from this scene" if not ident else
          "the fit's loss is not a number (NaN/inf: the closed loop or the log gave no finite error)"
          if not np.isfinite(r) else "")
-        for tagged, r, ident in zip(df["tagged"], df["rmse"], df["identified_any"])]
+        for tok, tagged, r, ident in zip(df["scene_token"], df["tagged"], df["rmse"], df["identified_any"])]
     return df
 
 
