@@ -489,7 +489,7 @@ def explain(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlm
                           highlight=False)
 
 
-@app.command(epilog="Units: answers = calls with a valid θ / all answered calls; θ ≠ θ̄ and took effect are shares of those answers; mean |Δθ| in the component's unit (N steps of 0.1 s, v_d m/s, h_d s, R and Q_h weights); max |Δv| m/s, ΔPET s, ΔRMS a m/s² against the mpc baseline on the same scene; a scene is = mpc when max |Δv| ≤ 1e-6 m/s. See docs/explain.md.")
+@app.command(epilog="Units: answers = calls with a valid θ / all answered calls; θ ≠ θ̄ and took effect are shares of those answers; mean |Δθ| in the component's unit (N control steps (sim.dt, 0.1 s by default), v_d m/s, h_d s, R and Q_h weights); max |Δv| m/s, ΔPET s, ΔRMS a m/s² against the mpc baseline on the same scene; a scene is = mpc when max |Δv| ≤ 1e-6 m/s. See docs/explain.md.")
 def influence(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmmpc run`.")) -> None:
     """Did the model change anything? Per upper-layer controller: answers whose θ differs from the
     memory θ̄, answers that took effect, trajectories equal to mpc's (max |Δv|, ΔPET, ΔRMS^a).
@@ -523,7 +523,7 @@ def influence(run_dir: Path = typer.Argument(..., help="The --out folder of a `v
             console.print(line.lstrip("> ").replace("**", ""), highlight=False, soft_wrap=True)
 
 
-@app.command(epilog="Units: θ spread (mean, std, IQR) in the component's unit (N steps of 0.1 s, v_d m/s, h_d s, R and Q_h weights); out of bounds and no valid θ are shares of calls; closed loop: min PET s, RMS a m/s², min headway s (std over the repeats, per scene, mean over scenes). See docs/explain.md.")
+@app.command(epilog="Units: θ spread (mean, std, IQR) in the component's unit (N control steps (sim.dt, 0.1 s by default), v_d m/s, h_d s, R and Q_h weights); out of bounds and no valid θ are shares of calls; closed loop: min PET s, RMS a m/s², min headway s (std over the repeats, per scene, mean over scenes). See docs/explain.md.")
 def stability(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g. configs/stability.yaml."),
               repeats: int = typer.Option(5, "--repeats", min=1, help="K: how many times each prompt is asked."),
               temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature (> 0; "
@@ -596,7 +596,7 @@ def prompts(out: Path = typer.Option(..., "--out", help="Folder to copy the ship
                   f"config (or --set prompts={out})")
 
 
-@app.command("build-memory", epilog="Units: v_d m/s, h_d s, N steps of 0.1 s; R, Q_h weights. " + metrics_help())
+@app.command("build-memory", epilog="Units: v_d m/s, h_d s, N control steps (sim.dt, 0.1 s by default); R, Q_h weights. " + metrics_help())
 def build_memory_cmd(
         config: Path = typer.Option(Path("configs/build_memory.yaml"), "--config", help="Calibration YAML."),
         out: Optional[Path] = typer.Option(None, "--out", help="Memory YAML to write (default <out_dir>/memory.yaml)."),

@@ -49,7 +49,7 @@ TRAJECTORY_UNITS: dict[str, str] = {
     "t": "s", "s": "m (rear axle along the path)", "front_s": "m (front bumper)", "v": "m/s", "a": "m/s²",
     "u": "m/s² (MPC input)", "gap": "m (bumper gap to the nearest obstacle respected)", "obstacle_v": "m/s",
     "lead_gap": "m (bumper gap to the nearest road user ahead)", "lead_v": "m/s (its along-path speed, signed)",
-    "N": "steps of 0.1 s", "Q": "", "R": "", "Q_h": "", "v_d": "m/s", "h_d": "s", "solve_time_ms": "ms",
+    "N": "control steps (sim.dt, 0.1 s by default)", "Q": "", "R": "", "Q_h": "", "v_d": "m/s", "h_d": "s", "solve_time_ms": "ms",
 }
 
 
@@ -60,4 +60,4 @@ def metrics_help() -> str:
     parts = [f"{k} ({METRIC_UNITS[k][0] or 'ratio'})" for k in short]
     return ("Units (SI): metrics.csv " + ", ".join(parts) + "; collision, *_overrun are booleans, "
             "*_overruns and contacts_not_at_fault counts. Trajectories: t s, s/front_s m, v m/s, a/u m/s², "
-            "gap m, v_d m/s, h_d s, N steps of 0.1 s. See docs/api.md.")
+            "gap m, v_d m/s, h_d s, N control steps (sim.dt, 0.1 s by default). See docs/api.md.")
