@@ -66,8 +66,12 @@ def build_path(x: np.ndarray, y: np.ndarray, yaw: np.ndarray | None = None, *,
     if ahead is not None and len(ahead):
         ax_, ay_ = [], []
         lx, ly = px[-1], py[-1]
+        # 2 m up to round-off: a lane discretised every metre puts every other point exactly 2 m on,
+        # and a bare >= kept or dropped it by the last bit of the map's coordinates (a rotated or
+        # shifted frame gave another path, a scene's collision time 10 ms and its DRAC 0.2 % off)
+        spacing = max(min_spacing, 2.0) - 1e-6
         for qx, qy in np.asarray(ahead, dtype=float):
-            if np.hypot(qx - lx, qy - ly) >= max(min_spacing, 2.0):
+            if np.hypot(qx - lx, qy - ly) >= spacing:
                 ax_.append(qx)
                 ay_.append(qy)
                 lx, ly = qx, qy

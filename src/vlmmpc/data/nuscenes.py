@@ -85,7 +85,7 @@ ANNOTATION_GAP = 1.5
 #: 20 Hz keyframes 50 s)
 KEYFRAME_SPACING = (0.01, 30.0)
 
-LOADER_VERSION = 5  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
+LOADER_VERSION = 6  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
 #   3: CAN-bus speed only where vehicle_monitor covers the keyframe; a broken annotation drops its object;
 #   4: the chain ends at the scene's last sample, flat category names, two boxes of one instance dropped,
 #      the straightest lane past the last pose, a reversing ego noted;
@@ -93,6 +93,7 @@ LOADER_VERSION = 5  # 2: scenes without CAM_FRONT keyframes or without their map
 #      an annotation gap over 1.5 s noted;
 #      an empty description makes the scene untagged; a CAN-bus speed in another unit is not used; the
 #      Savitzky–Golay fit of sparse (1 Hz) keyframes takes neighbours on both sides
+#   6: the lane points past the last pose are thinned to 2 m up to round-off (the path depended on the frame)
 
 
 def object_category(name: str) -> str | None:
