@@ -83,34 +83,22 @@ def box_corners(x: float, y: float, yaw: float, length: float, width: float) -> 
 
 def boxes_overlap(ego: tuple[float, float, float, float, float], x: np.ndarray, y: np.ndarray,
                   yaw: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """Whether the ego box overlaps each of M object boxes (separating-axis test).
+    """Whether the ego box overlaps each of M object boxes (separating-axis test,
+    :func:`boxes_overlap_pairs` with the one ego box against each).
 
     ``ego`` = (x, y, yaw, length, width) in m / rad; the others are (M,) arrays of the same
     quantities. Boxes that only touch (zero-area intersection) do not overlap. Returns (M,) bool.
     """
-    ex, ey, eyaw, el, ew = ego
-    x, y, yaw = (np.asarray(a, dtype=float) for a in (x, y, yaw))
-    hl, hw = np.asarray(length, dtype=float) / 2, np.asarray(width, dtype=float) / 2
-    dx, dy = x - ex, y - ey
-    eu = np.array([math.cos(eyaw), math.sin(eyaw)])
-    ev = np.array([-eu[1], eu[0]])
-    ou = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)  # (M, 2)
-    ov = np.stack([-ou[:, 1], ou[:, 0]], axis=-1)
-    sep = np.zeros(len(x), dtype=bool)
-    for a in (eu, ev, ou, ov):
-        a = np.broadcast_to(a, ou.shape)
-        dist = np.abs(dx * a[:, 0] + dy * a[:, 1])
-        r_ego = el / 2 * np.abs(a @ eu) + ew / 2 * np.abs(a @ ev)
-        r_obj = hl * np.abs(np.sum(ou * a, axis=1)) + hw * np.abs(np.sum(ov * a, axis=1))
-        sep |= dist >= r_ego + r_obj
-    return ~sep
+    m = len(np.atleast_1d(x))
+    return boxes_overlap_pairs(tuple(np.full(m, float(v)) for v in ego), (x, y, yaw, length, width))
 
 
 def boxes_overlap_pairs(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> np.ndarray:
-    """:func:`boxes_overlap` pair by pair: box ``a[j]`` against box ``b[j]``, each given as
-    (x, y, yaw, length, width) arrays (P,) (m, rad). Returns (P,) bool."""
-    ax, ay, ayaw, al, aw = (np.asarray(v, dtype=float) for v in a)
-    bx, by, byaw, bl, bw = (np.asarray(v, dtype=float) for v in b)
+    """Separating-axis test pair by pair: box ``a[j]`` against box ``b[j]``, each given as
+    (x, y, yaw, length, width) arrays (P,) (m, rad). Boxes that only touch do not overlap.
+    Returns (P,) bool."""
+    ax, ay, ayaw, al, aw = (np.atleast_1d(np.asarray(v, dtype=float)) for v in a)
+    bx, by, byaw, bl, bw = (np.atleast_1d(np.asarray(v, dtype=float)) for v in b)
     dx, dy = bx - ax, by - ay
     au = np.stack([np.cos(ayaw), np.sin(ayaw)], axis=-1)
     av = np.stack([-au[:, 1], au[:, 0]], axis=-1)
@@ -229,26 +217,33 @@ class ContactMonitor:
         tr = self.tracks
         if not (tr.seen[i, k - 1] and tr.seen[i, k]):
             return float(t), float(v_ego), 1.0
-        yaw0, yaw1 = tr.yaw_global[i, k - 1], tr.yaw_global[i, k]
-        dyaw = (yaw1 - yaw0 + math.pi) % (2 * math.pi) - math.pi
-
-        def overlap(w: float) -> bool:
-            box = ego_box(self.scene, s0 + w * (s_ego - s0))
-            xo = tr.x[i, k - 1] + w * (tr.x[i, k] - tr.x[i, k - 1])
-            yo = tr.y[i, k - 1] + w * (tr.y[i, k] - tr.y[i, k - 1])
-            return bool(boxes_overlap(box, np.array([xo]), np.array([yo]), np.array([yaw0 + w * dyaw]),
-                                      tr.length[i:i + 1], tr.width[i:i + 1])[0])
-
-        if overlap(0.0):  # already touching at the previous step (entered the corridor then)
+        if self._overlap_at(i, k, 0.0, s0, s_ego):  # already touching at the previous step (entered the corridor then)
             return float(t), float(v_ego), 1.0
-        lo, hi = 0.0, 1.0
-        for _ in range(12):  # ≈ 0.025 ms at a 0.1 s step
+        hi = self._bisect(i, k, 0.0, 1.0, s0, s_ego)
+        return float(t0 + hi * (t - t0)), float(v0 + hi * (v_ego - v0)), hi
+
+    def _overlap_at(self, i: int, k: int, w: float, s0: float, s1: float) -> bool:
+        """Whether the boxes overlap at the fraction ``w`` of the step from ``k − 1`` to ``k``."""
+        return bool(boxes_overlap_pairs(*self._poses(i, k, np.array([w]), s0, s1))[0])
+
+    def _bisect(self, i: int, k: int, lo: float, hi: float, s0: float, s1: float) -> float:
+        """The fraction of the step at which the overlap with object ``i`` begins, bisected between
+        ``lo`` (not in overlap) and ``hi`` (in overlap): 12 halvings, ≈ 0.025 ms at a 0.1 s step."""
+        for _ in range(12):
             mid = 0.5 * (lo + hi)
-            if overlap(mid):
+            if self._overlap_at(i, k, mid, s0, s1):
                 hi = mid
             else:
                 lo = mid
-        return float(t0 + hi * (t - t0)), float(v0 + hi * (v_ego - v0)), hi
+        return hi
+
+    def _class_at(self, i: int, k: int, w: float, s0: float, s1: float, v_on: float) -> tuple[str, float]:
+        """(class, object speed) of a contact with object ``i`` that began at the fraction ``w`` of
+        the step from ``k − 1`` to ``k``, the states interpolated to it."""
+        tr = self.tracks
+        _, (xo, yo, yaw, _, _) = self._poses(i, k, np.array([w]), s0, s1)
+        speed = float(tr.speed[i, k - 1] + w * (tr.speed[i, k] - tr.speed[i, k - 1]))
+        return self._class_of(i, s0 + w * (s1 - s0), v_on, (xo[0], yo[0]), yaw[0], speed), speed
 
     def check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
         """Contacts at grid step ``k`` (time ``t``) and since the previous step; returns the events
@@ -297,10 +292,7 @@ class ContactMonitor:
                     continue
                 t_on, v_on, w = self._onset(int(i), k, t, s_ego, v_ego)
                 if w < 1.0:  # classified at the onset, the states interpolated to it
-                    s0 = self._prev[2]
-                    _, (xo, yo, yaw, _, _) = self._poses(int(i), k, np.array([w]), s0, s_ego)
-                    cls = self._class_of(int(i), s0 + w * (s_ego - s0), v_on, (xo[0], yo[0]), yaw[0],
-                                         tr.speed[i, k - 1] + w * (tr.speed[i, k] - tr.speed[i, k - 1]))
+                    cls, _ = self._class_at(int(i), k, w, self._prev[2], s_ego, v_on)
                 else:
                     cls = self._class_of(int(i), s_ego, v_ego, (tr.x[i, k], tr.y[i, k]), tr.yaw_global[i, k],
                                          tr.speed[i, k])
@@ -367,7 +359,7 @@ class ContactMonitor:
 
     def _poses(self, i: int, k: int, w: np.ndarray, s0: float, s1: float):
         """(ego boxes, object boxes) at the fractions ``w`` (P,) of the step from ``k − 1`` to ``k``
-        (ego position and object pose interpolated linearly, as in :meth:`_onset`)."""
+        (ego position and object pose interpolated linearly)."""
         tr, g = self.tracks, self.scene.ego
         sc = s0 + w * (s1 - s0) + g.rear_axle_to_front - g.length / 2
         xy = self.scene.path.point_at(sc)
@@ -394,17 +386,9 @@ class ContactMonitor:
         if not over.any():
             return None
         j = np.flatnonzero(over)
-        lo, hi = (float(w[j[0] - 1]) if j[0] > 0 else 0.0), float(w[j[0]])
-        for _ in range(12):  # the onset, bisected as in _onset
-            mid = 0.5 * (lo + hi)
-            if boxes_overlap_pairs(*self._poses(i, k, np.array([mid]), s0, s1))[0]:
-                hi = mid
-            else:
-                lo = mid
-        _, (xo, yo, yaw, _, _) = self._poses(i, k, np.array([hi]), s0, s1)
-        s_on, v_on = s0 + hi * (s1 - s0), v0 + hi * (v1 - v0)
-        speed = float(tr.speed[i, k - 1] + hi * (tr.speed[i, k] - tr.speed[i, k - 1]))
-        cls = self._class_of(i, s_on, v_on, (xo[0], yo[0]), yaw[0], speed)
+        hi = self._bisect(i, k, float(w[j[0] - 1]) if j[0] > 0 else 0.0, float(w[j[0]]), s0, s1)
+        v_on = v0 + hi * (v1 - v0)
+        cls, speed = self._class_at(i, k, hi, s0, s1, v_on)
         return Contact(object=tr.ids[i], kind=str(tr.kind[i]), category=tr.category[i], t=float(t0 + hi * (t - t0)),
                        t_end=float(t0 + w[j[-1]] * (t - t0)), speed=float(v_on), object_speed=speed,
                        cls=cls, at_fault=AT_FAULT[cls])
