@@ -6,7 +6,8 @@
 (``nochoices``), an Ollama error body (``ollama_error``) and llama-cpp-python's refusal of
 ``response_format.type = json_schema`` (``reject_json_schema``: HTTP 500 with its validation
 message; ``json_object`` with or without ``schema`` is answered) and a rate limit (``429``: the
-first ``httpd.n429`` requests get HTTP 429, with ``Retry-After: httpd.retry_after`` when set). The message content is
+first ``httpd.n429`` requests get HTTP 429, with ``Retry-After: httpd.retry_after`` when set;
+``reject_json_schema_then_429``: the refusal, then the 429s on the resend). The message content is
 ``httpd.answers.pop(0)`` while that list is not empty, else ``httpd.answer``.
 """
 
@@ -55,7 +56,9 @@ class _Handler(BaseHTTPRequestHandler):
         mode = srv.mode
         if mode == "sleep":
             srv.release.wait(srv.sleep_s)  # bounded; released at teardown
-        if mode == "429":
+        if mode == "reject_json_schema_then_429" and (body.get("response_format") or {}).get("type") == "json_schema":
+            return self._send(500, LLAMA_CPP_PY_REJECTION.encode())
+        if mode in ("429", "reject_json_schema_then_429"):
             with srv.lock:
                 limited = srv.n429 > 0
                 srv.n429 -= limited

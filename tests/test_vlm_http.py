@@ -177,6 +177,15 @@ def test_a_rate_limit_is_waited_out_inside_the_timeout(server, monkeypatch):
     with pytest.raises(VLMProtocolError, match=r"rate limited: 1 answer\(s\) HTTP 429.*30\.0 s, Retry-After.*5 s timeout") as ei:
         c.complete(_req())
     assert ei.value.status == 429 and time.perf_counter() - t0 < 1.0 and ei.value.latency_s is not None
+    # the resend as json_object after a server's refusal of json_schema waits out a rate limit too
+    # (it was a transport error at once: only the first request was rate-limit aware)
+    server.httpd.mode, server.httpd.n429, server.httpd.retry_after = "reject_json_schema_then_429", 1, "0.2"
+    c2 = OpenAICompatClient(server.url + "/v1", "m", timeout_s=5)
+    server.httpd.requests.clear()
+    resp = c2.complete(_req())
+    kinds = [(r["body"].get("response_format") or {}).get("type") for r in server.httpd.requests]
+    assert resp.text == GOOD and kinds == ["json_schema", "json_object", "json_object"] and resp.latency_s >= 0.2
+    assert c2.schema_format == "json_object_schema"
     # an HTTP date works as Retry-After too
     from email.utils import formatdate
 

@@ -15,7 +15,7 @@ and, if that is accepted, keeps using that form (``schema_format``).
 
 Rate limits: an HTTP 429 (GPT-4o's tokens-per-minute limit, a busy vLLM queue) is asked again
 after the server's ``Retry-After`` (seconds or an HTTP date; else 1, 2, 4 … s), as long as the
-wait stays inside the request's timeout; the waits count in the call's latency (what the caller
+wait stays inside the request's timeout (the json_object resend above included); the waits count in the call's latency (what the caller
 waited). Past the timeout it is a :class:`VLMProtocolError` (status 429) saying how often and how
 long it waited.
 
@@ -295,15 +295,11 @@ class OpenAICompatClient:
             left = timeout - (time.perf_counter() - t0)
             if left <= 0:
                 raise _timeout_error(self.url, timeout, t0) from exc
-            try:
-                data, _ = post_json(self.url, self.body(request, "json_object_schema"), timeout_s=left,
-                                    headers=headers, use_env_proxy=self.use_env_proxy)
+            try:  # a rate limit on the resend is waited out like one on the first request
+                data, latency = self._post_waiting_out_rate_limits(self.body(request, "json_object_schema"),
+                                                                   timeout, headers, t0)
             except VLMTimeout as exc2:
                 raise _timeout_error(self.url, timeout, t0) from exc2
-            except VLMError as exc2:
-                exc2.latency_s = time.perf_counter() - t0
-                raise
-            latency = time.perf_counter() - t0
             self.schema_format = "json_object_schema"
         try:
             choice = data["choices"][0]
