@@ -278,6 +278,8 @@ def parse_plan(text: str, *, v_max: float = 20.0, horizons: Sequence[float] = AC
     for i, v in enumerate(vals):
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise AnswerError(f"s[{i}] must be a number, got {json.dumps(v)[:40]}")
+        if isinstance(v, int) and not -1e300 < v < 1e300:  # float() would raise OverflowError
+            raise AnswerError(f"s[{i}] must be finite, got an integer of {v.bit_length()} bits")
         if not math.isfinite(v):
             raise AnswerError(f"s[{i}] must be finite, got {v}")
         out.append(float(v))

@@ -343,6 +343,9 @@ class DrivingParams:
         for name, val, ok, desc in checks:
             try:
                 fv = float(val)
+            except OverflowError:  # an int beyond float range
+                out.append(f"{name} must be a finite number, got an integer of {int(val).bit_length()} bits")
+                continue
             except (TypeError, ValueError):
                 out.append(f"{name} must be a number, got {val!r}")
                 continue

@@ -288,6 +288,10 @@ def iter_json_objects(text: str):
 def _number(name: str, v: Any) -> float:
     if isinstance(v, bool) or v is None:
         raise AnswerError(f"{name} must be a number, got {json.dumps(v)}")
+    if isinstance(v, int) and not -1e300 < v < 1e300:
+        # JSON keeps a long run of digits as a Python int, which float() cannot take (OverflowError
+        # crashed the run: audit of 2026-12-25); a grammar-decoded number has no length limit
+        raise AnswerError(f"{name} must be a finite number, got an integer of {v.bit_length()} bits")
     if isinstance(v, (int, float)):
         return v
     if isinstance(v, str):

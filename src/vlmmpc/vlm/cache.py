@@ -5,7 +5,9 @@ user text, the sha256 of the image *bytes* (only when the client sends images; `
 otherwise), the sampling parameters (temperature, seed, max_tokens) and the JSON schema. The
 timeout is not part of the key. A hit returns the stored text with its *recorded* latency and
 ``cached=True``, so a replayed closed loop is deterministic (answers take effect at the same
-simulated times). Transport errors are never cached; invalid answers are (they are what the
+simulated times); a hit whose recorded latency is over the request's timeout is replayed as
+the timeout the model would have given under it (:class:`VLMTimeout`, the latency the timeout),
+not as a valid answer. Transport errors are never cached; invalid answers are (they are what the
 model said).
 
 Concurrency: one sqlite3 connection per process (re-opened after a fork), WAL journal, a
@@ -24,9 +26,11 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from vlmmpc.vlm.base import VLMClient, VLMRequest, VLMResponse, file_sha256
+from vlmmpc.vlm.base import VLMClient, VLMRequest, VLMResponse, VLMTimeout, file_sha256
 
 SCHEMA_VERSION = 1
+#: a hit recorded over the request's timeout by more than this fraction (+ 50 ms) is a timeout
+CACHE_TIMEOUT_MARGIN = 0.01
 
 _DDL = """
 CREATE TABLE IF NOT EXISTS responses (
@@ -181,6 +185,15 @@ class CachedClient:
         hit = self.cache.get(key)
         if hit is not None:
             self.hits += 1
+            timeout = request.timeout_s or getattr(self.client, "timeout_s", None)
+            # (a live answer can end a few ms past its deadline: those replay as they were recorded)
+            if timeout is not None and hit.latency_s > float(timeout) * (1 + CACHE_TIMEOUT_MARGIN) + 0.05:
+                # recorded under a longer timeout: under this one the model would not have answered
+                # in time, so neither does its replay (a warm cache must not change the results)
+                err = VLMTimeout(f"the cached answer took {hit.latency_s:.1f} s, over the {float(timeout):g} s "
+                                 f"timeout (vlm.timeout_s): replayed as a timeout, as the model would have given")
+                err.latency_s = float(timeout)
+                raise err
             return hit
         self.misses += 1
         resp = self.client.complete(request)
