@@ -7,7 +7,8 @@
 ``response_format.type = json_schema`` (``reject_json_schema``: HTTP 500 with its validation
 message; ``json_object`` with or without ``schema`` is answered) and a rate limit (``429``: the
 first ``httpd.n429`` requests get HTTP 429, with ``Retry-After: httpd.retry_after`` when set;
-``reject_json_schema_then_429``: the refusal, then the 429s on the resend). The message content is
+``reject_json_schema_then_429``: the refusal, then the 429s on the resend; ``text_only``: llama.cpp's
+server without a projector, HTTP 500 to a message with an image). The message content is
 ``httpd.answers.pop(0)`` while that list is not empty, else ``httpd.answer``.
 """
 
@@ -65,6 +66,11 @@ class _Handler(BaseHTTPRequestHandler):
             if limited:
                 return self._send(429, b'{"error": {"message": "Rate limit reached for requests", "type": "requests"}}',
                                   headers={"Retry-After": srv.retry_after} if srv.retry_after is not None else None)
+        if mode == "text_only" and any(isinstance(m.get("content"), list) and any(
+                isinstance(part, dict) and part.get("type") == "image_url" for part in m["content"])
+                for m in body.get("messages", [])):  # llama.cpp's server without a projector
+            return self._send(500, b'{"error": {"code": 500, "message": "image input is not supported - hint: if '
+                                   b'this is unexpected, you may need to provide the mmproj", "type": "server_error"}}')
         if mode == "500":
             return self._send(500, b'{"error": "internal kaboom"}')
         if mode == "503":

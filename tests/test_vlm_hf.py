@@ -176,9 +176,10 @@ def test_offline_hub_id(tmp_path, monkeypatch):
     msg = str(ei.value)
     assert hub_id in msg and f"huggingface-cli download {hub_id}" in msg and "vlm.model_path" in msg
     assert "HF_HUB_OFFLINE" in msg
-    # through the ask loop: a transport error, never a crash
-    ans = ask(c, _req(), lambda t: (t, []), retries=2)
-    assert ans.transport_error and ans.attempts == 1 and "VLMConfigError" in ans.error
+    # through the ask loop: the run stops with that message (a model that is not here is a
+    # configuration error, SPEC §4), it does not fall back on the memory at every call
+    with pytest.raises(VLMConfigError, match="HF_HUB_OFFLINE"):
+        ask(c, _req(), lambda t: (t, []), retries=2)
 
 
 def test_unreachable_hub(tmp_path, monkeypatch):

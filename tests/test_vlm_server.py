@@ -431,6 +431,41 @@ def test_vlmmpc_run_with_the_openai_backend(llama_server, synth1, templates, tmp
     assert len(pd.read_csv(out / "metrics.csv")) >= 1
 
 
+def test_vlmmpc_run_stops_when_the_server_refuses_images(tmp_path, templates):
+    """SPEC §4: a server that refuses images (llama.cpp's server without a projector: HTTP 500
+    "image input is not supported") fails an image controller at its first call with a message
+    naming the server and the fix. It was a transport error: every call fell back on the memory,
+    the run exited 0 with the memory's numbers under the ``vlm_mpc`` label and every re-run asked
+    again. With ``vlm.send_image: false`` the same server answers and the run completes."""
+    from typer.testing import CliRunner
+
+    from vlmmpc.cli import app
+
+    generate(tmp_path / "data", n_scenes=1)  # with camera frames
+    srv = FakeServer()
+    srv.httpd.mode = "text_only"
+    try:
+        args = ["run", "--config", "configs/vlm_mpc.yaml",
+                "--set", f"scenes.dataroot={tmp_path / 'data'}", "--set", "scenes.names=[scene-0061]",
+                "--set", "controllers=[{name: vlm_mpc}]", "--set", "environment.kind=scene_tags",
+                "--set", "vlm.backend=openai", "--set", f"vlm.base_url={srv.url}/v1", "--set", "vlm.model=text-only",
+                "--set", "vlm.cache=none", "--set", "vlm.retries=0", "--set", "vlm.timeout_s=10",
+                "--set", f"prompts={templates}", "--set", "executor.kind=serial"]
+        res = CliRunner().invoke(app, args + ["--out", str(tmp_path / "run")])
+        assert res.exit_code != 0
+        text = " ".join(res.output.split())
+        assert "refuses the camera image" in text and "vlm.send_image: false" in text and srv.url in text, text
+        assert "Traceback" not in res.output
+        n_image_requests = len(srv.httpd.requests)
+        assert n_image_requests == 1  # stopped at the first call, not asked at every slot
+        res = CliRunner().invoke(app, args + ["--out", str(tmp_path / "run2"), "--set", "vlm.send_image=false"])
+        assert res.exit_code == 0, res.output
+        calls = pd.read_csv(tmp_path / "run2" / "calls.csv", keep_default_na=False)
+        assert (calls.image_sent.astype(str) == "False").all() and not calls.transport_error.astype(str).eq("True").any()
+    finally:
+        srv.stop()
+
+
 # ---------------------------------------------------------------------------------------------
 # A scripted fake at the transport level: every bad answer completes the scene
 # ---------------------------------------------------------------------------------------------

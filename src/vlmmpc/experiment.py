@@ -546,6 +546,18 @@ def contact_columns(res: SimResult) -> dict:
     return out
 
 
+def _failure_summary(errors: list[str]) -> str:
+    """``runs failed for: …`` with the scenes that failed with one message named together (a
+    server refusing images fails every scene alike: one line, not sixteen copies of it)."""
+    groups: dict[str, list[str]] = {}
+    for e in errors:
+        name, _, msg = e.partition(": ")
+        groups.setdefault(msg, []).append(name)
+    parts = [f"{', '.join(names[:3])}{f' and {len(names) - 3} more scene(s)' if len(names) > 3 else ''}: {msg}"
+             for msg, names in groups.items()]
+    return "runs failed for: " + "; ".join(parts)
+
+
 def _never_reached_the_model(row: dict) -> bool:
     """A stored result whose upper-layer calls all failed in transport (server down, timeouts):
     its metrics are the fallback's, so a later run asks again instead of replaying it."""
@@ -943,7 +955,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
         manifest.update(status="failed", failures=errors, wall_s=round(time.perf_counter() - t0, 3),
                         finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
         write_manifest(out, manifest)
-        raise RuntimeError("runs failed for: " + "; ".join(errors))
+        raise RuntimeError(_failure_summary(errors))
     rows = [results[(k, key)] for k in range(len(scenes)) for key in controllers]
     df = _write_tables_of_rows(out, rows)
     # "reporting" until the report is written: a run stopped while drawing it is "interrupted",

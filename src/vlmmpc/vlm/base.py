@@ -64,7 +64,29 @@ class VLMProtocolError(VLMError):
 
 
 class VLMConfigError(VLMError, ValueError):
-    """A client that cannot be configured (missing API-key variable, bad option)."""
+    """A client that cannot be configured (missing API-key variable, bad option, a model file
+    that does not load, a server that refuses the images it is sent). Not a transport fault:
+    :func:`ask` lets it through, so the run stops with its message instead of falling back on
+    every call (SPEC §4: a capability mismatch is an error, not a fallback)."""
+
+
+#: what servers answer when a text-only model is sent an image: llama.cpp's server without a
+#: projector, Ollama, vLLM, OpenAI
+_IMAGE_REFUSAL = re.compile(r"image input is not supported|(does not|doesn't) support (image|vision)"
+                            r"|not a multimodal model|only supported by certain models|image_url is not supported"
+                            r"|missing data required for image input|no vision", re.IGNORECASE)
+
+
+def image_refusal(exc: Exception, request: "VLMRequest", where: str, model: str) -> "VLMConfigError | None":
+    """A :class:`VLMConfigError` naming the server, the model and the fix when ``exc`` is a
+    server's refusal of the image that ``request`` carried; None otherwise."""
+    if request.image is None or not _IMAGE_REFUSAL.search(str(exc)):
+        return None
+    err = VLMConfigError(f"{where} refuses the camera image: model {model!r} takes no image input ({exc}). "
+                         f"Use a vision model (for llama.cpp: its mmproj projector), or set vlm.send_image: false "
+                         f"to run this controller without the frame (the report then says so)")
+    err.latency_s = getattr(exc, "latency_s", None)
+    return err
 
 
 class AnswerError(ValueError):
@@ -498,7 +520,7 @@ def ask(client: VLMClient, request: VLMRequest, parse: Callable[[str], tuple[T, 
     invalid answer (``notes``: what ``parse`` repaired, e.g. clamped values; a repaired answer
     is valid but not valid on the first attempt), which is re-asked with the error appended to the user message (at most
     ``retries`` re-asks). Transport errors end the call (no re-ask: a server that is down or
-    timing out is not helped by another long request)."""
+    timing out is not helped by another long request); a :class:`VLMConfigError` is raised."""
     if retries < 0:
         raise ValueError(f"retries must be >= 0, got {retries}")
     turns: list[dict] = []
@@ -509,6 +531,8 @@ def ask(client: VLMClient, request: VLMRequest, parse: Callable[[str], tuple[T, 
         t0 = time.perf_counter()
         try:
             resp = client.complete(req)
+        except VLMConfigError:
+            raise  # a capability mismatch or a bad client stops the run (SPEC §4), never a fallback
         except VLMError as exc:
             lat = exc.latency_s if exc.latency_s is not None else time.perf_counter() - t0
             error, transport = f"{type(exc).__name__}: {exc}", True

@@ -65,7 +65,7 @@ from pathlib import Path
 
 from vlmmpc.procs import available_cpus
 from vlmmpc.vlm.base import (VLMConfigError, VLMProtocolError, VLMRequest, VLMResponse, VLMTimeout,
-                             VLMUnavailable, image_mime, read_image)
+                             VLMUnavailable, image_mime, image_refusal, read_image)
 
 
 def packaged_smollm2() -> Path:
@@ -478,10 +478,9 @@ class LlamaCppClient:
                 raise err
         if "error" in out:
             exc = out["error"]
-            err = (VLMProtocolError if "image input is not supported" not in str(exc) else VLMConfigError)(
-                f"llama.cpp rejected the request: {exc}")
+            err = VLMProtocolError(f"llama.cpp rejected the request: {exc}")
             err.latency_s = latency
-            raise err from exc
+            raise image_refusal(err, request, f"the embedded llama.cpp ({self.model_path.name})", self.model) or err from exc
         data = out.get("result")
         if not isinstance(data, dict) or "error" in data or not data.get("choices"):
             msg = data.get("error") if isinstance(data, dict) else data

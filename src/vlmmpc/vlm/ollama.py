@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 
-from vlmmpc.vlm.base import VLMConfigError, VLMProtocolError, VLMRequest, VLMResponse, image_b64
+from vlmmpc.vlm.base import VLMConfigError, VLMProtocolError, VLMRequest, VLMResponse, image_b64, image_refusal
 from vlmmpc.vlm.openai_compat import Structured, _snippet, post_json
 
 
@@ -58,12 +58,19 @@ class OllamaClient:
         return body
 
     def complete(self, request: VLMRequest) -> VLMResponse:
-        data, latency = post_json(self.url, self.body(request), timeout_s=float(request.timeout_s or self.timeout_s),
-                                  use_env_proxy=self.use_env_proxy)
+        try:
+            data, latency = post_json(self.url, self.body(request), timeout_s=float(request.timeout_s or self.timeout_s),
+                                      use_env_proxy=self.use_env_proxy)
+        except VLMProtocolError as exc:  # Ollama: HTTP 400 "this model does not support image input"
+            refused = image_refusal(exc, request, self.url, self.model) if self.supports_images else None
+            if refused is not None:
+                raise refused from exc
+            raise
         if not isinstance(data, dict):
             raise VLMProtocolError(f"answer from {self.url} is not a JSON object: {_snippet(json.dumps(data))}", 200)
         if "error" in data:
-            raise VLMProtocolError(f"Ollama error from {self.url}: {_snippet(str(data['error']))}", 200)
+            err = VLMProtocolError(f"Ollama error from {self.url}: {_snippet(str(data['error']))}", 200)
+            raise (image_refusal(err, request, self.url, self.model) if self.supports_images else None) or err
         msg = data.get("message")
         if not isinstance(msg, dict) or "content" not in msg:
             raise VLMProtocolError(f"answer from {self.url} has no message.content: {_snippet(json.dumps(data))}", 200)

@@ -40,7 +40,7 @@ from email.utils import parsedate_to_datetime
 from typing import Literal
 
 from vlmmpc.vlm.base import (VLMConfigError, VLMError, VLMProtocolError, VLMRequest, VLMResponse, VLMTimeout,
-                             VLMUnavailable, image_b64, image_mime)
+                             VLMUnavailable, image_b64, image_mime, image_refusal)
 
 Structured = Literal["json_schema", "json_object", "none"]
 MAX_RESPONSE_BYTES = 16 * 1024 * 1024
@@ -290,6 +290,9 @@ class OpenAICompatClient:
             data, latency = self._post_waiting_out_rate_limits(body, timeout, headers, t0)
         except VLMProtocolError as exc:
             if not self._rejects_json_schema(request, exc):
+                refused = image_refusal(exc, request, self.url, self.model) if self.supports_images else None
+                if refused is not None:
+                    raise refused from exc
                 raise
             # resend as json_object + schema within what is left of the same timeout
             left = timeout - (time.perf_counter() - t0)
