@@ -80,23 +80,25 @@ def test_pet_leader_stops_and_ego_stops_3m_behind():
 
 
 def test_pet_collision_with_stopped_leader_is_zero_even_without_flag():
-    # the ego drives through a stopped car: the profile alone (leader "left" 30 m at t0) would
-    # read 3 s, the overlap check catches it
+    # the ego drives through a stopped car: the car never left 30 m, so the profile has no point
+    # (it read 3 s, "ego arrives − car first seen", before the audit of 2026-12-25); the overlap
+    # check catches the drive-through
     t = _grid(6.0)
     front = 10.0 * t
     rear = np.full_like(t, 30.0)
-    _, pet = pet_profile(t, front, t, rear)
-    assert pet.min() == pytest.approx(3.0)
+    p, pet = pet_profile(t, front, t, rear)
+    assert p.size == 0 and pet.size == 0
     assert min_pet(t, front, [(t, rear)]) == 0.0
     assert min_pet(t, front, [(t, rear)], collided=True) == 0.0
 
 
 def test_pet_negative_when_ego_reaches_point_first_and_clamped():
-    # leader rear 10 + 2t, ego front 10t: the ego runs through it; at p = 20: 2 s - 5 s = -3 s
+    # leader rear 10 + 2t, ego front 10t: the ego runs through it; at p = 19.75: 1.975 s - 4.875 s
+    # (p = 20, where the leader's window ends, it has not been seen to leave: no PET there)
     t = _grid(5.0)
     p, pet = pet_profile(t, 10.0 * t, t, 10.0 + 2.0 * t)
-    assert p[-1] == pytest.approx(20.0)
-    assert pet.min() == pytest.approx(-3.0, abs=1e-9)
+    assert p[-1] == pytest.approx(19.75)
+    assert pet.min() == pytest.approx(-2.9, abs=1e-9)
     assert min_pet(t, 10.0 * t, [(t, 10.0 + 2.0 * t)]) == 0.0
 
 

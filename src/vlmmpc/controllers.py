@@ -26,13 +26,16 @@ class Controller(Protocol):
 
 @dataclass
 class RealWorld:
-    """The logged human/AV trajectory, evaluated with the same metrics."""
+    """The logged human/AV trajectory, evaluated with the same metrics. ``mpc``: the run's lower
+    layer, whose braking limit and engine lag set the crossing-traffic look-ahead of the obstacle
+    selection (SPEC §2) as for the simulated controllers (None: the defaults)."""
 
     sim: SimConfig
     name: str = "real_world"
+    mpc: MPCConfig | None = None
 
     def run(self, scene: Scene) -> SimResult:
-        return replay_log(scene, self.sim)
+        return replay_log(scene, self.sim, self.mpc)
 
 
 @dataclass

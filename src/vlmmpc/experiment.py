@@ -60,8 +60,8 @@ class MPCSection(_Model):
     u_max: float = Field(3.0, gt=0)
     rho: float = Field(1e4, gt=0)
     soft_min_gap: bool = False
-    d_min: float = 1.0
-    rho_gap: float = 1e3
+    d_min: float = Field(1.0, ge=0)
+    rho_gap: float = Field(1e3, gt=0)
     gap_cost: Literal["two_sided", "one_sided"] = "two_sided"
     min_time_headway: float | None = Field(None, ge=0)
     rho_headway: float = Field(1e3, gt=0)
@@ -242,8 +242,9 @@ class ControllerSpec(_Model):
 
 def _override_error(where: str, section: str, exc: ValidationError) -> ValueError:
     """One message for the invalid keys of a controller's ``mpc:`` / ``sim:`` override."""
-    return ValueError("; ".join(f"{where}: {section}{''.join('.' + str(x) for x in e['loc'])}: {e['msg']}"
-                                for e in exc.errors()))
+    return ValueError("; ".join(f"{where}: {section}{''.join('.' + str(x) for x in e['loc'])}: "
+                                + ("unknown key (check its spelling and level)" if e["type"] == "extra_forbidden"
+                                   else e["msg"]) for e in exc.errors()))
 
 
 class RunConfig(_Model):
@@ -377,7 +378,7 @@ def build_controllers(cfg: RunConfig, *, memory: ReferenceMemory | None = None,
         mpc = cfg.mpc_config(spec)  # this controller's lower layer (its `mpc:` keys over the run's)
         sim = cfg.sim_config(spec)  # and its loop timing (`sim:` keys)
         if spec.name == "real_world":
-            out[spec.key] = RealWorld(sim=sim, name=spec.key)
+            out[spec.key] = RealWorld(sim=sim, name=spec.key, mpc=mpc)
         elif spec.name == "mpc":
             out[spec.key] = UpperLayerMPC(memory=memory, mpc=mpc, sim=sim, name=spec.key)
         else:
@@ -578,6 +579,10 @@ def _planned_span(scene: Scene, t: np.ndarray) -> np.ndarray:
     return np.array([t[0], t[0] + math.floor((scene.t[-1] - t[0]) / dt + 1e-9) * dt], dtype=float)
 
 
+#: s, the spacing at which the logged drive's ego track is sampled for PET (between the grid's steps)
+LOGGED_PET_DT = 0.01
+
+
 def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
     """One row of metrics.csv for a scene × controller result."""
     tr = res.trajectory
@@ -596,11 +601,17 @@ def metrics_row(scene: Scene, controller: str, res: SimResult) -> dict:
             "collision_at": (res.collisions[0]["t"], res.collisions[0]["speed"]) if res.collisions else None}
     row = {"scene_token": scene.token, "scene_name": scene.name, "controller": controller,
            **{k: bool(v) for k, v in scene.tags.as_dict().items()}, "location": scene.location}
-    row.update(M.scalar_metrics(data))
     # the logged drive's RMS^a is that of its acceleration trace (the scene's smoothed estimate,
     # SPEC §1), like its max |a|, jerk and comfort: a re-fit of the logged speed smoothed it twice
     # where that speed is itself a fit of s(t) (no CAN bus): 1.08 against 1.28 m/s² on a sine
     logged = controller == "real_world" or res.trajectory["u"].isna().all()
+    if logged and len(t) > 1:
+        # PET of the logged drive on its own track (the monotone cubic through the keyframes that
+        # replay_log samples) every LOGGED_PET_DT: the grid's samples joined by straight lines cut
+        # its curves, so PET moved with sim.dt (76 ms from 0.1 to 0.25 s on a scene)
+        tt = np.union1d(t, np.arange(t[0], t[-1], LOGGED_PET_DT))
+        data["pet_ego"] = (tt, logged_s(scene, tt) + scene.ego.rear_axle_to_front)
+    row.update(M.scalar_metrics(data))
     row["pet_paper"] = pet_paper_of_run(scene, tr, logged=logged)
     row.update(contact_columns(res))
     made = [c for c in res.calls if not c.get("skipped")]

@@ -115,6 +115,20 @@ def _first_reach(t: np.ndarray, pos: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.where(i == 0, t[0], out)
 
 
+def _leaves(t: np.ndarray, pos: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Time a non-decreasing ``pos(t)`` (a leader's rear bumper) *leaves* each ``p``: the last
+    moment it is at or behind ``p``, by linear interpolation up to the first sample beyond it —
+    the end of a stop at ``p``, not its start; NaN where it never gets beyond ``p`` within the
+    samples (a parked car never left the point its rear stands on: no PET there, audit of
+    2026-12-25 — it gave PET = "ego arrives" − "car first annotated", a false near miss)."""
+    i = np.searchsorted(pos, p, side="right")  # first sample with pos > p
+    j = np.clip(i, 1, len(pos) - 1) if len(pos) > 1 else np.zeros_like(i)
+    lo, hi = pos[j - 1], pos[j]
+    den = np.where(hi > lo, hi - lo, 1.0)
+    out = t[j - 1] + (p - lo) / den * (t[j] - t[j - 1])
+    return np.where(i >= len(pos), np.nan, np.where(i == 0, t[0], out))
+
+
 def pet_profile(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray, rear_s: np.ndarray,
                 *, step: float = PET_STEP) -> tuple[np.ndarray, np.ndarray]:
     """Car-following post-encroachment time along the path.
@@ -127,7 +141,8 @@ def pet_profile(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray, rear
 
     where each crossing time is found by linear interpolation of the *monotone* (cumulative
     maximum) position, so a noisy track that jitters backwards still has one crossing time per
-    point. A leader's rear bumper passing ``p`` is the moment the leader has left ``p``.
+    point. A leader's rear bumper passing ``p`` is the moment the leader has left ``p`` (where it
+    stood at ``p``, the end of that stop; points it never got beyond have no PET).
     Negative values mean the ego front reached ``p`` before the leader had left it — the boxes
     overlapped (a collision).
 
@@ -160,7 +175,9 @@ def _grid_profile(tracks, step: float) -> tuple[np.ndarray, np.ndarray]:
     p = lo + step * np.arange(int(np.floor((hi - lo) / step + 1e-9)) + 1)
     if hi - p[-1] > 1e-9:
         p = np.append(p, hi)
-    return p, _first_reach(te, fe, p) - _first_reach(tl, rl, p)
+    pet = _first_reach(te, fe, p) - _leaves(tl, rl, p)
+    ok = np.isfinite(pet)  # points the leader never left (it stands there at the end) have none
+    return p[ok], pet[ok]
 
 
 def _pet_tracks(t_ego, front_s, t_lead, rear_s):
@@ -189,7 +206,8 @@ def _refined_min(tracks, p: np.ndarray, pet: np.ndarray, keep_negative: bool) ->
     if b <= a:
         return best
     q = np.linspace(a, b, 51)
-    fine = _first_reach(te, fe, q) - _first_reach(tl, rl, q)
+    fine = _first_reach(te, fe, q) - _leaves(tl, rl, q)
+    fine = fine[np.isfinite(fine)]
     if not keep_negative:
         fine = fine[fine >= 0.0]
     return min(best, float(np.min(fine))) if len(fine) else best
@@ -597,6 +615,8 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
       users only, as for the contact fallback below);
     - ``leaders``: list of ``(t_lead, rear_s)`` followed-leader segments (see :func:`min_pet`);
     - ``s_log``: the logged ego rear-axle along-path position over the same span, m;
+    - optional ``pet_ego``: ``(t, front_s)`` of the ego for PET when it is finer than the grid
+      (the logged drive: its keyframes merged in, as its track is linear between them);
     - optional ``collision_at``: ``(time, ego speed)`` of the first *at-fault contact* with a
       vehicle or road user, or ``None`` — the simulator's oriented-box contact test
       (:mod:`vlmmpc.sim.contacts`) always passes it. Only when it is absent (plain arrays) is a
@@ -630,7 +650,8 @@ def _collided(data: RunMapping) -> bool:
 
 @register("min_pet")
 def _m_min_pet(d: RunMapping) -> float:
-    return min_pet(d["t"], d["front_s"], d["leaders"], collided=_collided(d), contacts_known="collision_at" in d)
+    t, front = d.get("pet_ego", (d["t"], d["front_s"]))
+    return min_pet(t, front, d["leaders"], collided=_collided(d), contacts_known="collision_at" in d)
 
 
 def _lead_gap(d: RunMapping) -> np.ndarray:

@@ -17,7 +17,8 @@ row of calls.csv: ``policy``, ``backend``, ``model``, ``call_index``, ``t``, ``p
 ``theta`` (JSON list ``[N, Q, R, Q_h, v_d, h_d]`` or ""), ``valid_first`` (the first answer was
 valid *as answered*: never for a clamped one), ``valid``,
 ``attempts``, ``prompt_tokens``, ``completion_tokens`` (summed over turns; None when the
-backend does not report them), ``turn_latencies`` and ``turn_errors`` (JSON lists),
+backend does not report them), ``turn_latencies``, ``turn_errors``, ``turn_texts`` (each turn's
+answer, truncated like ``raw_text``) and ``turn_tokens`` (``[prompt, completion]`` per turn) — JSON lists,
 ``error`` ("" on success), ``transport_error``, ``fallback`` ("" | "previous" | "memory": what
 stays in force when no valid θ came back), ``cached``, ``clamped`` (JSON list of what clamp mode
 moved into the bounds, "" when nothing; such a call is valid but not ``valid_first``).
@@ -154,6 +155,10 @@ class _PolicyBase:
             "completion_tokens": ans.completion_tokens,
             "turn_latencies": json.dumps([round(t["latency_s"], 6) for t in ans.turns]),
             "turn_errors": json.dumps([t["error"] for t in ans.turns]),
+            # every turn's answer and tokens (raw_text is the last): the first answer decides
+            # "valid on the first attempt" (SPEC §4: logged for each turn)
+            "turn_texts": json.dumps([t["text"] for t in ans.turns]),
+            "turn_tokens": json.dumps([[t["prompt_tokens"], t["completion_tokens"]] for t in ans.turns]),
             "error": ans.error, "transport_error": bool(ans.transport_error), "cached": bool(ans.cached),
             "clamped": json.dumps(ans.clamped) if ans.clamped else "",
         }
@@ -210,7 +215,9 @@ class VLMMPCPolicy(_PolicyBase):
         row = self._row(ctx, prompt, ans, env, cell, note)
         row["theta"] = json.dumps([_jnum(x) for x in ans.theta.as_list()]) if ans.theta is not None else ""
         row["fallback"] = self._fallback(ans.theta is not None)
-        return UpperLayerAnswer(theta=ans.theta, latency=ans.total_latency_s, log=row)
+        # the θ̄ of the cell the prompt named (perceived or ground truth): in force until an answer
+        mem = self._memory(ctx, env)[0] if ctx.call_index == 0 else None
+        return UpperLayerAnswer(theta=ans.theta, latency=ans.total_latency_s, log=row, memory_theta=mem)
 
 
 class LLMMPCPolicy(VLMMPCPolicy):
@@ -276,6 +283,8 @@ def parse_plan(text: str, *, v_max: float = 20.0, horizons: Sequence[float] = AC
                           f'{", ".join(f"+{h:g}" for h in horizons)} s), got {json.dumps(vals)[:80]}')
     out = []
     for i, v in enumerate(vals):
+        if isinstance(v, str) and re.fullmatch(r"\s*" + _NUM + r"\s*", v):
+            v = float(v)  # a number written as a string, accepted as in θ's answers
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise AnswerError(f"s[{i}] must be a number, got {json.dumps(v)[:40]}")
         if isinstance(v, int) and not -1e300 < v < 1e300:  # float() would raise OverflowError

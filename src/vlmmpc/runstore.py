@@ -132,7 +132,11 @@ class KeyMaker:
         cfg = self.cfg
         m = {**self._common, "controller": spec.name, "spec": spec.model_dump(mode="json"),
              "scene": scene_fingerprint(scene), "sim": cfg.sim_for(spec).model_dump(mode="json")}
-        if spec.name != "real_world":
+        if spec.name == "real_world":
+            # the yield look-ahead of its obstacle selection uses the run's braking limit and lag
+            mpc = cfg.mpc_for(spec)
+            m["yield_look_ahead"] = {"u_min": mpc.u_min, "tau": mpc.tau}
+        else:
             m["mpc"] = cfg.mpc_for(spec).model_dump(mode="json")
             m["memory_key"] = cfg.memory_key
             if spec.name == "mpc":

@@ -29,7 +29,7 @@ from vlmmpc.metrics import line_crossings
 from vlmmpc.sim.agents import IDMAgents, IDMParams
 from vlmmpc.sim.contacts import ContactMonitor
 from vlmmpc.sim.obstacles import (LOOK_AHEAD_MARGIN, ObstacleView, SceneTracks, SelectionMemory, prediction_limit_tuples,
-                                  select_obstacle_tuples, select_obstacles, yield_look_ahead)
+                                  overtakers_ahead, select_obstacle_tuples, select_obstacles, yield_look_ahead)
 from vlmmpc.types import DrivingParams, Scene
 
 
@@ -83,6 +83,9 @@ class UpperLayerAnswer:
     latency: float = 0.0
     log: dict = field(default_factory=dict)
     plan: tuple[np.ndarray, np.ndarray] | None = None  # LLM-to-Action: (scene times s, path s m)
+    #: the memory θ̄ the policy's prompt used (its M(E₀)): in force at once while no answer has
+    #: taken effect — with ``memory_key: perceived`` the perceived cell's, not the scene tags'
+    memory_theta: DrivingParams | None = None
 
 
 class UpperLayerPolicy(Protocol):
@@ -127,20 +130,47 @@ class SimResult:
     agents: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
-def _leader_segments(t: np.ndarray, ids: list[str], kinds: list[str],
-                     rears: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def _leader_segments(t: np.ndarray, ids: list[str], kinds: list[str], rears: np.ndarray,
+                     scene: Scene | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Contiguous stretches with the same followed *road user* (a vehicle, or a pedestrian walking
-    along the lane; not a crossing point or a stop line) → (t, rear_s) for PET."""
+    along the lane; not a crossing point or a stop line) → (t, rear_s) for PET. With ``scene``
+    (replayed traffic), the leader's own keyframes inside a stretch are added to the grid samples:
+    its track is linear between keyframes, and the grid's samples alone cut its corners where it
+    speeds up or slows down between two steps (PET moved with ``sim.dt``: 10 ms from 0.1 to 0.2 s,
+    audit of 2026-12-25)."""
     segs, start = [], None
     users = ("vehicle", "pedestrian")
+    by_id = {o.instance_token: o for o in scene.obstacles} if scene is not None else {}
     for k in range(len(t) + 1):
         cur = ids[k] if k < len(t) and kinds[k] in users else None
         prev = ids[k - 1] if k > 0 and kinds[k - 1] in users else None
         if cur != prev:
             if prev is not None and start is not None and k - start >= 2:
-                segs.append((t[start:k].copy(), rears[start:k].copy()))
+                seg = (t[start:k].copy(), rears[start:k].copy())
+                segs.append(_with_keyframes(by_id[prev], *seg) if prev in by_id else seg)
             start = k if cur is not None else None
     return segs
+
+
+def _with_keyframes(o, ts: np.ndarray, rs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(ts, rs)`` with obstacle ``o``'s keyframes strictly inside ``(ts[0], ts[-1])`` and not on
+    a grid sample merged in, its rear bumper there computed as :class:`SceneTracks` computes it
+    on the grid (centre along the path minus the along-path half extent of the box at its yaw)."""
+    if len(o.t) < 2:
+        return ts, rs
+    inside = (o.t > ts[0] + 1e-9) & (o.t < ts[-1] - 1e-9)
+    if inside.any():
+        j = np.searchsorted(ts, o.t[inside])
+        on_grid = np.abs(ts[np.clip(j, 0, len(ts) - 1)] - o.t[inside]) < 1e-9
+        on_grid |= np.abs(ts[np.clip(j - 1, 0, len(ts) - 1)] - o.t[inside]) < 1e-9
+        inside[np.flatnonzero(inside)[on_grid]] = False
+    if not inside.any():
+        return ts, rs
+    yaw = np.unwrap(o.yaw_rel)[inside]
+    half_par = 0.5 * (o.length * np.abs(np.cos(yaw)) + o.width * np.abs(np.sin(yaw)))
+    tt = np.concatenate([ts, o.t[inside]])
+    order = np.argsort(tt, kind="stable")
+    return tt[order], np.concatenate([rs, o.s[inside] - half_par])[order]
 
 
 #: obstacles that are places, not road users: headway, TTC and DRAC are to the road user ahead
@@ -208,6 +238,7 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
                         crossing_angle_deg=cfg.crossing_angle_deg) if cfg.agents == "idm" else None)
     plant = Plant(tau=mpc.tau, dt=cfg.dt, x=np.array([scene.ego_s[0], scene.ego_v[0], scene.ego_a[0]]))
     theta = memory_theta.validated(mpc.v_max)
+    answered = False  # whether an answer's θ has taken effect (until then the memory's is in force)
     if policy.update_interval is None:
         call_times = [0.0]
     elif policy.update_interval == 0:
@@ -245,6 +276,7 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     sel = dict(corridor_half_width=cfg.corridor_half_width, crossing_yield=cfg.crossing_yield,
                crossing_angle_deg=cfg.crossing_angle_deg, memory=seen_before,
                follow_overtakers=cfg.follow_overtakers)
+    lead_sel = dict(corridor_half_width=cfg.corridor_half_width, crossing_angle_deg=cfg.crossing_angle_deg)
     look_min, brake, tau = float(cfg.look_ahead), max(abs(mpc.u_min), 1e-6), float(mpc.tau)
     control, check = bank.control, contacts.check
     check_contacts = not states_only or cfg.stop_on_collision
@@ -261,7 +293,7 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         # upper layer: answers that have arrived take effect, then a new call if one is due
         if pending is not None and t + 1e-9 >= pending[0]:
             if pending[1] is not None:
-                theta = pending[1]
+                theta, answered = pending[1], True
             if pending[2] is not None:
                 plan = pending[2]
             pending = None
@@ -279,12 +311,15 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
                     theta_prev=theta, memory_theta=memory_theta, call_index=len(calls),
                     image=_image_at(scene, float(t)))
                 ans = policy(ctx)
+                if ans.memory_theta is not None and not answered:
+                    theta = ans.memory_theta.validated(mpc.v_max)  # SPEC §4: M(E₀) until the first answer
                 lat = {"measured": ans.latency, "fixed": cfg.fixed_latency, "none": 0.0}[cfg.latency]
                 effective = float(t) + max(lat, 0.0)
                 row = {"t_call": float(t), "latency": float(ans.latency), "t_effective": effective, **ans.log}
                 new = ans.theta.validated(mpc.v_max) if ans.theta is not None else None
                 new_plan = _plan_from(ans.plan, float(t), s_ego)
                 if lat <= 0:
+                    answered = answered or new is not None
                     theta = new or theta
                     plan = new_plan or plan
                 else:
@@ -304,7 +339,12 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         th_at.append(theta)
         if near is not None:
             ob_id[k], ob_kind[k], rears[k], ob_v[k], gaps[k] = near
-            lead_gap[k], lead_v[k] = _lead_of(obstacles, tracks, k, index)
+        if not cfg.follow_overtakers and seen_before.passed.any():  # not obstacles, but the road user ahead
+            ahead = obstacles + overtakers_ahead(tracks, k, front, scene, memory=seen_before, **lead_sel)
+        else:
+            ahead = obstacles
+        if ahead:
+            lead_gap[k], lead_v[k] = _lead_of(ahead, tracks, k, index)
         status[k], fallback[k], ok[k] = out.status, out.fallback, out.success
         if check_contacts:
             check(k, t, s_ego, v)
@@ -346,7 +386,7 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
                          "solver_status": status[:m], "fallback": fallback[:m],
                          "solve_time_ms": np.array(solve_ms, dtype=float), "collision": coll[:m]})
     traj["N"] = traj["N"].astype(int)
-    segs = _leader_segments(grid[:m], ob_id[:m], ob_kind[:m], rears_a)
+    segs = _leader_segments(grid[:m], ob_id[:m], ob_kind[:m], rears_a, scene if agents is None else None)
     return SimResult(trajectory=traj, collisions=[e.as_dict() for e in contacts.at_fault],
                      solver_failures=bank.failures, calls=calls, leader_segments=segs,
                      wall_time=time.perf_counter() - wall0,
@@ -391,9 +431,8 @@ def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.
                 out.append({"kind": "stop_line", "object": sl.token, "t": tc, "speed": _speed_at(t, v, tc, k)})
     if len(tracks) and m:
         sin_min = math.sin(math.radians(cfg.crossing_angle_deg))
-        active = (tracks.seen[:, :m] & tracks.valid[:, None]
-                  & (np.abs(np.sin(tracks.yaw[:, :m])) > sin_min)
-                  & (np.abs(tracks.d[:, :m]) - tracks.half_perp[:, :m] < cfg.corridor_half_width))
+        crossing = tracks.seen[:, :m] & tracks.valid[:, None] & (np.abs(np.sin(tracks.yaw[:, :m])) > sin_min)
+        active = crossing & (np.abs(tracks.d[:, :m]) - tracks.half_perp[:, :m] < cfg.corridor_half_width)
         back_s = front_s - scene.ego.length
         for i in np.flatnonzero(active.any(axis=1)):
             near_edge = tracks.s[i, :m] - tracks.half_par[i, :m]
@@ -410,10 +449,44 @@ def find_overruns(scene: Scene, tracks: SceneTracks, t: np.ndarray, front_s: np.
                 d_c = (1.0 - w) * tracks.d[i, k] + w * tracks.d[i, k + 1]
                 hp_c = (1.0 - w) * tracks.half_perp[i, k] + w * tracks.half_perp[i, k + 1]
                 at_tc = bool((active[i, k] or active[i, k + 1]) and abs(d_c) - hp_c < cfg.corridor_half_width)
-                if at_tc or (j < m and alongside[j] and active[i, j]):
+                if (at_tc or (j < m and alongside[j] and active[i, j])
+                        or any(_enters_while_alongside(tracks, i, q, max(w, 0.0) if q == k else 0.0, front_s, back_s,
+                                                       cfg.corridor_half_width) for q in range(k, min(j, m - 1))
+                               if crossing[i, q] and crossing[i, q + 1])):
                     out.append({"kind": "crossing", "object": tracks.ids[i], "t": tc, "speed": _speed_at(t, v, tc, k)})
                     break
     return sorted(out, key=lambda o: o["t"])
+
+
+def _positive_on(a0: float, a1: float, lo: float, hi: float) -> tuple[float, float]:
+    """The part of ``[lo, hi]`` (fractions of a step) where ``a0 + (a1 − a0)·w > 0``; empty
+    when the returned low end is not below the high end."""
+    if a1 == a0:
+        return (lo, hi) if a0 > 0 else (1.0, 0.0)
+    w0 = a0 / (a0 - a1)  # the zero
+    return (max(lo, w0), hi) if a1 > a0 else (lo, min(hi, w0))
+
+
+def _enters_while_alongside(tracks: SceneTracks, i: int, q: int, w_start: float, front_s: np.ndarray,
+                            back_s: np.ndarray, corridor_half_width: float) -> bool:
+    """Whether crossing road user ``i`` (seen and crossing at both steps) is in the corridor at
+    some moment between steps ``q`` and ``q + 1`` (from the fraction ``w_start`` on) while the ego
+    box still overlaps its along-path extent — every quantity linear between the steps, as the
+    crossing itself. A car that enters
+    the corridor 30 ms before the ego's rear clears it was counted or not as the grid fell (audit
+    of 2026-12-25): the steps alone see neither moment."""
+    s0, s1 = tracks.s[i, q], tracks.s[i, q + 1]
+    hp0, hp1 = tracks.half_par[i, q], tracks.half_par[i, q + 1]
+    d0, d1 = tracks.d[i, q], tracks.d[i, q + 1]
+    hw0, hw1 = corridor_half_width + tracks.half_perp[i, q], corridor_half_width + tracks.half_perp[i, q + 1]
+    lo, hi = w_start, 1.0
+    for a0, a1 in ((front_s[q] - (s0 - hp0), front_s[q + 1] - (s1 - hp1)),  # front past its near edge
+                   ((s0 + hp0) - back_s[q], (s1 + hp1) - back_s[q + 1]),  # rear short of its far edge
+                   (hw0 - d0, hw1 - d1), (hw0 + d0, hw1 + d1)):  # |d| − w⊥/2 below the half-width
+        lo, hi = _positive_on(float(a0), float(a1), lo, hi)
+        if lo >= hi:
+            return False
+    return True
 
 
 def _speed_at(t: np.ndarray, v: np.ndarray, tc: float, k: int) -> float:
@@ -498,7 +571,12 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None
         if obs:
             near = min(obs, key=lambda o: o.gap)
             gap[k], ov[k], rears[k], ids[k], kinds[k] = near.gap, near.v, near.rear, near.id, near.kind
-            lead_gap[k], lead_v[k] = _lead_of([(o.id, o.kind, o.rear, o.v, o.gap) for o in obs], tracks, k, index)
+        ahead = [(o.id, o.kind, o.rear, o.v, o.gap) for o in obs]
+        if not cfg.follow_overtakers:  # never obstacles (SPEC §2), but the road user ahead
+            ahead += overtakers_ahead(tracks, k, float(front_s[k]), scene, corridor_half_width=cfg.corridor_half_width,
+                                      crossing_angle_deg=cfg.crossing_angle_deg, memory=seen_before)
+        if ahead:
+            lead_gap[k], lead_v[k] = _lead_of(ahead, tracks, k, index)
         contacts.check(k, float(t), float(s[k]), float(v[k]))
         coll[k] = contacts.in_at_fault_contact
     traj = pd.DataFrame({"t": grid, "s": s, "v": v, "a": a, "u": np.full(n, np.nan),
@@ -506,7 +584,7 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None
                          "obstacle_kind": kinds, "obstacle_v": ov, "lead_gap": lead_gap, "lead_v": lead_v,
                          "collision": coll})
     return SimResult(trajectory=traj, collisions=[e.as_dict() for e in contacts.at_fault],
-                     solver_failures=0, calls=[], leader_segments=_leader_segments(grid, ids, kinds, rears),
+                     solver_failures=0, calls=[], leader_segments=_leader_segments(grid, ids, kinds, rears, scene),
                      wall_time=time.perf_counter() - wall0,
                      contacts=[e.as_dict() for e in contacts.events],
                      overruns=find_overruns(scene, tracks, grid, front_s, v, cfg))

@@ -244,6 +244,27 @@ def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, 
     return out
 
 
+def overtakers_ahead(tracks: SceneTracks, k: int, front: float, scene: Scene, *, corridor_half_width: float,
+                     crossing_angle_deg: float, memory: SelectionMemory | None) -> list[ObstacleTuple]:
+    """Road users in the lane ahead of the front bumper (or reached by it) at grid index ``k``
+    that came from behind and have since been wholly ahead (``memory.from_behind & memory.passed``, after this step's
+    selection): never followed by the MPC (SPEC §2, without ``follow_overtakers``), but the road
+    user ahead all the same for the headway, TTC and DRAC (``lead_gap``): an ego that runs into
+    such a car as it slows ahead had a headway and TTC before the collision, not "none"."""
+    if memory is None or not len(tracks) or not memory.passed.any():
+        return []
+    vw = _view(tracks, corridor_half_width, crossing_angle_deg, 0.5 * scene.ego.width)
+    if not vw.any_seen[k]:
+        return []
+    rear = vw.s[k] - vw.half_par[k]
+    # ahead, or reached again (its rear behind the front bumper, its front ahead, beside the
+    # ego's body: the ego ran into it, a gap ≤ 0 as for a followed car it has reached)
+    near = (rear > front) | ((vw.s[k] + vw.half_par[k] > front) & vw.body[k])
+    idx = (memory.from_behind & memory.passed & vw.lane[k] & near).nonzero()[0]
+    return [(vw.ids[i], vw.kinds[i], float(rear[i]), float(max(tracks.v[i, k], 0.0)), float(rear[i] - front))
+            for i in idx.tolist()]
+
+
 def stop_line_holds(sl, front: float) -> bool:
     """Whether a binding stop line still holds, at its entry edge ``s``, an ego whose front
     bumper is at ``front`` (m along the path): until the bumper crosses the point where crossing
