@@ -337,3 +337,25 @@ def test_daqp_matches_qpoases_at_other_horizons(N):
             r = {b: m.solve(x0, theta, lim) for b, m in mpcs.items()}
             assert r["daqp"].success and r["qpoases"].success
             assert np.max(np.abs(r["daqp"].plan - r["qpoases"].plan)) < 1e-7, (variant, theta, x0)
+
+
+@pytest.mark.parametrize("gap_cost", ["two_sided", "one_sided"])
+def test_a_large_valid_q_keeps_the_inputs_inside_their_bounds_on_every_backend(gap_cost):
+    """SPEC §4 puts no upper bound on Q, while ρ (the input-bound slack weight) is fixed: Q = 10⁶
+    made the slack cheap against the speed term and the MPC commanded ≈ −39 m/s² (2·10⁸: −434 /
+    +308). The solvers take θ's cost scaled by max(1, Q/10) (the same minimum, the slack weights
+    ≥ 10³ × every tracking weight): u₀ stays within [u_min, u_max] up to the slack's small
+    overshoot, and every backend finds the same u₀. Q ≤ 10 is solved exactly as before."""
+    from vlmmpc.control.mpc import solver_weights
+
+    assert solver_weights(TABLE2) == (1.0, 1.68, 2.75)
+    assert solver_weights(DrivingParams(N=9, Q=10.0, R=1.0, Q_h=2.0, v_d=6.0, h_d=2.0)) == (10.0, 1.0, 2.0)
+    cases = [(np.array([0.0, 15.0, 0.0]), None, 2.0), (np.array([0.0, 2.0, 0.0]), None, 18.0),
+             (np.array([0.0, 12.0, 0.0]), np.full(30, 40.0), 12.0)]
+    for q in (1e6, 2e8):
+        for x0, lim, v_d in cases:
+            theta = DrivingParams(N=15, Q=q, R=1.0, Q_h=2.0, v_d=v_d, h_d=2.0)
+            u = {b: MPCBank(MPCConfig(backend=b, gap_cost=gap_cost)).control(x0, theta, lim).u for b in BACKENDS}
+            for b, ub in u.items():
+                assert -3.5 - 0.1 <= ub <= 3.0 + 0.1, (q, b, x0, ub)  # was −39 / −434 … +308
+                assert abs(ub - u["ipopt"]) < 1e-3, (q, b, u)

@@ -32,7 +32,7 @@ from collections import OrderedDict
 import daqp
 import numpy as np
 
-from vlmmpc.control.mpc import SIGMA_MIN_WEIGHT
+from vlmmpc.control.mpc import SIGMA_MIN_WEIGHT, solver_weights
 from vlmmpc.control.plant import discretize
 
 #: DAQP exit flags (DAQP docs, "parameters")
@@ -268,7 +268,7 @@ class DaqpMPC:
         t0 = time.perf_counter()
         n = self.N
         has_obs = limit is not None
-        key = (theta.Q, theta.R, theta.Q_h, theta.h_d, has_obs)
+        key = (*solver_weights(theta), theta.h_d, has_obs)
         parts = self._parts(*key)
         q = self._q
         q[0:3] = x0

@@ -78,6 +78,23 @@ OSQP_RESCUED = frozenset({OSQP_MAX_ITER, "solved inaccurate"})
 _INTERRUPTED_ERRORS = ("KeyboardInterrupt", "Problem in osqp_solve", "User_Requested_Stop")
 
 
+#: the largest cost weight the slack weights are set against: R and Q_h are at most 10 (SPEC §4)
+#: while Q has no upper bound; see :func:`solver_weights`
+WEIGHT_REF = 10.0
+
+
+def solver_weights(theta) -> tuple[float, float, float]:
+    """``(Q, R, Q_h)`` as the solvers take them: divided by ``max(1, Q / WEIGHT_REF)``. Scaling the
+    whole cost does not move its minimum, so this is θ's own cost with the slack weights (ρ,
+    ρ_gap, ρ_headway) multiplied by that factor: they stay ≥ ρ / WEIGHT_REF times every tracking
+    weight. With ρ fixed, a valid Q of 10⁶ made the input-bound slack cheap against the speed
+    term and the MPC commanded −39 m/s² (2·10⁸: −434 / +308 m/s²; audit of 2026-12-25). Every θ
+    with Q ≤ 10 — the paper's Q = 1 — is solved exactly as before."""
+    k = max(1.0, float(theta.Q) / WEIGHT_REF)
+    return (float(theta.Q), float(theta.R), float(theta.Q_h)) if k == 1.0 else \
+        (float(theta.Q) / k, float(theta.R) / k, float(theta.Q_h) / k)
+
+
 def is_interrupted_status(status: str) -> bool:
     """True for a solver status that means the solve was interrupted (Ctrl-C), not that it failed."""
     return status in INTERRUPTED_STATUSES or "interrupt" in status.lower()
@@ -298,7 +315,7 @@ class LongitudinalMPC:
         n = self.N
         p = np.empty(N_PARAMS_FIXED + n)
         p[0:3] = x0
-        p[3:8] = (theta.Q, theta.R, theta.Q_h, theta.v_d, theta.h_d)
+        p[3:8] = (*solver_weights(theta), theta.v_d, theta.h_d)
         if limit is None:
             p[8] = 0.0
             p[N_PARAMS_FIXED:] = 0.0

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vlmmpc.control.daqp_backend import DaqpMPC, WarmQP
-from vlmmpc.control.mpc import MPCConfig
+from vlmmpc.control.mpc import MPCConfig, solver_weights
 from vlmmpc.control.plant import discretize
 from vlmmpc.interrupts import check_stop
 from vlmmpc.sim.loop import _grid, check_mpc_geometry
@@ -123,7 +123,7 @@ class _Run:
 
     def __init__(self, theta: DrivingParams, mpc: DaqpMPC):
         self.N = theta.N
-        base = (theta.Q, theta.R, theta.Q_h, theta.h_d)
+        base = (*solver_weights(theta), theta.h_d)
         self.keys = (base + (False,), base + (True,))
         self.parts = (mpc._parts(*self.keys[0]), mpc._parts(*self.keys[1]))
         self.qp = WarmQP()
