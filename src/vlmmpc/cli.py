@@ -194,13 +194,15 @@ def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Datase
           cells: Optional[str] = typer.Option(None, "--cells", help="Cell weights, e.g. '---=1,r--=1,rni=2' (r rain, n night, i intersection)."),
           kinds: Optional[str] = typer.Option(None, "--scenarios", help="Scenario weights, e.g. 'leader_brake_accel=3,late_crossing=1'."),
           parking_lots: Optional[float] = typer.Option(None, "--parking-lots", min=0.0, max=1.0, help="Fraction of road scenes beside a parking lot."),
-          curved: Optional[float] = typer.Option(None, "--curved", min=0.0, max=1.0, help="Fraction of road scenes on an S-bend.")) -> None:
+          curved: Optional[float] = typer.Option(None, "--curved", min=0.0, max=1.0, help="Fraction of road scenes on an S-bend."),
+          force: bool = typer.Option(False, "--force", help="Replace another synthetic set already in --out.")) -> None:
     """Write a synthetic dataset in the exact nuScenes on-disk format (loads with the real devkit).
 
     The first 16 scenes are the default set (two per rain x night x intersection cell); more are
-    distinct scenes drawn by the mix (default: every cell equally, mostly car following)."""
+    distinct scenes drawn by the mix (default: every cell equally, mostly car following). A
+    folder holding a nuScenes copy is refused; another synthetic set is replaced only with --force."""
     from vlmmpc.data.scenarios import SynthMix
-    from vlmmpc.data.synthetic import SynthError, generate
+    from vlmmpc.data.synthetic import SynthError, generate, replace_problem
 
     try:
         spec: dict = {}
@@ -223,6 +225,9 @@ def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Datase
         the_mix = SynthMix.from_dict(spec)
     except ValueError as exc:
         _fail(f"synthetic mix: {exc}")
+    problem = replace_problem(out, n_scenes=scenes, seed=seed, version=version, noise=noise)
+    if problem is not None and (not force or "did not write" in problem):
+        _fail(f"--out {problem}")  # a real dataset is never overwritten, not even with --force
     try:
         ensure_writable_dir(out, what="--out")
         with _progress() as prog:
@@ -387,6 +392,10 @@ def _interrupted(exc: KeyboardInterrupt, what: str) -> None:
     raise typer.Exit(code=exit_status(exc))
 
 
+#: the share of a controller's control steps with a failed MPC solve above which a run warns
+SOLVER_FAILURE_WARN = 0.01
+
+
 def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
     """Say loudly which controllers' upper layer failed (every call: their results equal the
     fallback's) and which scenes have data problems; returns the controllers whose every call
@@ -414,6 +423,14 @@ def _end_of_run_warnings(df, out_dir: Path, scenes_, cfg) -> list[str]:
                       f"still answering the previous call (its response time — measured, or the fixed one of sim.latency: fixed — exceeded Δt^u); the θ in force "
                       f"stayed for them — see TABLES 6–7",
                       highlight=False, soft_wrap=True)
+    if "solver_failures" in df and "n_steps" in df:  # the fallback, not the MPC, drove those steps
+        sums = df.groupby("controller", sort=False)[["solver_failures", "n_steps"]].sum()
+        for ctl, r in sums.iterrows():
+            if r.n_steps and r.solver_failures / r.n_steps > SOLVER_FAILURE_WARN:
+                console.print(f"[yellow]warning:[/] {ctl}: the MPC failed at {int(r.solver_failures)} of "
+                              f"{int(r.n_steps)} control steps (the shifted plan, maximum braking or coasting drove "
+                              f"them): its results describe the fallback more than the MPC — check the mpc "
+                              f"settings (solver_status in the trajectories says why)", highlight=False, soft_wrap=True)
     uses_images = any(c.name in IMAGE_CONTROLLERS for c in cfg.controllers)
     noted = [s.name for s in scenes_ if relevant_notes(scene_notes(s), uses_images=uses_images)]
     if noted:
@@ -598,7 +615,9 @@ def prompts(out: Path = typer.Option(..., "--out", help="Folder to copy the ship
 
 @app.command("build-memory", epilog="Units: v_d m/s, h_d s, N control steps (sim.dt, 0.1 s by default); R, Q_h weights. " + metrics_help())
 def build_memory_cmd(
-        config: Path = typer.Option(Path("configs/build_memory.yaml"), "--config", help="Calibration YAML."),
+        config: Path = typer.Option(Path("package:configs/build_memory.yaml"), "--config",
+                                    help="Calibration YAML (default: the one shipped with the package, "
+                                         "the same as configs/build_memory.yaml)."),
         out: Optional[Path] = typer.Option(None, "--out", help="Memory YAML to write (default <out_dir>/memory.yaml)."),
         out_dir: Optional[Path] = typer.Option(None, "--out-dir", help="Folder for calibration.csv, figures (default runs/<name>)."),
         dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (overrides scenes.dataroot)."),
@@ -654,6 +673,12 @@ def build_memory_cmd(
         console.print("[yellow]note:[/] factors without a test (fewer than 2 kept scenes on a side), merged as if "
                       "they had no effect — a default, not evidence: "
                       + "; ".join(f"{p}: {', '.join(fs)}" for p, fs in untested.items()), highlight=False, soft_wrap=True)
+    for p, why in (mem.meta.get("identified_by_no_scene") or {}).items():
+        # its values above are whatever the optimiser left on a flat loss, not a fit: a run with
+        # this memory drives with them (a v_d nobody fitted crawls along every free road)
+        console.print(f"[yellow]warning:[/] {p} is identified by no kept scene — its values in the table are not "
+                      f"fitted ({why}); add scenes that exercise it, or set it in the memory file by hand",
+                      highlight=False, soft_wrap=True)
     if res["authors"] is not None:
         Console(width=None if sys.stdout.isatty() else 150).print(res["authors"].to_string(index=False))
     console.print(f"calibration: {folder / 'calibration.csv'}; figures: {folder / 'figures'}")

@@ -41,7 +41,9 @@ class ConfigError(ValueError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # no ±inf or NaN in any number of a config: `mpc.tau=inf` ran to exit 0 with an engine that
+    # never responds, `mpc.d_min=nan` was ignored by one backend and failed another's every step
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class SceneBuildConfig(_Model):
@@ -172,18 +174,23 @@ class ScenesFileConfig(_Model):
     scenes: ScenesConfig = ScenesConfig()
 
 
-def _format_errors(exc: ValidationError, source: str, section: str = "") -> str:
+def _format_errors(exc: ValidationError, source: str, section: str = "", overrides: list[str] | None = None) -> str:
     """One line per error, ``key.path: message``; ``section``: the section the validated keys
-    belong to (``scenes``, ``mpc``...), written before each key path."""
-    lines = [f"invalid config {source}:"]
+    belong to (``scenes``, ``mpc``...), written before each key path. A key that an ``--set``
+    override wrote says so (the file did not hold it)."""
+    set_keys = [o.split("=", 1)[0].strip() for o in overrides or []]
+    lines = [f"invalid config {source}" + (" with the --set overrides" if set_keys else "") + ":"]
     for err in exc.errors():
         loc = ".".join([section] * bool(section) + [str(p) for p in err["loc"]]) or "(top level)"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key (check its spelling and level)"
+        elif err["type"] == "value_error":  # our own checks: their message is the whole story
+            msg = msg.removeprefix("Value error, ")
         got = err.get("input")
         detail = f" (got {got!r})" if err["type"] != "extra_forbidden" and not isinstance(got, dict) else ""
-        lines.append(f"  {loc}: {msg}{detail}")
+        by_set = any(loc == k or loc.startswith(k + ".") or loc.startswith(k + "[") for k in set_keys)
+        lines.append(f"  {loc}: {msg}{detail}" + (" — from --set" if by_set else ""))
     return "\n".join(lines)
 
 
@@ -225,9 +232,12 @@ def read_yaml(path: Path) -> dict:
         raise ConfigError(f"config file {path} does not exist — pass an existing YAML; examples ship with "
                           f"the package (e.g. --config package:configs/mpc.yaml, in {resources.path('configs')})")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from exc
+    if data is None:  # an empty file (a failed save) ran every default silently
+        raise ConfigError(f"config file {path} is empty (or only comments) — write its keys, or start from "
+                          f"a shipped example (e.g. package:configs/mpc.yaml, in {resources.path('configs')})")
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path}: the top level must be a mapping of keys")
     return data
@@ -350,7 +360,7 @@ def load_config_data(data: dict, model: type[BaseModel], overrides: list[str] | 
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_errors(exc, source)) from None
+        raise ConfigError(_format_errors(exc, source, overrides=list(overrides or []))) from None
 
 
 def load_config(path: Path | None, model: type[BaseModel], overrides: list[str] | None = None):

@@ -198,7 +198,9 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     lines += influence_headline(out, df, manifest)
     if manifest:
         lines += [f"- config hash `{manifest.get('config_hash')}`, git `{manifest.get('git_sha')}`, "
-                  f"started {manifest.get('started')}, {manifest.get('wall_s')} s",
+                  f"started {manifest.get('started')}, "
+                  + (f"{manifest['wall_s']} s" if manifest.get("wall_s") is not None
+                     else f"{manifest.get('status') or 'not finished'}: no run time recorded"),
                   f"- {manifest.get('n_scenes')} scenes × {len(order)} controllers; memory "
                   f"`{manifest.get('memory')}`; MPC backend `{manifest['config']['mpc']['backend']}`", ""]
     n_coll = int(df["collision"].sum())

@@ -33,6 +33,11 @@ def ensure_synthetic(cfg: ScenesConfig, progress: Progress | None = None) -> Pat
     if (root / cfg.version / "scene.json").is_file():
         return root
     syn = cfg.synthetic
+    if cfg.dataroot is not None and _holds_a_dataset(root):
+        # a nuScenes copy under the default `source: synthetic` (`--set scenes.dataroot=`, a
+        # config's `dataroot:`): read as the copy it is, with the loader's messages (the version
+        # folders it has) — never told to run `vlmmpc synth` into it, which replaces its files
+        return root
     if cfg.dataroot is not None:
         raise DatasetNotFoundError(_no_synthetic_set_message(cfg, root))
     warnings.warn(f"generating the synthetic set ({syn.n_scenes} scenes, seed {syn.seed}) into {root} — first "
@@ -41,6 +46,16 @@ def ensure_synthetic(cfg: ScenesConfig, progress: Progress | None = None) -> Pat
     generate(root, n_scenes=syn.n_scenes, seed=syn.seed, version=cfg.version, noise=syn.noise,
              duration=syn.duration, images=syn.images, mix=syn.the_mix(), progress=progress)
     return root
+
+
+def _holds_a_dataset(root: Path) -> bool:
+    """A folder with a nuScenes-format dataset that ``vlmmpc synth`` did not write (no ground-truth
+    file; a ``v1.0-*`` tables folder, maps, CAN bus or sample blobs)."""
+    from vlmmpc.data.synthetic import DATASET_PARTS, GROUND_TRUTH_FILE
+
+    if not root.is_dir() or (root / GROUND_TRUTH_FILE).is_file():
+        return False
+    return any(p.is_dir() and (p.name.startswith("v1.0-") or p.name in DATASET_PARTS) for p in root.iterdir())
 
 
 def _no_synthetic_set_message(cfg: ScenesConfig, root: Path) -> str:

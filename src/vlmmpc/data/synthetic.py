@@ -301,6 +301,40 @@ def plan_layout(specs: list[SceneSpec]) -> list[tuple[str, float, float]]:
     return out
 
 
+#: what a nuScenes-format dataset root holds besides the tables' version folder (``v1.0-*``)
+DATASET_PARTS = ("maps", "can_bus", "samples", "sweeps")
+
+
+def replace_problem(out: str | Path, *, n_scenes: int, seed: int, version: str, noise: float) -> str | None:
+    """Why writing a synthetic set into ``out`` would destroy something, or None: a folder holding
+    a nuScenes-format dataset that ``vlmmpc synth`` did not write (its tables, map expansion and
+    CAN-bus files share the real set's names and would be replaced), or another synthetic set
+    (other scene count, seed, noise or version) — the caller asks for ``--force`` then."""
+    root = Path(out)
+    if not root.is_dir() or not any(root.iterdir()):
+        return None
+    gt = root / GROUND_TRUTH_FILE
+    if not gt.is_file():
+        parts = sorted(p.name + "/" for p in root.iterdir()
+                       if p.is_dir() and (p.name.startswith("v1.0-") or p.name in DATASET_PARTS))
+        if parts:
+            return (f"{root} holds a nuScenes-format dataset that `vlmmpc synth` did not write ({', '.join(parts)}; "
+                    f"no {GROUND_TRUTH_FILE}): a synthetic set written there replaces its tables, map-expansion and "
+                    f"CAN-bus files, which share the real set's names. Choose an empty folder for --out")
+        return None
+    try:
+        old = json.loads(gt.read_text())
+        have = (len(old.get("scenes", [])), old.get("seed"), old.get("version"), float(old.get("noise", 1.0)))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return f"{root} holds a synthetic set whose {GROUND_TRUTH_FILE} cannot be read: pass --force to replace it"
+    want = (int(n_scenes), int(seed), str(version), float(noise))
+    if have != want:
+        return (f"{root} holds another synthetic set ({have[0]} scenes, seed {have[1]}, {have[2]}, noise {have[3]:g}); "
+                f"writing {want[0]} scenes, seed {want[1]}, {want[2]}, noise {want[3]:g} there replaces it — "
+                f"pass --force to replace it, or choose another --out")
+    return None
+
+
 def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str = "v1.0-mini",
              noise: float = 1.0, duration: float = 20.0, images: bool = True,
              mix: SynthMix | None = None,
