@@ -15,7 +15,7 @@ import pytest
 
 from vlmmpc.data.scene_build import RawTrack, assemble_scene
 from vlmmpc.experiment import metrics_row
-from vlmmpc.sim import replay_log
+from vlmmpc.sim import SimConfig, replay_log
 from vlmmpc.types import SceneTags
 
 T = np.arange(0.0, 20.0 + 1e-9, 0.5)
@@ -111,3 +111,68 @@ def test_crossing_overrun_counted_wherever_the_grid_falls(x_c):
     res = replay_log(sc)
     assert res.contacts == []
     assert len([o for o in res.overruns if o["kind"] == "crossing"]) == 1
+
+
+# --- the re-check of the fixes above (a second helper, the same day): each failed on the first fix --
+
+T_RC = np.arange(0.0, 20.0 + 1e-9, 0.5)
+
+
+def _rc_scene(ego_x, tracks, name="rc"):
+    ts = (1_500_000_000_000_000 + np.round(T_RC * 1e6)).astype(np.int64)
+    return assemble_scene(token=name, name=name, location="singapore-onenorth", description=name,
+                          tags=SceneTags(), timestamps_us=ts, ego_x=np.asarray(ego_x, float) + 0 * T_RC,
+                          ego_y=np.zeros_like(T_RC), ego_yaw=np.zeros_like(T_RC), tracks=tracks,
+                          images=[None] * len(T_RC), can_speed=None, path_ahead=None)
+
+
+def _rc_car(token, x, y, length=4.5, width=1.8):
+    return RawTrack(token, "vehicle.car", length, width, T_RC, np.asarray(x, float) + 0 * T_RC,
+                    np.asarray(y, float) + 0 * T_RC, np.zeros_like(T_RC))
+
+
+def test_pet_keeps_last_point_of_a_moving_leaders_segment():
+    """A leader (8 m/s, braking to 2 m/s by t=8) steers out of the lane at t=8..9; the logged ego
+    (8 m/s) later reaches the point where the leader's rear was when it left the corridor. PET
+    decreases towards that point (ego faster than leader), so the minimum is at the segment's
+    last point: te(p_end) - t_end = 2.2956 s (own oracle, 1 ms ego, 5 mm points; the pre-fix
+    first-reach rule gives 2.2938). metrics.csv says 2.3687 (+73 ms): ``metrics._leaves`` makes
+    p == rear_s[-1] NaN ("never left") although the leader was moving there, so the last 0.25 m
+    PET_STEP interval is lost (2.4625 against 2.3706 at sim.dt 0.25)."""
+    lead_x = np.where(T_RC < 4, 40 + 8 * T_RC, np.where(T_RC < 8, 72 + 8 * (T_RC - 4) - 0.75 * (T_RC - 4) ** 2, 92 + 2 * (T_RC - 8)))
+    y = np.clip((T_RC - 8.0) * 4.0, 0, 4.0)
+    sc = _rc_scene(8.0 * T_RC, [_rc_car("lead", lead_x, y)])
+    # oracle values (the segment ends at the last step the leader is in the corridor: 8.6 s / 8.5 s)
+    for dt, expected in ((0.1, 2.2956), (0.25, 2.3706)):
+        res = replay_log(sc, SimConfig(dt=dt))
+        assert res.contacts == []
+        assert metrics_row(sc, "real_world", res)["min_pet"] == pytest.approx(expected, abs=0.005)
+
+
+def test_parked_car_with_annotation_jitter_has_no_pet():
+    """A parked car (beside the lane at d=2.2 m, in the 1.5 m corridor, never touched) that the
+    logged ego passes at 10 m/s has no car-following PET: it never moved (fix #1 makes the exact
+    annotation NaN). One keyframe 5 cm off (t=11 s, ordinary annotation noise on real data)
+    gives min_pet = 0.895 s — a false near miss: the cumulative maximum of the rear bumper "leaves"
+    the points of the 5 cm jitter band at the jitter's keyframe."""
+    x = np.full(len(T_RC), 120.0)
+    x[T_RC == 11.0] = 120.05
+    sc = _rc_scene(10.0 * T_RC, [_rc_car("parked", x, 2.2)])
+    res = replay_log(sc)
+    assert res.contacts == []
+    assert math.isnan(metrics_row(sc, "real_world", res)["min_pet"])
+
+
+def test_overtaker_emerging_ahead_is_not_a_zero_headway():
+    """A replayed car (9 m/s) comes from behind beside the ego (d=2.0 m: in the corridor, no
+    contact) and drives away ahead of the logged ego (5 m/s) — it never slows, the ego never
+    closes in (TTC = inf, DRAC = 0). Since fix #2 (overtakers_ahead in lead_gap) its first
+    sample wholly ahead has a gap of (9-5)·(phase of the grid) ≤ 0.4 m, so min_headway is
+    0.03 s here (0.004–0.09 s on seed-5 scenes, varying with sim.dt): a number set by where the
+    grid falls, for a car pulling away. Expected: the scene's headway is not driven by it (NaN:
+    no other road user ahead) — count an overtaker's headway only while the ego closes in on it."""
+    sc = _rc_scene(5.0 * T_RC, [_rc_car("ovt", -15 + 9.0 * T_RC, 2.0)])
+    res = replay_log(sc)
+    row = metrics_row(sc, "real_world", res)
+    assert res.contacts == [] and not (row["min_ttc"] < math.inf)  # inf or NaN: never closing in on anything
+    assert not (row["min_headway"] < 0.5)

@@ -93,12 +93,12 @@ def test_pet_collision_with_stopped_leader_is_zero_even_without_flag():
 
 
 def test_pet_negative_when_ego_reaches_point_first_and_clamped():
-    # leader rear 10 + 2t, ego front 10t: the ego runs through it; at p = 19.75: 1.975 s - 4.875 s
-    # (p = 20, where the leader's window ends, it has not been seen to leave: no PET there)
+    # leader rear 10 + 2t, ego front 10t: the ego runs through it; at p = 20: 2 s - 5 s = -3 s
+    # (the leader's last sample, reached while moving: it leaves it then)
     t = _grid(5.0)
     p, pet = pet_profile(t, 10.0 * t, t, 10.0 + 2.0 * t)
-    assert p[-1] == pytest.approx(19.75)
-    assert pet.min() == pytest.approx(-2.9, abs=1e-9)
+    assert p[-1] == pytest.approx(20.0)
+    assert pet.min() == pytest.approx(-3.0, abs=1e-9)
     assert min_pet(t, 10.0 * t, [(t, 10.0 + 2.0 * t)]) == 0.0
 
 

@@ -85,6 +85,9 @@ def pet_paper(t: np.ndarray, ego_xy: np.ndarray, lead_xy: np.ndarray, *,
 # ---------------------------------------------------------------------------------------------
 
 PET_STEP = 0.25
+#: m/s: a leader's rear bumper passing a point slower than this did not *leave* it (a stopped car's
+#: annotation jitter; SceneBuildParams.stop_speed): no PET there
+PET_LEADER_MOVING = 0.5
 """Spacing of the path points at which :func:`pet_profile` evaluates PET, m."""
 
 
@@ -118,15 +121,23 @@ def _first_reach(t: np.ndarray, pos: np.ndarray, p: np.ndarray) -> np.ndarray:
 def _leaves(t: np.ndarray, pos: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Time a non-decreasing ``pos(t)`` (a leader's rear bumper) *leaves* each ``p``: the last
     moment it is at or behind ``p``, by linear interpolation up to the first sample beyond it —
-    the end of a stop at ``p``, not its start; NaN where it never gets beyond ``p`` within the
-    samples (a parked car never left the point its rear stands on: no PET there, audit of
-    2026-12-25 — it gave PET = "ego arrives" − "car first annotated", a false near miss)."""
+    the end of a stop at ``p``, not its start (the last sample for ``p = pos[-1]`` reached while
+    moving). NaN where it never gets beyond ``p`` within the samples, or passes it slower than
+    ``PET_LEADER_MOVING``: a parked car never left the point its rear stands on, and the few
+    centimetres its annotation jitters are no leaving (audit of 2026-12-25: it gave PET = "ego
+    arrives" − "car first annotated", or "− the jitter's keyframe", false near misses)."""
+    n = len(pos)
+    if n < 2:
+        return np.full(np.shape(p), np.nan)
     i = np.searchsorted(pos, p, side="right")  # first sample with pos > p
-    j = np.clip(i, 1, len(pos) - 1) if len(pos) > 1 else np.zeros_like(i)
+    at_end = (i == n) & (p <= pos[-1])  # the last sample's own position
+    j = np.clip(np.where(at_end, n - 1, i), 1, n - 1)
     lo, hi = pos[j - 1], pos[j]
+    span = t[j] - t[j - 1]
     den = np.where(hi > lo, hi - lo, 1.0)
-    out = t[j - 1] + (p - lo) / den * (t[j] - t[j - 1])
-    return np.where(i >= len(pos), np.nan, np.where(i == 0, t[0], out))
+    out = t[j - 1] + (p - lo) / den * span
+    moving = (hi - lo) >= PET_LEADER_MOVING * span
+    return np.where(((i < n) | at_end) & moving, np.where(i == 0, t[0], out), np.nan)
 
 
 def pet_profile(t_ego: np.ndarray, front_s: np.ndarray, t_lead: np.ndarray, rear_s: np.ndarray,
@@ -191,6 +202,18 @@ def _pet_tracks(t_ego, front_s, t_lead, rear_s):
     lo = max(fe[0], rl[0])
     hi = min(fe[-1], rl[-1])
     return None if hi < lo else (te, fe, tl, rl, lo, hi)
+
+
+def _candidate_profile(tracks, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_grid_profile` with the tracks' own sample positions in the range added: PET is
+    linear in ``p`` between them (both crossing times are), so its minimum is at one of them —
+    a dip between two grid points away from the grid's lowest was missed (3.6 ms on a scene)."""
+    te, fe, tl, rl, lo, hi = tracks
+    q = np.union1d(np.concatenate([lo + step * np.arange(int(np.floor((hi - lo) / step + 1e-9)) + 1), [hi]]),
+                   np.concatenate([fe[(fe >= lo) & (fe <= hi)], rl[(rl >= lo) & (rl <= hi)]]))
+    pet = _first_reach(te, fe, q) - _leaves(tl, rl, q)
+    ok = np.isfinite(pet)
+    return q[ok], pet[ok]
 
 
 def _refined_min(tracks, p: np.ndarray, pet: np.ndarray, keep_negative: bool) -> float:
@@ -261,7 +284,7 @@ def min_pet(t_ego: np.ndarray, front_s: np.ndarray,
             return 0.0
         _check_step(step)
         tracks = _pet_tracks(t_ego, front_s, t_lead, rear_s)
-        p, pet = _grid_profile(tracks, step)
+        p, pet = _candidate_profile(tracks, step) if tracks is not None else (np.empty(0), np.empty(0))
         if len(pet) and (not contacts_known or np.any(pet >= 0.0)):
             m = _refined_min(tracks, p, pet, keep_negative=not contacts_known)
             best = m if np.isnan(best) else min(best, m)

@@ -340,7 +340,7 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         if near is not None:
             ob_id[k], ob_kind[k], rears[k], ob_v[k], gaps[k] = near
         if not cfg.follow_overtakers and seen_before.passed.any():  # not obstacles, but the road user ahead
-            ahead = obstacles + overtakers_ahead(tracks, k, front, scene, memory=seen_before, **lead_sel)
+            ahead = obstacles + overtakers_ahead(tracks, k, front, v, scene, memory=seen_before, **lead_sel)
         else:
             ahead = obstacles
         if ahead:
@@ -573,7 +573,8 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None
             gap[k], ov[k], rears[k], ids[k], kinds[k] = near.gap, near.v, near.rear, near.id, near.kind
         ahead = [(o.id, o.kind, o.rear, o.v, o.gap) for o in obs]
         if not cfg.follow_overtakers:  # never obstacles (SPEC §2), but the road user ahead
-            ahead += overtakers_ahead(tracks, k, float(front_s[k]), scene, corridor_half_width=cfg.corridor_half_width,
+            ahead += overtakers_ahead(tracks, k, float(front_s[k]), float(v[k]), scene,
+                                      corridor_half_width=cfg.corridor_half_width,
                                       crossing_angle_deg=cfg.crossing_angle_deg, memory=seen_before)
         if ahead:
             lead_gap[k], lead_v[k] = _lead_of(ahead, tracks, k, index)

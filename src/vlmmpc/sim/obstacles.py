@@ -244,13 +244,21 @@ def select_obstacle_tuples(tracks: SceneTracks, k: int, t: float, front: float, 
     return out
 
 
-def overtakers_ahead(tracks: SceneTracks, k: int, front: float, scene: Scene, *, corridor_half_width: float,
-                     crossing_angle_deg: float, memory: SelectionMemory | None) -> list[ObstacleTuple]:
+#: m/s, the least closing speed at which an overtaker ahead counts for the headway (metrics.CLOSING_TOL)
+CLOSING_SPEED = 1e-3
+
+
+def overtakers_ahead(tracks: SceneTracks, k: int, front: float, v_ego: float, scene: Scene, *,
+                     corridor_half_width: float, crossing_angle_deg: float,
+                     memory: SelectionMemory | None) -> list[ObstacleTuple]:
     """Road users in the lane ahead of the front bumper (or reached by it) at grid index ``k``
     that came from behind and have since been wholly ahead (``memory.from_behind & memory.passed``, after this step's
     selection): never followed by the MPC (SPEC §2, without ``follow_overtakers``), but the road
     user ahead all the same for the headway, TTC and DRAC (``lead_gap``): an ego that runs into
-    such a car as it slows ahead had a headway and TTC before the collision, not "none"."""
+    such a car as it slows ahead had a headway and TTC before the collision, not "none". Only while
+    the ego (at ``v_ego``) closes in on it: one pulling away after it drove through or past the
+    ego has a gap of a grid step's worth of their speed difference as it clears the front bumper
+    (a headway of 0.004–0.09 s set by where the grid falls, for a car that is no hazard)."""
     if memory is None or not len(tracks) or not memory.passed.any():
         return []
     vw = _view(tracks, corridor_half_width, crossing_angle_deg, 0.5 * scene.ego.width)
@@ -260,7 +268,8 @@ def overtakers_ahead(tracks: SceneTracks, k: int, front: float, scene: Scene, *,
     # ahead, or reached again (its rear behind the front bumper, its front ahead, beside the
     # ego's body: the ego ran into it, a gap ≤ 0 as for a followed car it has reached)
     near = (rear > front) | ((vw.s[k] + vw.half_par[k] > front) & vw.body[k])
-    idx = (memory.from_behind & memory.passed & vw.lane[k] & near).nonzero()[0]
+    closing = v_ego > tracks.v[:, k] + CLOSING_SPEED
+    idx = (memory.from_behind & memory.passed & vw.lane[k] & near & closing).nonzero()[0]
     return [(vw.ids[i], vw.kinds[i], float(rear[i]), float(max(tracks.v[i, k], 0.0)), float(rear[i] - front))
             for i in idx.tolist()]
 
