@@ -15,8 +15,8 @@ and, if that is accepted, keeps using that form (``schema_format``).
 
 Rate limits: an HTTP 429 (GPT-4o's tokens-per-minute limit, a busy vLLM queue) is asked again
 after the server's ``Retry-After`` (seconds or an HTTP date; else 1, 2, 4 … s), as long as the
-wait stays inside the request's timeout (the json_object resend above included); the waits count in the call's latency (what the caller
-waited). Past the timeout it is a :class:`VLMProtocolError` (status 429) saying how often and how
+wait stays inside the request's timeout (the json_object resend above included); the waits
+count in the call's latency (what the caller waited). Past the timeout it is a :class:`VLMProtocolError` (status 429) saying how often and how
 long it waited.
 
 Errors: connection refused/reset, DNS failure, HTTP 502/503/504 → :class:`VLMUnavailable`;
