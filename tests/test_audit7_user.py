@@ -196,3 +196,27 @@ def test_a_run_whose_mpc_mostly_failed_says_so(capsys):
         cli.console = old
     out = " ".join(capsys.readouterr().out.split())
     assert "mpc: the MPC failed at 197 of 390 control steps" in out and "real_world:" not in out, out
+
+
+def test_a_run_that_fails_before_writing_leaves_no_empty_out_folder(tmp_path):
+    """A run that failed on a data error (a dataroot that does not exist) left its new, empty --out
+    behind; an --out that existed before is kept."""
+    out = tmp_path / "new-run"
+    args = ["run", "--config", str(MPC_CONFIG), "--out", str(out), "--set", f"scenes.dataroot={tmp_path / 'nope'}"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and not out.exists(), res.output
+    out.mkdir()
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and out.is_dir()
+
+
+def test_drawing_the_scene_cards_shows_progress(small_synth, tmp_path):
+    """`vlmmpc report --scenes all` drew every card without a word (minutes at 303 scenes × 7
+    controllers), as did the end of `vlmmpc run`: both show a "drawing scene cards" progress."""
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["run", "--config", str(MPC_CONFIG), "--out", str(out), "--dataroot", str(small_synth),
+                              "--set", "scenes.names=[scene-0061]"])
+    assert res.exit_code == 0, res.output
+    assert "drawing scene cards" in res.output
+    res = runner.invoke(app, ["report", str(out), "--scenes", "all"])
+    assert res.exit_code == 0 and "drawing scene cards: 2/2" in res.output, res.output

@@ -72,6 +72,16 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_Group,
 console = Console(stderr=True)
 
 
+def _drop_if_empty(folder: Path | None, created: bool) -> None:
+    """Remove ``folder`` if this command created it and a failure left it empty (a config or data
+    error before anything was written left an empty ``--out`` behind)."""
+    if folder is not None and created:
+        try:
+            folder.rmdir()  # only an empty folder
+        except OSError:
+            pass
+
+
 def _fail(msg: str) -> None:
     console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=2)
@@ -157,6 +167,19 @@ def _bar_updater(prog: Progress, task):
             prog.reset(task, total=total, completed=done, item=item)
         else:
             prog.update(task, total=total, completed=done, item=item)
+
+    return update
+
+
+def _lazy_bar(prog: Progress, description: str):
+    """A ``progress(done, total, item)`` callback whose task appears at its first call (the
+    scene cards, drawn at the end of a run or by `vlmmpc report`)."""
+    state: dict = {}
+
+    def update(done: int, total: int, item: str) -> None:
+        if "task" not in state:
+            state["task"] = prog.add_task(description, total=total, item=item)
+        prog.update(state["task"], total=total, completed=done, item=item)
 
     return update
 
@@ -323,9 +346,11 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
         set_.append(f"scenes.source={_source_of(dataroot)}")
     if version is not None:
         set_.append(f"scenes.version={version}")
+    out_dir, created = None, False
     try:
         cfg = load_config(config, RunConfig, list(set_))
         out_dir = out or cfg.out_dir or Path("runs") / cfg.name
+        created = not out_dir.exists()
         ensure_writable_dir(out_dir, what="--out")
         if any(c.name != "real_world" for c in cfg.controllers):  # a bad memory fails before the scenes load
             from vlmmpc.memory import ReferenceMemory
@@ -337,15 +362,18 @@ def run(config: Path = typer.Option(..., "--config", help="Experiment YAML, e.g.
                 scenes_ = _load_scenes(prog, cfg.scenes)
                 task2 = prog.add_task("scene × controller", total=len(scenes_) * len(cfg.controllers), item="")
                 df = run_experiment(cfg, out_dir, scenes=scenes_, force=force,
-                                    progress=_bar_updater(prog, task2))
+                                    progress=_bar_updater(prog, task2),
+                                    report_progress=_lazy_bar(prog, "drawing scene cards"))
         _print_warnings(caught, skip="CAM_FRONT files are missing")
     except KeyboardInterrupt as exc:
         _interrupted(exc, "the finished results are kept; re-run the same command to resume")
     except (ConfigError, DataError, KeyError, InvalidParamsError, RuntimeError, RunStoreError, OutputError) as exc:
+        _drop_if_empty(out_dir, created)
         _fail(str(exc).strip('"'))
     except OSError as exc:
         if not is_file_system_error(exc):
             raise
+        _drop_if_empty(out_dir, created)
         _fail(f"cannot write the run's outputs: {os_error_message(exc)} — free some space or choose another --out")
     _print_summary(df, f"{cfg.name}: {len(df)} runs → {out_dir}")
     failed = _end_of_run_warnings(df, out_dir, scenes_, cfg)
@@ -456,7 +484,9 @@ def report(run_dir: Path = typer.Argument(..., help="The --out folder of a `vlmm
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            df = rebuild_report(run_dir, card_scenes=None if k is None else int(k))
+            with _progress() as prog:
+                df = rebuild_report(run_dir, card_scenes=None if k is None else int(k),
+                                    progress=_lazy_bar(prog, "drawing scene cards"))
         _print_warnings(caught)
     except (DataError, OutputError, RunStoreError) as exc:
         _fail(str(exc))

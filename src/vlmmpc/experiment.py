@@ -797,7 +797,8 @@ def _store_result(out: Path, scene: Scene, key: str, res: SimResult, h: str, res
 
 
 def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, str], None] | None = None,
-                   scenes: list[Scene] | None = None, force: bool = False) -> pd.DataFrame:
+                   scenes: list[Scene] | None = None, force: bool = False,
+                   report_progress: Callable[[int, int, str], None] | None = None) -> pd.DataFrame:
     """Run every configured controller on every scene; write all outputs under ``out``.
 
     Resumable and content-addressed (:mod:`vlmmpc.runstore`): each scene × controller result
@@ -810,10 +811,10 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):  # one run (or report) on a folder at a time
-        return _run_locked(cfg, out, progress=progress, scenes=scenes, force=force)
+        return _run_locked(cfg, out, progress=progress, scenes=scenes, force=force, report_progress=report_progress)
 
 
-def _run_locked(cfg: RunConfig, out: Path, *, progress, scenes, force: bool) -> pd.DataFrame:
+def _run_locked(cfg: RunConfig, out: Path, *, progress, scenes, force: bool, report_progress=None) -> pd.DataFrame:
     h = cfg.config_hash()
     check_same_experiment(out, cfg.name, force=force)
     remove_partial_files(out)  # left by a run that was killed (SIGKILL) mid-write; never read
@@ -828,7 +829,7 @@ def _run_locked(cfg: RunConfig, out: Path, *, progress, scenes, force: bool) -> 
     plan = executor_plan(cfg)
     token = uuid.uuid4().hex
     try:
-        return _run(cfg, out, h, plan, token, scenes, started, t0, progress, force)
+        return _run(cfg, out, h, plan, token, scenes, started, t0, progress, force, report_progress)
     except BaseException as exc:  # a manifest never stays "running" after the run ended
         _mark_ended(out, exc)
         raise
@@ -881,7 +882,7 @@ def _worker_config(cfg: RunConfig, upper: "UpperLayerFactory | None") -> RunConf
 
 
 def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scenes: list[Scene], started: str,
-         t0: float, progress, force: bool) -> pd.DataFrame:
+         t0: float, progress, force: bool, report_progress=None) -> pd.DataFrame:
     from vlmmpc.executors import TaskError, run_tasks
     from vlmmpc.report import scene_notes
 
@@ -976,7 +977,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     write_manifest(out, manifest)
     from vlmmpc.report import write_report
 
-    write_report(out, df, list(controllers), scenes)
+    write_report(out, df, list(controllers), scenes, progress=report_progress)
     manifest.update(status="complete")
     write_manifest(out, manifest)
     return df
@@ -1021,7 +1022,8 @@ def _card_scenes(k) -> "int | None | str":
     raise ValueError(f"card_scenes={k!r}: give a number of scenes K (0 or more), 'all' (or None) for every scene")
 
 
-def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> pd.DataFrame:
+def rebuild_report(out: Path, *, card_scenes: int | None | str = "default",
+                   progress: Callable[[int, int, str], None] | None = None) -> pd.DataFrame:
     """``vlmmpc report``: metrics.csv, tables, figures and report.md/.html from stored results,
     without re-simulating. ``card_scenes``: scene cards for the worst K scenes plus every
     flagged one (None or ``"all"``: every scene; see :func:`vlmmpc.report.write_report`)."""
@@ -1043,10 +1045,10 @@ def rebuild_report(out: Path, *, card_scenes: int | None | str = "default") -> p
     ensure_writable_dir(out, what="run folder", fix=f"copy it somewhere writable (cp -r {out} NEW) and run "
                                                     f"`vlmmpc report NEW`")
     with run_lock(out):  # not while a run writes into it
-        return _rebuild_locked(out, man, rerun, card_scenes)
+        return _rebuild_locked(out, man, rerun, card_scenes, progress)
 
 
-def _rebuild_locked(out: Path, man: dict, rerun: str, card_scenes) -> pd.DataFrame:
+def _rebuild_locked(out: Path, man: dict, rerun: str, card_scenes, progress=None) -> pd.DataFrame:
     import warnings
 
     from vlmmpc.fileio import read_json
@@ -1088,6 +1090,6 @@ def _rebuild_locked(out: Path, man: dict, rerun: str, card_scenes) -> pd.DataFra
     for n in notes:
         warnings.warn(f"{out}: {n} — {rerun}", stacklevel=2)
     df = _write_tables_of_rows(out, rows)
-    write_report(out, df, man["controllers"], None, incomplete=missing, card_scenes=card_scenes,
+    write_report(out, df, man["controllers"], None, incomplete=missing, card_scenes=card_scenes, progress=progress,
                  incomplete_notes=notes)
     return df

@@ -147,12 +147,13 @@ def load_trajectories(out: Path, controllers: list[str], results) -> dict[str, "
 
 def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | None = None,
                  *, incomplete: int = 0, card_scenes: int | None | str = "default",
-                 incomplete_notes: list[str] | None = None) -> Path:
+                 incomplete_notes: list[str] | None = None, progress=None) -> Path:
     """TABLE 4 (min PET), TABLE 5 (RMS^a) and the minimum headway as CSV + Markdown, Fig. 7,
     ``report.md`` and ``report.html`` (figures inline). ``incomplete``: results still missing;
     ``incomplete_notes``: why (stale or damaged results, the last run's status).
     ``card_scenes``: scene cards for the worst K scenes plus every flagged one (None: every
-    scene; "default": :data:`vlmmpc.cards.DEFAULT_CARD_SCENES`)."""
+    scene; "default": :data:`vlmmpc.cards.DEFAULT_CARD_SCENES`). ``progress(done, total, item)``:
+    called as the scene cards are drawn (minutes for a few hundred scenes)."""
     import json
 
     from vlmmpc import tables as T
@@ -251,7 +252,8 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
     from vlmmpc.cards import DEFAULT_CARD_SCENES, write_cards  # scene cards (issue #13)
 
     cards = write_cards(out, df, order, scenes, manifest,
-                        max_scenes=DEFAULT_CARD_SCENES if card_scenes == "default" else card_scenes)
+                        max_scenes=DEFAULT_CARD_SCENES if card_scenes == "default" else card_scenes,
+                        progress=progress)
     lines += cards.markdown_lines()
     lines += ["## Files", "", "- `metrics.csv` — one row per scene × controller",
               "- `results/*.json` — each scene × controller result, written atomically as it finished",
