@@ -98,7 +98,7 @@ def test_defect_huge_integer_answer_does_not_abort_the_closed_loop(scene):
     assert made[1]["valid_first"]
 
 
-class _PerceivedRain:
+class _PerceivesNight:
     """An E_t encoder that perceives night (the scene's tags say day)."""
 
     needs_image = False
@@ -126,7 +126,7 @@ def test_defect_perceived_memory_key_sets_the_theta_in_force_before_the_first_an
     truth = MEM.lookup(scene.tags)
     assert perceived.as_list() != truth.as_list()
     client = ScriptedClient([js(v_d=4.0)], latency_s=0.5, cycle=True)
-    pol = VLMMPCPolicy(client, PromptGenerator(), _PerceivedRain(), MEM, memory_key="perceived")
+    pol = VLMMPCPolicy(client, PromptGenerator(), _PerceivesNight(), MEM, memory_key="perceived")
     ctl = UpperLayerMPC(memory=MEM, mpc=_mpc(scene), sim=SimConfig(latency="fixed", fixed_latency=2.0),
                         policy=pol, name="vlm_mpc")
     res = ctl.run(scene)

@@ -248,9 +248,9 @@ def synth(out: Path = typer.Option(Path("data/synthetic"), "--out", help="Datase
         the_mix = SynthMix.from_dict(spec)
     except ValueError as exc:
         _fail(f"synthetic mix: {exc}")
-    problem = replace_problem(out, n_scenes=scenes, seed=seed, version=version, noise=noise)
-    if problem is not None and (not force or "did not write" in problem):
-        _fail(f"--out {problem}")  # a real dataset is never overwritten, not even with --force
+    problem = replace_problem(out, n_scenes=scenes, seed=seed, version=version, noise=noise, force=force)
+    if problem is not None:
+        _fail(f"--out {problem}")
     try:
         ensure_writable_dir(out, what="--out")
         with _progress() as prog:

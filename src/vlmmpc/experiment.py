@@ -547,12 +547,12 @@ def contact_columns(res: SimResult) -> dict:
     return out
 
 
-def _failure_summary(errors: list[str]) -> str:
-    """``runs failed for: …`` with the scenes that failed with one message named together (a
-    server refusing images fails every scene alike: one line, not sixteen copies of it)."""
+def _failure_summary(errors: list[tuple[str, str]]) -> str:
+    """``runs failed for: …`` from ``(scene name, message)`` pairs, the scenes that failed with one
+    message named together (a server refusing images fails every scene alike: one line, not
+    sixteen copies of it)."""
     groups: dict[str, list[str]] = {}
-    for e in errors:
-        name, _, msg = e.partition(": ")
+    for name, msg in errors:
         groups.setdefault(msg, []).append(name)
     parts = [f"{', '.join(names[:3])}{f' and {len(names) - 3} more scene(s)' if len(names) > 3 else ''}: {msg}"
              for msg, names in groups.items()]
@@ -952,7 +952,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
                 k = todo[j][0]
                 scene = scenes[k]
                 if isinstance(res_list, TaskError):
-                    errors.append(f"{scene.name}: {res_list.message}")
+                    errors.append((scene.name, res_list.message))
                     continue
                 for key, res in res_list:
                     row = res if workers_store else _store_result(out, scene, key, res, h, rkeys[(k, key)])
@@ -964,7 +964,8 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
         remove_partial_files(out)  # the workers are stopped by now
         raise
     if errors:
-        manifest.update(status="failed", failures=errors, wall_s=round(time.perf_counter() - t0, 3),
+        manifest.update(status="failed", failures=[f"{n}: {m}" for n, m in errors],
+                        wall_s=round(time.perf_counter() - t0, 3),
                         finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
         write_manifest(out, manifest)
         raise RuntimeError(_failure_summary(errors))

@@ -85,10 +85,10 @@ def pet_paper(t: np.ndarray, ego_xy: np.ndarray, lead_xy: np.ndarray, *,
 # ---------------------------------------------------------------------------------------------
 
 PET_STEP = 0.25
+"""Spacing of the path points at which :func:`pet_profile` evaluates PET, m."""
 #: m/s: a leader's rear bumper passing a point slower than this did not *leave* it (a stopped car's
 #: annotation jitter; SceneBuildParams.stop_speed): no PET there
 PET_LEADER_MOVING = 0.5
-"""Spacing of the path points at which :func:`pet_profile` evaluates PET, m."""
 
 
 def _track(t: np.ndarray, pos: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -182,12 +182,21 @@ def _grid_profile(tracks, step: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`pet_profile` on the tracks of :func:`_pet_tracks` (None: empty)."""
     if tracks is None:
         return np.empty(0), np.empty(0)
-    te, fe, tl, rl, lo, hi = tracks
+    return _pet_at(tracks, _grid_points(tracks[4], tracks[5], step))
+
+
+def _grid_points(lo: float, hi: float, step: float) -> np.ndarray:
+    """Path points every ``step`` m from ``lo``, and ``hi`` itself."""
     p = lo + step * np.arange(int(np.floor((hi - lo) / step + 1e-9)) + 1)
-    if hi - p[-1] > 1e-9:
-        p = np.append(p, hi)
+    return np.append(p, hi) if hi - p[-1] > 1e-9 else p
+
+
+def _pet_at(tracks, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(p, PET(p))`` on the tracks of :func:`_pet_tracks`, the points the leader never left
+    (it stands there, or passed them too slowly: :func:`_leaves`) left out."""
+    te, fe, tl, rl = tracks[:4]
     pet = _first_reach(te, fe, p) - _leaves(tl, rl, p)
-    ok = np.isfinite(pet)  # points the leader never left (it stands there at the end) have none
+    ok = np.isfinite(pet)
     return p[ok], pet[ok]
 
 
@@ -208,12 +217,9 @@ def _candidate_profile(tracks, step: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_grid_profile` with the tracks' own sample positions in the range added: PET is
     linear in ``p`` between them (both crossing times are), so its minimum is at one of them —
     a dip between two grid points away from the grid's lowest was missed (3.6 ms on a scene)."""
-    te, fe, tl, rl, lo, hi = tracks
-    q = np.union1d(np.concatenate([lo + step * np.arange(int(np.floor((hi - lo) / step + 1e-9)) + 1), [hi]]),
-                   np.concatenate([fe[(fe >= lo) & (fe <= hi)], rl[(rl >= lo) & (rl <= hi)]]))
-    pet = _first_reach(te, fe, q) - _leaves(tl, rl, q)
-    ok = np.isfinite(pet)
-    return q[ok], pet[ok]
+    _, fe, _, rl, lo, hi = tracks
+    return _pet_at(tracks, np.union1d(_grid_points(lo, hi, step),
+                                      np.concatenate([fe[(fe >= lo) & (fe <= hi)], rl[(rl >= lo) & (rl <= hi)]])))
 
 
 def _refined_min(tracks, p: np.ndarray, pet: np.ndarray, keep_negative: bool) -> float:
@@ -223,14 +229,12 @@ def _refined_min(tracks, p: np.ndarray, pet: np.ndarray, keep_negative: bool) ->
     :func:`_pet_tracks` that gave ``(p, pet)``."""
     ok = pet if keep_negative else pet[pet >= 0.0]
     best = float(np.min(ok))
-    te, fe, tl, rl, lo, hi = tracks
+    lo, hi = tracks[4], tracks[5]
     i = int(np.flatnonzero(pet == best)[0])
     a, b = max(lo, p[max(i - 1, 0)]), min(hi, p[min(i + 1, len(p) - 1)])
     if b <= a:
         return best
-    q = np.linspace(a, b, 51)
-    fine = _first_reach(te, fe, q) - _leaves(tl, rl, q)
-    fine = fine[np.isfinite(fine)]
+    _, fine = _pet_at(tracks, np.linspace(a, b, 51))
     if not keep_negative:
         fine = fine[fine >= 0.0]
     return min(best, float(np.min(fine))) if len(fine) else best
@@ -639,7 +643,7 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
     - ``leaders``: list of ``(t_lead, rear_s)`` followed-leader segments (see :func:`min_pet`);
     - ``s_log``: the logged ego rear-axle along-path position over the same span, m;
     - optional ``pet_ego``: ``(t, front_s)`` of the ego for PET when it is finer than the grid
-      (the logged drive: its keyframes merged in, as its track is linear between them);
+      (the logged drive: its own interpolated track sampled every 10 ms);
     - optional ``collision_at``: ``(time, ego speed)`` of the first *at-fault contact* with a
       vehicle or road user, or ``None`` — the simulator's oriented-box contact test
       (:mod:`vlmmpc.sim.contacts`) always passes it. Only when it is absent (plain arrays) is a

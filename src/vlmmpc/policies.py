@@ -195,28 +195,32 @@ class VLMMPCPolicy(_PolicyBase):
 
     def prompt(self, ctx: UpperLayerContext) -> tuple[Prompt, EnvironmentLike | None, str, str]:
         """The prompt of this call (exposed for inspection): (prompt, E_t, memory cell, image note)."""
+        return self._prompt_and_memory(ctx)[:4]
+
+    def _prompt_and_memory(self, ctx: UpperLayerContext):
+        """:meth:`prompt` and the memory θ̄ the initial prompt states (None for an update)."""
         state = encode_scene(ctx, gamma=self.gamma)
         env = self._environment(ctx)
         image, note = self._image(ctx)
+        mem = None
         if ctx.call_index == 0:
             mem, cell, mnote = self._memory(ctx, env)
             p = self.generator.initial(mem, env, state, image=image, memory_note=mnote)
         else:
             cell = ""
             p = self.generator.update(env, state, ctx.theta_prev, image=image)
-        return p, env, cell, note
+        return p, env, cell, note, mem
 
     def __call__(self, ctx: UpperLayerContext) -> UpperLayerAnswer:
         if ctx.call_index == 0:
             self._had_valid = False
-        prompt, env, cell, note = self.prompt(ctx)
+        prompt, env, cell, note, mem = self._prompt_and_memory(ctx)
         ans = ask_theta(self.client, self._request(prompt, theta_schema(self.v_max, reasoning=self._reasoning)), retries=self.retries,
                         v_max=self.v_max, clamp=self.clamp)
         row = self._row(ctx, prompt, ans, env, cell, note)
         row["theta"] = json.dumps([_jnum(x) for x in ans.theta.as_list()]) if ans.theta is not None else ""
         row["fallback"] = self._fallback(ans.theta is not None)
-        # the θ̄ of the cell the prompt named (perceived or ground truth): in force until an answer
-        mem = self._memory(ctx, env)[0] if ctx.call_index == 0 else None
+        # mem: the θ̄ of the cell the prompt named (perceived or ground truth), in force until an answer
         return UpperLayerAnswer(theta=ans.theta, latency=ans.total_latency_s, log=row, memory_theta=mem)
 
 

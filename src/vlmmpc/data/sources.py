@@ -16,7 +16,7 @@ from vlmmpc.config import ScenesConfig
 from vlmmpc.data.authors_csv import load_authors_dir as _load_authors_dir
 from vlmmpc.data.errors import DatasetNotFoundError
 from vlmmpc.data.nuscenes import load_scenes
-from vlmmpc.data.synthetic import generate
+from vlmmpc.data.synthetic import foreign_dataset_parts, generate
 from vlmmpc.types import Scene
 
 log = logging.getLogger(__name__)
@@ -33,7 +33,7 @@ def ensure_synthetic(cfg: ScenesConfig, progress: Progress | None = None) -> Pat
     if (root / cfg.version / "scene.json").is_file():
         return root
     syn = cfg.synthetic
-    if cfg.dataroot is not None and _holds_a_dataset(root):
+    if cfg.dataroot is not None and foreign_dataset_parts(root):
         # a nuScenes copy under the default `source: synthetic` (`--set scenes.dataroot=`, a
         # config's `dataroot:`): read as the copy it is, with the loader's messages (the version
         # folders it has) — never told to run `vlmmpc synth` into it, which replaces its files
@@ -46,16 +46,6 @@ def ensure_synthetic(cfg: ScenesConfig, progress: Progress | None = None) -> Pat
     generate(root, n_scenes=syn.n_scenes, seed=syn.seed, version=cfg.version, noise=syn.noise,
              duration=syn.duration, images=syn.images, mix=syn.the_mix(), progress=progress)
     return root
-
-
-def _holds_a_dataset(root: Path) -> bool:
-    """A folder with a nuScenes-format dataset that ``vlmmpc synth`` did not write (no ground-truth
-    file; a ``v1.0-*`` tables folder, maps, CAN bus or sample blobs)."""
-    from vlmmpc.data.synthetic import DATASET_PARTS, GROUND_TRUTH_FILE
-
-    if not root.is_dir() or (root / GROUND_TRUTH_FILE).is_file():
-        return False
-    return any(p.is_dir() and (p.name.startswith("v1.0-") or p.name in DATASET_PARTS) for p in root.iterdir())
 
 
 def _no_synthetic_set_message(cfg: ScenesConfig, root: Path) -> str:

@@ -305,22 +305,32 @@ def plan_layout(specs: list[SceneSpec]) -> list[tuple[str, float, float]]:
 DATASET_PARTS = ("maps", "can_bus", "samples", "sweeps")
 
 
-def replace_problem(out: str | Path, *, n_scenes: int, seed: int, version: str, noise: float) -> str | None:
+def foreign_dataset_parts(root: str | Path) -> list[str]:
+    """The parts of a nuScenes-format dataset in ``root`` that ``vlmmpc synth`` did not write (no
+    ground-truth file beside them): its ``v1.0-*`` tables folders and those of
+    :data:`DATASET_PARTS`, as ``name/``; [] for a set synth wrote, or a folder with none."""
+    root = Path(root)
+    if not root.is_dir() or (root / GROUND_TRUTH_FILE).is_file():
+        return []
+    return sorted(p.name + "/" for p in root.iterdir()
+                  if p.is_dir() and (p.name.startswith("v1.0-") or p.name in DATASET_PARTS))
+
+
+def replace_problem(out: str | Path, *, n_scenes: int, seed: int, version: str, noise: float,
+                    force: bool = False) -> str | None:
     """Why writing a synthetic set into ``out`` would destroy something, or None: a folder holding
     a nuScenes-format dataset that ``vlmmpc synth`` did not write (its tables, map expansion and
-    CAN-bus files share the real set's names and would be replaced), or another synthetic set
-    (other scene count, seed, noise or version) — the caller asks for ``--force`` then."""
+    CAN-bus files share the real set's names and would be replaced; never written into, not even
+    with ``force``), or, unless ``force``, another synthetic set (other scene count, seed, noise
+    or version)."""
     root = Path(out)
-    if not root.is_dir() or not any(root.iterdir()):
-        return None
+    parts = foreign_dataset_parts(root)
+    if parts:
+        return (f"{root} holds a nuScenes-format dataset that `vlmmpc synth` did not write ({', '.join(parts)}; "
+                f"no {GROUND_TRUTH_FILE}): a synthetic set written there replaces its tables, map-expansion and "
+                f"CAN-bus files, which share the real set's names. Choose an empty folder for --out")
     gt = root / GROUND_TRUTH_FILE
-    if not gt.is_file():
-        parts = sorted(p.name + "/" for p in root.iterdir()
-                       if p.is_dir() and (p.name.startswith("v1.0-") or p.name in DATASET_PARTS))
-        if parts:
-            return (f"{root} holds a nuScenes-format dataset that `vlmmpc synth` did not write ({', '.join(parts)}; "
-                    f"no {GROUND_TRUTH_FILE}): a synthetic set written there replaces its tables, map-expansion and "
-                    f"CAN-bus files, which share the real set's names. Choose an empty folder for --out")
+    if force or not gt.is_file():
         return None
     try:
         old = json.loads(gt.read_text())

@@ -192,6 +192,19 @@ def _lead_of(obstacles, tracks: SceneTracks, k: int, index: dict[str, int]) -> t
     return best[4], float(tracks.v[i, k]) if i is not None else best[3]
 
 
+def _lead_ahead(obstacles, tracks: SceneTracks, k: int, index: dict[str, int], scene: Scene, cfg: SimConfig,
+                memory: SelectionMemory, front: float, v_ego: float) -> tuple[float, float]:
+    """:func:`_lead_of` over the selected ``obstacles`` and, unless ``cfg.follow_overtakers`` (then
+    they are obstacles already), the overtakers the ego closes in on
+    (:func:`~vlmmpc.sim.obstacles.overtakers_ahead`): never followed (SPEC §2), but the road user
+    ahead for the headway, TTC and DRAC."""
+    if not cfg.follow_overtakers and memory.passed.any():
+        obstacles = obstacles + overtakers_ahead(tracks, k, front, v_ego, scene, memory=memory,
+                                                 corridor_half_width=cfg.corridor_half_width,
+                                                 crossing_angle_deg=cfg.crossing_angle_deg)
+    return _lead_of(obstacles, tracks, k, index)
+
+
 def _grid(scene: Scene, dt: float) -> np.ndarray:
     n = int(math.floor(scene.t[-1] / dt + 1e-9)) + 1
     return np.arange(n) * dt
@@ -276,7 +289,6 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
     sel = dict(corridor_half_width=cfg.corridor_half_width, crossing_yield=cfg.crossing_yield,
                crossing_angle_deg=cfg.crossing_angle_deg, memory=seen_before,
                follow_overtakers=cfg.follow_overtakers)
-    lead_sel = dict(corridor_half_width=cfg.corridor_half_width, crossing_angle_deg=cfg.crossing_angle_deg)
     look_min, brake, tau = float(cfg.look_ahead), max(abs(mpc.u_min), 1e-6), float(mpc.tau)
     control, check = bank.control, contacts.check
     check_contacts = not states_only or cfg.stop_on_collision
@@ -339,12 +351,7 @@ def simulate(scene: Scene, memory_theta: DrivingParams, policy: UpperLayerPolicy
         th_at.append(theta)
         if near is not None:
             ob_id[k], ob_kind[k], rears[k], ob_v[k], gaps[k] = near
-        if not cfg.follow_overtakers and seen_before.passed.any():  # not obstacles, but the road user ahead
-            ahead = obstacles + overtakers_ahead(tracks, k, front, v, scene, memory=seen_before, **lead_sel)
-        else:
-            ahead = obstacles
-        if ahead:
-            lead_gap[k], lead_v[k] = _lead_of(ahead, tracks, k, index)
+        lead_gap[k], lead_v[k] = _lead_ahead(obstacles, tracks, k, index, scene, cfg, seen_before, front, v)
         status[k], fallback[k], ok[k] = out.status, out.fallback, out.success
         if check_contacts:
             check(k, t, s_ego, v)
@@ -571,13 +578,8 @@ def replay_log(scene: Scene, cfg: SimConfig | None = None, mpc: MPCConfig | None
         if obs:
             near = min(obs, key=lambda o: o.gap)
             gap[k], ov[k], rears[k], ids[k], kinds[k] = near.gap, near.v, near.rear, near.id, near.kind
-        ahead = [(o.id, o.kind, o.rear, o.v, o.gap) for o in obs]
-        if not cfg.follow_overtakers:  # never obstacles (SPEC §2), but the road user ahead
-            ahead += overtakers_ahead(tracks, k, float(front_s[k]), float(v[k]), scene,
-                                      corridor_half_width=cfg.corridor_half_width,
-                                      crossing_angle_deg=cfg.crossing_angle_deg, memory=seen_before)
-        if ahead:
-            lead_gap[k], lead_v[k] = _lead_of(ahead, tracks, k, index)
+        lead_gap[k], lead_v[k] = _lead_ahead([(o.id, o.kind, o.rear, o.v, o.gap) for o in obs], tracks, k, index,
+                                             scene, cfg, seen_before, float(front_s[k]), float(v[k]))
         contacts.check(k, float(t), float(s[k]), float(v[k]))
         coll[k] = contacts.in_at_fault_contact
     traj = pd.DataFrame({"t": grid, "s": s, "v": v, "a": a, "u": np.full(n, np.nan),
