@@ -444,3 +444,54 @@ def test_headway_ttc_and_drac_are_to_the_road_user_ahead_not_to_a_stop_line_run(
     assert row["min_ttc"] == pytest.approx(float((gap / closing)[closing > 0].min()), rel=1e-6)
     assert row["max_drac"] == pytest.approx(float((closing**2 / (2 * gap))[closing > 0].max()), rel=1e-6)
     assert row["min_headway"] > 2.0 and row["min_ttc"] > 5.0  # the line at 0 m no longer counts
+
+
+# --- between the control steps: the object's motion bends at its keyframes, not at the steps ---
+
+def _events(sc, dt: float, agents_moved: bool = False):
+    from vlmmpc.sim.contacts import ContactMonitor
+
+    g = _grid(sc, dt)
+    tr = SceneTracks(sc, g)
+    if agents_moved:  # as a reactive agent does: the object's motion is then the grid's
+        for k in range(len(g)):
+            tr.set_state(0, k, float(tr.s[0, k]), float(tr.v[0, k]))
+    mon = ContactMonitor(sc, tr)
+    out = []
+    for k, t in enumerate(g.tolist()):
+        out += mon.check(k, t, float(sc.ego_s[0]), 0.0)
+    return out
+
+
+@pytest.mark.parametrize("dt", [0.05, 0.1, 0.2, 0.25])
+@pytest.mark.parametrize("t_kf", [1.05, 1.13, 1.37])
+def test_a_contact_onset_between_steps_follows_the_objects_keyframes(dt, t_kf):
+    """A car reverses at 10 m/s towards the stopped ego and stops at a keyframe 0.2 m into its
+    front: the overlap begins 0.02 s before that keyframe whatever ``sim.dt``. The onset used to be
+    bisected with the car moved linearly between the two control steps around the keyframe, so
+    it came 0.03 s (dt 0.1) to 0.1 s (dt 0.25) late — 1.06 / 1.12 / 1.15 s for a keyframe at 1.05 s."""
+    x_kf = EGO.rear_axle_to_front - 0.2 + 2.25  # its rear bumper 0.2 m behind the ego's front
+    sc = straight_scene(0.0, [car("c", [0.0, t_kf, 3.0], [x_kf + 10.0 * t_kf, x_kf, x_kf], 0.0)], duration=3.0)
+    ev = _events(sc, dt)
+    assert len(ev) == 1
+    assert ev[0].t == pytest.approx(t_kf - 0.02, abs=1e-3)
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.2])
+def test_a_contact_wholly_between_two_steps_at_a_keyframe_is_found(dt):
+    """A pedestrian runs at the stopped ego's side, 0.5 m into its box at a keyframe between two
+    steps, and back out: at both steps it is clear of the ego, so with its pose interpolated
+    linearly between the steps (it used to be) the contact was not seen at all. Its onset is
+    where the keyframes put it."""
+    xc = EGO.rear_axle_to_front - EGO.length / 2
+    lim = EGO.width / 2 + 0.25
+    ped = car("p", [0.0, 1.05, 2.1], xc, [lim + 11.0, lim - 0.5, lim + 11.0], 0.0, 0.5, 0.5,
+              "human.pedestrian.adult")
+    sc = straight_scene(0.0, [ped], duration=3.0)
+    ev = _events(sc, dt)
+    assert len(ev) == 1 and ev[0].cls == "stopped_ego"
+    speed = 11.5 / 1.05
+    assert ev[0].t == pytest.approx(1.05 - 0.5 / speed, abs=1e-3)
+    assert ev[0].t_end == pytest.approx(1.05 + 0.5 / speed, abs=0.05 / speed + 1e-3)
+    # moved by a reactive agent, the object's motion between steps is the grid's: no bend there
+    assert _events(sc, dt, agents_moved=True) == []

@@ -36,7 +36,8 @@ into it is ``stopped_track``, the ego's fault.
 
 Between two control steps the boxes are tested too (:meth:`ContactMonitor.check`): an object
 whose bounding circle the ego's may reach during the step is tested at sub-steps no more than
-``SWEEP_STEP`` apart in their relative motion (ego position, object pose interpolated linearly),
+``SWEEP_STEP`` apart in their relative motion (the ego's position interpolated linearly, the
+object's pose between its keyframes — its logged motion bends there, not at the steps),
 so a contact that begins and ends between two steps — the ego's corner clipping a crossing car,
 a fast pass through a pedestrian at a coarse ``sim.dt`` — is an event like any other (its
 ``t_end`` the last sub-step in overlap), whatever the step.
@@ -197,6 +198,11 @@ class ContactMonitor:
             both = tracks.seen[:, 1:] & tracks.seen[:, :-1] & tracks.valid[:, None]
             near = np.minimum(np.abs(d[:, 1:]), np.abs(d[:, :-1]))
             near = np.where(d[:, 1:] * d[:, :-1] < 0, 0.0, near)  # crossed the path in the step
+            # a keyframe inside the step (the logged motion bends there): its offset counts too
+            for i, k in zip(*np.nonzero(~np.isnan(tracks.kf_w[:, 1:]))):
+                _, _, d_kf = tracks.keyframe_in(int(i), int(k) + 1)
+                crossed = d_kf * d[i, k] < 0 or d_kf * d[i, k + 1] < 0
+                near[i, k] = 0.0 if crossed else min(near[i, k], abs(d_kf))
             sw = (both & (near < self._band[:, None])).T
             cache[swept_key] = [[]] + [row.nonzero()[0].tolist() for row in sw]
         self._swept_idx = cache[swept_key]
@@ -207,9 +213,9 @@ class ContactMonitor:
     def _onset(self, i: int, k: int, t: float, s_ego: float, v_ego: float) -> tuple[float, float, float]:
         """(time, ego speed, fraction of the step) at which the overlap with object ``i`` found at
         step ``k`` began: bisected between the previous checked step and this one (the ego's
-        position and speed and the object's pose interpolated linearly), so a contact's time does
-        not depend on where the 10 Hz grid falls, like an overrun's. The step's own values (and
-        fraction 1) without a previous step."""
+        position and speed interpolated linearly, the object's pose between its keyframes), so a
+        contact's time does not depend on where the 10 Hz grid falls, like an overrun's. The
+        step's own values (and fraction 1) without a previous step."""
         prev = self._prev
         if prev is None or prev[0] != k - 1 or not t > prev[1]:
             return float(t), float(v_ego), 1.0
@@ -344,12 +350,18 @@ class ContactMonitor:
             if ids[i] in skip:
                 continue
             r0, r1 = s_prev[i] - (s0 + off), s_now[i] - (s_ego + off)  # along the path, centre to centre
-            if (0.0 if r0 * r1 < 0 else min(abs(r0), abs(r1))) >= band[i]:
+            near = 0.0 if r0 * r1 < 0 else min(abs(r0), abs(r1))
+            bends = tr.bends(i, k)
+            if bends:  # the object's motion bends at a keyframe inside the step: there too
+                w_kf, s_kf, _ = tr.keyframe_in(i, k)
+                r_kf = s_kf - (s0 + w_kf * (s_ego - s0) + off)
+                near = 0.0 if (r0 * r_kf < 0 or r_kf * r1 < 0) else min(near, abs(r_kf))
+            if near >= band[i]:
                 continue
             # barely moved relative to the ego in its path frame (a car followed at its speed): the
             # two steps, neither in contact, already bound the step
-            if (math.hypot(r1 - r0, tr.d[i, k] - tr.d[i, k - 1]) + abs(tr.yaw[i, k] - tr.yaw[i, k - 1])
-                    * self._band_list[i] < 0.5 * SWEEP_STEP):
+            if (not bends and math.hypot(r1 - r0, tr.d[i, k] - tr.d[i, k - 1])
+                    + abs(tr.yaw[i, k] - tr.yaw[i, k - 1]) * self._band_list[i] < 0.5 * SWEEP_STEP):
                 continue
             ev = self._between_one(i, k, t0, s0, v0, t, s_ego, v_ego)
             if ev is not None:
@@ -359,29 +371,34 @@ class ContactMonitor:
 
     def _poses(self, i: int, k: int, w: np.ndarray, s0: float, s1: float):
         """(ego boxes, object boxes) at the fractions ``w`` (P,) of the step from ``k − 1`` to ``k``
-        (ego position and object pose interpolated linearly)."""
+        (the ego's position interpolated linearly, the object's pose between its keyframes:
+        :meth:`SceneTracks.pose_between`)."""
         tr, g = self.tracks, self.scene.ego
         sc = s0 + w * (s1 - s0) + g.rear_axle_to_front - g.length / 2
         xy = self.scene.path.point_at(sc)
         ones = np.ones_like(w)
-        yaw0 = tr.yaw_global[i, k - 1]
-        dyaw = (tr.yaw_global[i, k] - yaw0 + math.pi) % (2 * math.pi) - math.pi
-        obj = (tr.x[i, k - 1] + w * (tr.x[i, k] - tr.x[i, k - 1]), tr.y[i, k - 1] + w * (tr.y[i, k] - tr.y[i, k - 1]),
-               yaw0 + w * dyaw, tr.length[i] * ones, tr.width[i] * ones)
+        obj = (*tr.pose_between(i, k, w), tr.length[i] * ones, tr.width[i] * ones)
         return (xy[:, 0], xy[:, 1], self.scene.path.heading_at(sc), g.length * ones, g.width * ones), obj
 
     def _between_one(self, i: int, k: int, t0: float, s0: float, v0: float, t: float, s1: float,
                      v1: float) -> Contact | None:
         tr, g = self.tracks, self.scene.ego
-        w01 = np.array([0.0, 1.0])
-        ego, obj = self._poses(i, k, w01, s0, s1)
-        disp = math.hypot(float(np.diff(obj[0])[0] - np.diff(ego[0])[0]), float(np.diff(obj[1])[0] - np.diff(ego[1])[0]))
-        disp += abs(float(obj[2][1] - obj[2][0])) * 0.5 * math.hypot(tr.length[i], tr.width[i])
-        disp += abs(float((ego[2][1] - ego[2][0] + math.pi) % (2 * math.pi) - math.pi)) * 0.5 * math.hypot(g.length, g.width)
-        n = int(math.ceil(disp / SWEEP_STEP))
-        if n < 2:  # the two steps (neither in contact) are at most SWEEP_STEP apart
+        # the boxes' relative displacement over the step, in one segment, or two where the
+        # object's motion bends at a keyframe inside the step: sub-steps at most SWEEP_STEP apart
+        # in each
+        ends = np.array([0.0, tr.keyframe_in(i, k)[0], 1.0] if tr.bends(i, k) else [0.0, 1.0])
+        ego, obj = self._poses(i, k, ends, s0, s1)
+        wrap = lambda a: (np.diff(a) + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
+        disp = (np.hypot(np.diff(obj[0]) - np.diff(ego[0]), np.diff(obj[1]) - np.diff(ego[1]))
+                + np.abs(wrap(obj[2])) * 0.5 * math.hypot(tr.length[i], tr.width[i])
+                + np.abs(wrap(ego[2])) * 0.5 * math.hypot(g.length, g.width))
+        parts = [ends[1:-1]]
+        for a, b, d in zip(ends[:-1], ends[1:], disp):
+            m = int(math.ceil(d / SWEEP_STEP))
+            parts.append(a + (b - a) * np.arange(1, m) / m if m >= 2 else np.zeros(0))
+        w = np.unique(np.concatenate(parts))
+        if not len(w):  # the two steps (neither in contact) are at most SWEEP_STEP apart
             return None
-        w = np.arange(1, n) / n
         over = boxes_overlap_pairs(*self._poses(i, k, w, s0, s1))
         if not over.any():
             return None

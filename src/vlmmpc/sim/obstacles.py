@@ -95,11 +95,58 @@ class SceneTracks:
             self.yaw_global = np.zeros((0, m))
         self.valid = self.kind != "other"
         self._path = scene.path
+        #: (n_objects,) bool: moved by :meth:`set_state` (a reactive agent): its motion between
+        #: steps is then the grid's, not its log's
+        self.moved = np.zeros(n, dtype=bool)
+        #: (n_objects, n_steps) the fraction of the step from ``k − 1`` to ``k`` at which the
+        #: object has a keyframe strictly inside it (NaN: none): there its logged motion bends,
+        #: and poses between the steps come from the keyframes (:meth:`pose_between`)
+        self.kf_w = np.full((n, m), np.nan)
+        self._kf = []
+        for i, o in enumerate(obs):
+            self._kf.append((o.t, o.x, o.y, o.s, np.unwrap(o.yaw_rel), o.d))
+            if m < 2 or len(o.t) < 3:
+                continue
+            j = np.searchsorted(t, o.t)  # t[j - 1] < o.t <= t[j]
+            ok = (j > 0) & (j < m)
+            j, tk = j[ok], o.t[ok]
+            inner = (t[j] - tk > 1e-9) & (tk - t[j - 1] > 1e-9)
+            j, tk = j[inner], tk[inner]
+            self.kf_w[i, j] = (tk - t[j - 1]) / (t[j] - t[j - 1])
         #: ``s`` step-major (n_steps, n_objects), kept equal to ``s`` by :meth:`set_state`
         self.s_major = np.ascontiguousarray(self.s.T)
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def bends(self, i: int, k: int) -> bool:
+        """Whether object ``i``'s logged motion bends between steps ``k − 1`` and ``k`` (a
+        keyframe strictly inside the step, and no reactive agent moved it)."""
+        return not self.moved[i] and not math.isnan(self.kf_w[i, k])
+
+    def keyframe_in(self, i: int, k: int) -> tuple[float, float, float]:
+        """(fraction of the step, along-path centre s, lateral offset d) of the keyframe at which
+        object ``i``'s motion bends between steps ``k − 1`` and ``k`` (:meth:`bends`)."""
+        ot, _, _, os_, _, od = self._kf[i]
+        w = float(self.kf_w[i, k])
+        tw = self.t[k - 1] + w * (self.t[k] - self.t[k - 1])
+        return w, float(np.interp(tw, ot, os_)), float(np.interp(tw, ot, od))
+
+    def pose_between(self, i: int, k: int, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x, y, global yaw) of object ``i`` at the fractions ``w`` of the step from ``k − 1`` to
+        ``k``: interpolated between its keyframes as the grid's own values are (so equal to them
+        at ``w`` = 0 and 1) where its motion bends inside the step, linearly between the two
+        steps' poses otherwise."""
+        w = np.asarray(w, dtype=float)
+        if self.bends(i, k):
+            ot, ox, oy, os_, oyaw, _ = self._kf[i]
+            tw = self.t[k - 1] + w * (self.t[k] - self.t[k - 1])
+            yaw = np.interp(tw, ot, oyaw) + self._path.heading_at(np.interp(tw, ot, os_))
+            return np.interp(tw, ot, ox), np.interp(tw, ot, oy), yaw
+        yaw0 = self.yaw_global[i, k - 1]
+        dyaw = (self.yaw_global[i, k] - yaw0 + math.pi) % (2 * math.pi) - math.pi
+        return (self.x[i, k - 1] + w * (self.x[i, k] - self.x[i, k - 1]),
+                self.y[i, k - 1] + w * (self.y[i, k] - self.y[i, k - 1]), yaw0 + w * dyaw)
 
     def set_state(self, i: int, k: int, s: float, v: float) -> None:
         """Move object ``i`` at step ``k`` to along-path position ``s`` (m) with speed ``v`` (m/s),
@@ -107,6 +154,7 @@ class SceneTracks:
         (the global speed the contact classifier's stopped test and ``object_speed`` read)
         becomes ``|v|``: a reactive agent moves along the path at its own speed, not the log's."""
         self.s[i, k] = self.s_major[k, i] = s
+        self.moved[i] = True
         self.v[i, k] = v
         self.speed[i, k] = abs(v)
         head = float(self._path.heading_at(s)[0])
