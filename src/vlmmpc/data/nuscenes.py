@@ -80,12 +80,26 @@ SIZE_SPREAD = 0.5
 #: an object unannotated inside its track for longer than this (s, and than 3 keyframe spacings) is
 #: noted: its pose is interpolated linearly over the gap (as nuScenes' tracking evaluation does)
 ANNOTATION_GAP = 1.5
+#: a vehicle box longer than this (m) is no road vehicle (nuScenes' longest, bendy buses and
+#: trucks with trailers, are under ≈ 20 m): sizes in another unit, noted
+MAX_VEHICLE_LENGTH = 30.0
+#: boxes whose heading and motion are compared: vehicles faster than this (m/s) between two
+#: keyframes (a reversing car is rarely that fast); a box more than HEADING_OFF_DEG off its motion
+#: disagrees, and a scene where more than half of at least HEADING_MIN_STEPS such steps disagree is
+#: noted (rotations in another order or frame)
+HEADING_CHECK_SPEED = 3.0
+HEADING_OFF_DEG = 45.0
+HEADING_MIN_STEPS = 4
+#: an annotation farther than this (m) from the ego at its own keyframe is beyond any sensor of a
+#: nuScenes car; when most of a scene's are, its boxes are in another frame (the ego's, the
+#: lidar's): noted
+FAR_ANNOTATION = 200.0
 #: plausible median keyframe spacing, s (nuScenes 0.5; converted sets 0.05–1): outside it the
 #: timestamps are not µs (ms give 0.0005 s, ns 500 s — speeds 1000× off without a word; ns of
 #: 20 Hz keyframes 50 s)
 KEYFRAME_SPACING = (0.01, 30.0)
 
-LOADER_VERSION = 6  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
+LOADER_VERSION = 7  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
 #   3: CAN-bus speed only where vehicle_monitor covers the keyframe; a broken annotation drops its object;
 #   4: the chain ends at the scene's last sample, flat category names, two boxes of one instance dropped,
 #      the straightest lane past the last pose, a reversing ego noted;
@@ -94,6 +108,10 @@ LOADER_VERSION = 6  # 2: scenes without CAM_FRONT keyframes or without their map
 #      an empty description makes the scene untagged; a CAN-bus speed in another unit is not used; the
 #      Savitzky–Golay fit of sparse (1 Hz) keyframes takes neighbours on both sides
 #   6: the lane points past the last pose are thinned to 2 m up to round-off (the path depended on the frame)
+#   7: rotations of any norm (normalised, as the devkit's pyquaternion); the CAN-bus speed beside its first
+#      or last message extrapolated with its slope (was held); notes on box headings against their motion,
+#      boxes far from the ego, boxes longer than a road vehicle, holes in the keyframes, an unreadable
+#      vehicle_monitor file and a version without annotations
 
 
 def object_category(name: str) -> str | None:
@@ -114,9 +132,14 @@ class SceneList(list):
 
 
 def yaw_of(q: list[float]) -> float:
-    """Yaw (rad) of a nuScenes quaternion ``[w, x, y, z]``."""
+    """Yaw (rad) of a nuScenes quaternion ``[w, x, y, z]`` of any norm (the devkit's pyquaternion
+    normalises: a rotation written ×2 read 126.9° for 90° before the audit of 2026-12-25); NaN for
+    a zero one, which is no rotation."""
     w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    n2 = w * w + x * x + y * y + z * z
+    if not n2 > 1e-12:  # zero (or NaN): no rotation
+        return math.nan
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
 def check_layout(dataroot: Path, version: str) -> None:
@@ -419,6 +442,10 @@ class _Maps:
         return self._maps[location]
 
 
+#: the start of a CAN-bus reason for a vehicle_monitor file that exists but cannot be used: a data note
+UNREADABLE_CAN = "vehicle_monitor file unreadable"
+
+
 class _CanBus:
     def __init__(self, dataroot: Path):
         self.dir = Path(dataroot) / "can_bus"
@@ -439,20 +466,21 @@ class _CanBus:
         except FileNotFoundError:
             return None, f"{self.dir / (scene_name + '_vehicle_monitor.json')} is missing"
         except json.JSONDecodeError as exc:
-            return None, f"{self.dir / (scene_name + '_vehicle_monitor.json')} is corrupt ({exc.msg})"
+            return None, f"{UNREADABLE_CAN}: {self.dir / (scene_name + '_vehicle_monitor.json')} is corrupt ({exc.msg})"
         except (AssertionError, Exception) as exc:  # blacklisted scene ids raise bare Exception
             return None, str(exc)
         if len(msgs) < 2:
-            return None, f"{scene_name} has fewer than 2 vehicle_monitor messages"
+            return None, (f"{UNREADABLE_CAN}: {self.dir / (scene_name + '_vehicle_monitor.json')} has "
+                          f"{len(msgs)} message(s), fewer than 2")
         try:
             t = np.array([(m["utime"] - t0_us) / 1e6 for m in msgs], dtype=float)
             v = np.array([m["vehicle_speed"] / 3.6 for m in msgs], dtype=float)  # km/h → m/s
         except (KeyError, TypeError, ValueError) as exc:
-            return None, (f"{self.dir / (scene_name + '_vehicle_monitor.json')} has a message without "
-                          f"a numeric utime/vehicle_speed ({exc!r})")
+            return None, (f"{UNREADABLE_CAN}: {self.dir / (scene_name + '_vehicle_monitor.json')} has a message "
+                          f"without a numeric utime/vehicle_speed ({exc!r})")
         order = np.argsort(t)
-        if not np.all(np.isfinite(v)):
-            return None, f"{scene_name} vehicle_monitor has non-finite speeds"
+        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(t))):
+            return None, f"{UNREADABLE_CAN}: {self.dir / (scene_name + '_vehicle_monitor.json')} has non-finite values"
         return (t[order], v[order]), ""
 
 
@@ -549,6 +577,14 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                              f"{KEYFRAME_SPACING[1]:g} s accepted) — they look like {unit}: the timestamps of "
                              f"sample.json, sample_data.json and ego_pose.json must be integer microseconds")
     ts = stamps  # checked above, read once
+    holes = [(k, (stamps[k] - stamps[k - 1]) / 1e6) for k in range(1, len(stamps))
+             if (stamps[k] - stamps[k - 1]) / 1e6 > max(ANNOTATION_GAP, 3 * spacing)]
+    if holes:
+        notes.append(f"no keyframe for a while: sample.json's chain of {name} skips "
+                     f"{', '.join(f'{h:.1f} s from t = {(stamps[k - 1] - stamps[0]) / 1e6:.1f} s' for k, h in holes[:3])}"
+                     f"{' …' if len(holes) > 3 else ''} (keyframes {spacing:.2f} s apart elsewhere); the ego's "
+                     f"path and speed and every object are interpolated over it, so a stop, a leader's braking "
+                     f"or a stop line there may not be seen")
     ex, ey, eyaw, images = [], [], [], []
     tracks: dict[str, dict] = {}
     unknown_cats: dict[str, int] = {}  # category name -> annotations left out
@@ -558,8 +594,12 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     for s in samples:
         data = db.field("sample", s, "data", dict)
         if "LIDAR_TOP" not in data:
-            raise SceneDataError(f"{name}: sample {s['token']} has no LIDAR_TOP keyframe "
-                                 f"(ego poses come from it; sample_data.json is incomplete)")
+            has = sorted(data)
+            raise SceneDataError(
+                f"{name}: sample {s['token']} has no LIDAR_TOP keyframe (ego poses come from it) — "
+                + (f"its keyframes are of {', '.join(has)}: a dataset whose lidar has another channel name "
+                   f"needs it renamed LIDAR_TOP in sensor.json" if has else
+                   "it has no keyframe sample_data at all: sample_data.json is incomplete"))
         sd = db.get("sample_data", data["LIDAR_TOP"], db.ref("sample", s, "data.LIDAR_TOP"))
         pose = db.get("ego_pose", db.field("sample_data", sd, "ego_pose_token", str),
                       db.ref("sample_data", sd, "ego_pose_token"))
@@ -587,9 +627,11 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                 flat_cats.add(raw_cat)
             inst = db.field("sample_annotation", ann, "instance_token", str)
             size = db.numbers("sample_annotation", ann, "size", 3)
-            tr = tracks.setdefault(inst, {"category": cat, "size": [], "t": [], "x": [], "y": [], "yaw": []})
+            tr = tracks.setdefault(inst, {"category": cat, "size": [], "t": [], "x": [], "y": [], "yaw": [],
+                                          "ego_dist": []})
             tr["size"].append(size)
             ax, ay, _ = db.numbers("sample_annotation", ann, "translation", 3)
+            tr["ego_dist"].append(math.hypot(ax - px, ay - py))  # from the ego at this keyframe
             if tr["t"] and tr["t"][-1] == int(s["timestamp"]):
                 twice.setdefault(inst, s["token"])  # two boxes of one instance in one sample
             tr["t"].append(int(s["timestamp"]))
@@ -599,12 +641,17 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     bad = [i for i in range(len(ts)) if not (math.isfinite(ex[i]) and math.isfinite(ey[i]))]
     if bad:
         raise SceneDataError(f"{name}: ego_pose.json has NaN/inf translations at keyframes {bad}")
+    bad = [i for i in range(len(ts)) if not math.isfinite(eyaw[i])]
+    if bad:
+        raise SceneDataError(f"{name}: ego_pose.json has zero (or NaN) rotation quaternions at keyframes {bad[:8]}"
+                             f"{' …' if len(bad) > 8 else ''} — a rotation is a quaternion [w, x, y, z] of "
+                             f"non-zero norm")
     bad_tr = [inst for inst, tr in tracks.items()
-              if not (np.all(np.isfinite(tr["x"])) and np.all(np.isfinite(tr["y"]))
+              if not (np.all(np.isfinite(tr["x"])) and np.all(np.isfinite(tr["y"])) and np.all(np.isfinite(tr["yaw"]))
                       and all(math.isfinite(v) and v > 0 for size in tr["size"] for v in size))]
     if bad_tr:  # one broken annotation loses that object, not the scene
-        notes.append(f"{len(bad_tr)} object(s) left out: sample_annotation.json gives NaN/inf translations or "
-                     f"a size ≤ 0 for instance(s) "
+        notes.append(f"{len(bad_tr)} object(s) left out: sample_annotation.json gives NaN/inf translations, "
+                     f"a zero rotation or a size ≤ 0 for instance(s) "
                      f"{', '.join(i + ' (' + tracks[i]['category'] + ')' for i in bad_tr[:5])}"
                      f"{' ...' if len(bad_tr) > 5 else ''} — they are neither obstacles nor contacts")
         for inst in bad_tr:
@@ -631,8 +678,23 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                              n_cam, Path(dataroot) / "samples" / "CAM_FRONT")
     if image_note:
         notes.append(image_note)
+    if not nusc.sample_annotation:  # nuScenes' v1.0-test withholds its labels
+        notes.append(f"no annotation at all: {db.vdir / 'sample_annotation.json'} is empty (nuScenes' v1.0-test "
+                     f"withholds its labels), so no leader, obstacle or contact comes from any scene of this "
+                     f"version — its PET, headway and collision counts are those of an empty road")
+    dists = np.array([d for tr in tracks.values() for d in tr["ego_dist"]])
+    far = dists > FAR_ANNOTATION
+    if len(dists) and far.mean() > 0.5:
+        notes.append(f"{int(far.sum())} of {len(dists)} annotations lie more than {FAR_ANNOTATION:g} m from the ego at "
+                     f"their own keyframe (median {float(np.median(dists)):.0f} m), beyond any sensor of the car: "
+                     f"sample_annotation.json's translations must be in the global frame, as ego_pose.json's are "
+                     f"(nuScenes) — in another frame (the ego's, a sensor's) no box is where it is, and no leader, "
+                     f"obstacle or contact comes from them")
     t0 = ts[0]
     raw_tracks = []
+    long_boxes = []  # road users longer than any road vehicle: sizes in another unit
+    heading_steps = heading_off = 0  # vehicle keyframe steps faster than HEADING_CHECK_SPEED; boxes off their motion
+    heading_offs: list[float] = []
     resized = {}  # instance -> (min, max) box length over its track, where the size changes
     wide = []  # vehicles wider than long: a size written [length, width, height]
     gaps = []  # (longest gap s, instance, its start s) of tracks with an annotation gap
@@ -645,13 +707,39 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
             resized[inst] = (float(sizes[:, 1].min()), float(sizes[:, 1].max()))
         if tr["category"].startswith("vehicle.") and w > length + SIZE_SPREAD:
             wide.append(f"instance {inst} ({tr['category']}: {w:.2f} m wide, {length:.2f} m long)")
+        if max(w, length) > MAX_VEHICLE_LENGTH:
+            long_boxes.append(f"instance {inst} ({tr['category']}: {w:.3g} × {length:.3g} m)")
         tt = (np.array(tr["t"]) - t0) / 1e6
+        if tr["category"].startswith("vehicle.") and len(tt) > 1:
+            dx, dy, dtt = np.diff(tr["x"]), np.diff(tr["y"]), np.diff(tt)
+            fast = np.hypot(dx, dy) > HEADING_CHECK_SPEED * dtt
+            if fast.any():
+                yw = np.array(tr["yaw"])
+                box = np.arctan2(np.sin(yw[:-1]) + np.sin(yw[1:]), np.cos(yw[:-1]) + np.cos(yw[1:]))[fast]
+                off = np.abs((box - np.arctan2(dy, dx)[fast] + math.pi) % (2 * math.pi) - math.pi)
+                heading_steps += int(fast.sum())
+                heading_off += int((off > math.radians(HEADING_OFF_DEG)).sum())
+                heading_offs += off.tolist()
         if len(tt) > 1 and float(np.diff(tt).max()) > max(ANNOTATION_GAP, 3 * spacing):
             j = int(np.argmax(np.diff(tt)))
             gaps.append((float(tt[j + 1] - tt[j]), inst, float(tt[j])))
         raw_tracks.append(RawTrack(instance_token=inst, category=tr["category"], length=float(length),
                                    width=float(w), t=tt, x=np.array(tr["x"]), y=np.array(tr["y"]),
                                    yaw=np.array(tr["yaw"])))
+    if heading_steps >= HEADING_MIN_STEPS and heading_off > heading_steps / 2:
+        notes.append(f"box headings contradict the motion: in {heading_off} of {heading_steps} keyframe steps of "
+                     f"vehicles faster than {HEADING_CHECK_SPEED:g} m/s the box points more than "
+                     f"{HEADING_OFF_DEG:g}° away from where it moves (median "
+                     f"{math.degrees(float(np.median(heading_offs))):.0f}°) — sample_annotation.json's rotations "
+                     f"look like another order or frame (nuScenes: a global [w, x, y, z] quaternion); contacts, "
+                     f"the crossing rule (`sim.crossing_angle_deg` off the path) and the leader choice "
+                     f"use the box heading, so cars driving along the road are read as crossing traffic; fix "
+                     f"the rotations")
+    if long_boxes:
+        notes.append(f"{len(long_boxes)} box(es) longer than any road vehicle ({MAX_VEHICLE_LENGTH:g} m) in "
+                     f"sample_annotation.json ({', '.join(long_boxes[:3])}{' ...' if len(long_boxes) > 3 else ''}): "
+                     f"nuScenes' sizes are metres — sizes in another unit (cm) put the bumpers hundreds of metres "
+                     f"off, so the leader is lost and such a box overlaps the ego; fix the sizes")
     if gaps:
         gaps.sort(reverse=True)
         notes.append(f"{len(gaps)} object(s) are not annotated for a while inside their track ("
@@ -675,6 +763,9 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         if can_speed is None:
             log.info("%s: CAN-bus speed unavailable (%s); using a Savitzky-Golay fit of s(t)",
                      name, reason)
+            if reason.startswith(UNREADABLE_CAN):  # a file that is there but cannot be read: say so
+                notes.append(f"CAN-bus speed not used: {reason[len(UNREADABLE_CAN) + 2:]} — the speed is the "
+                             f"Savitzky–Golay fit of the poses; re-extract can_bus.zip (or remove the file)")
     try:
         nmap = maps.get(location)
     except _NoMap as exc:
@@ -790,6 +881,15 @@ def load_scenes(dataroot: str | Path, version: str = "v1.0-mini", *,
     maps, can = _Maps(dataroot), _CanBus(dataroot)
     out, entries, skipped = [], [], {}
     recs = [s for s in nusc.scene if wanted is None or s["name"] in wanted]
+    tokens: dict[str, list[str]] = {}
+    for rec in nusc.scene:
+        tokens.setdefault(rec["name"], []).append(rec["token"])
+    twice = [n for n in dict.fromkeys(r["name"] for r in recs) if len(tokens[n]) > 1]
+    if twice:  # results, trajectories, the CAN-bus file and scenes.names are all by name
+        raise TableError(f"{dataroot / version / 'scene.json'}: {len(twice)} scene name(s) name several scenes "
+                         f"({', '.join(f'{n!r}: tokens {tokens[n]}' for n in twice[:3])}"
+                         f"{' …' if len(twice) > 3 else ''}) — a run keys its results, trajectories and CAN-bus "
+                         f"file by the scene's name, so one would overwrite the other; give each scene its own name")
     for i, rec in enumerate(recs):
         scene = cache.get(rec["token"]) if cache is not None else None
         if scene is not None:

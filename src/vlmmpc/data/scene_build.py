@@ -182,9 +182,15 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
         else:
             if covered.any():
                 _, ca, _ = local_poly_derivatives(ct, cv, window=1.0, order=1)
-                j = np.maximum(nearest, 0)  # beside a silence or an end: the nearest message, not a bridge
-                ev = np.where(bracketed, np.interp(t, ct, cv), np.where(nearest >= 0, cv[j], ev))
-                ea = np.where(bracketed, np.interp(t, ct, ca), np.where(nearest >= 0, ca[j], ea))
+                # beside a silence or an end: the nearest message within CAN_HOLD held (not a bridge),
+                # farther the poses' Savitzky–Golay fit (nuScenes' first message comes ≈ 0.5 s after
+                # the first keyframe: held, it gave the speed of half a second later as the initial
+                # state — 14.0 for 15.0 m/s braking at 2 m/s²; extrapolated with its slope it was worse
+                # than the fit on the synthetic sets)
+                j = np.maximum(nearest, 0)
+                held = (nearest >= 0) & (np.abs(t - ct[j]) <= CAN_HOLD)
+                ev = np.where(bracketed, np.interp(t, ct, cv), np.where(held, cv[j], ev))
+                ea = np.where(bracketed, np.interp(t, ct, ca), np.where(held, ca[j], ea))
                 speed_source = "can_bus"
             if not covered.all():
                 notes += (f"CAN-bus speed: the vehicle_monitor messages ({ct[0]:.1f}–{ct[-1]:.1f} s) cover "
@@ -218,6 +224,11 @@ def assemble_scene(*, token: str, name: str, location: str, description: str, ta
 #: silence longer than CAN_MAX_SPACING, takes its speed from the poses instead (a file that starts
 #: late or has a hole would otherwise hold or bridge a wrong speed over seconds)
 CAN_MAX_EDGE = 0.6
+#: s: beside its first or last message (or a silence) the CAN-bus speed is held this far; a keyframe
+#: farther from it (within CAN_MAX_EDGE) takes the poses' fit, which is closer than a speed held
+#: for half a second (its v0 error on the synthetic sets with the first 0.48 s of messages removed,
+#: RMS: held 0.12–0.15 m/s, the fit 0.08)
+CAN_HOLD = 0.1
 CAN_MAX_SPACING = 1.5
 #: the CAN-bus speed is not used when it is more than this factor off the poses' speed (summed over
 #: the keyframes it brackets where the poses give above CAN_CHECK_SPEED m/s): another unit, not wheel slip
@@ -229,8 +240,8 @@ def can_coverage(t: np.ndarray, ct: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     """How the CAN-bus messages at times ``ct`` (s, sorted) give the speed at keyframe times
     ``t`` (s): ``bracketed`` (bool) — between two messages at most ``CAN_MAX_SPACING`` apart
     (interpolated); else ``nearest`` — the index of a message within ``CAN_MAX_EDGE`` (before the
-    first, after the last, or at the edge of a silence: its value held), −1 when there is none
-    (the speed then comes from the poses)."""
+    first, after the last, or at the edge of a silence: its value held up to ``CAN_HOLD`` from it,
+    the poses' fit farther), −1 when there is none (the speed then comes from the poses)."""
     t, ct = np.asarray(t, dtype=float), np.asarray(ct, dtype=float)
     if not len(ct):
         return np.zeros(len(t), dtype=bool), np.full(len(t), -1)
