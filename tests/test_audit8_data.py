@@ -14,7 +14,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from vlmmpc.data.errors import SceneDataError, TableError
 from vlmmpc.data.nuscenes import load_scenes
