@@ -117,3 +117,20 @@ def test_a_new_package_version_recomputes(small_synth, tmp_path, monkeypatch):
     monkeypatch.setattr(RS, "package_version", lambda: "99.0")
     assert _run(out, small_synth, "--set", "scenes.names=[scene-0061]").exit_code == 0
     assert all(_mtimes(out)[k] != t for k, t in t1.items())
+
+
+def test_two_controllers_whose_files_differ_only_in_case_are_refused(small_synth, tmp_path):
+    """Labels ``MPC`` and ``mpc`` write trajectories/<scene>__MPC.parquet and …__mpc.parquet:
+    one file on a case-insensitive file system (macOS' and Windows' default), where each run
+    then overwrote the other's result without a word. Refused before anything runs, naming both."""
+    from vlmmpc.runstore import RunStoreError, check_distinct_files
+
+    out = tmp_path / "run"
+    r = _run(out, small_synth, "--set", "scenes.names=[scene-0061]",
+             "--set", "controllers=[{name: mpc}, {name: mpc, label: MPC}]")
+    assert r.exit_code != 0
+    assert "'mpc' and 'MPC'" in r.output and "rename one" in r.output
+    assert not (out / "results").exists() or not any((out / "results").iterdir())
+    with pytest.raises(RunStoreError, match="'a b' and 'a_b'"):  # names _safe() writes alike
+        check_distinct_files(["a b", "a_b"], ["mpc"])
+    check_distinct_files(["scene-0061", "scene-0103"], ["mpc", "real_world"])  # distinct: no error

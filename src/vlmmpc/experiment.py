@@ -36,8 +36,8 @@ from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
 from vlmmpc.runstore import (KeyMaker, RunStoreError, check_same_experiment,  # noqa: F401 - the CLI's import
-                             read_result, remove_partial_files, result_paths, run_lock, trajectory_intact,
-                             write_manifest, write_result)
+                             check_distinct_files, read_result, remove_partial_files, result_paths, run_lock,
+                             trajectory_intact, write_manifest, write_result)
 from vlmmpc.sim import SimConfig, SimResult
 from vlmmpc.sim.loop import logged_s
 from vlmmpc.sim.agents import IDMParams
@@ -893,6 +893,7 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
             needed.setdefault(s.tags.cell, []).append(s.name)
         memory.check(v_max=cfg.mpc.v_max, needed=needed)
     controllers = build_controllers(cfg, memory=memory, upper=upper)  # validates the memory and controllers up front
+    check_distinct_files([s.name for s in scenes], list(controllers))
     env_notes = sorted({str(getattr(getattr(c.policy, "env_encoder", None), "manifest_note", "") or "")
                         for c in controllers.values() if isinstance(c, UpperLayerMPC)} - {""})
     manifest = {"environment_note": "; ".join(env_notes), "name": cfg.name, "config_hash": h, "status": "running", "config": json.loads(cfg.model_dump_json()),

@@ -251,6 +251,21 @@ def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
+def check_distinct_files(scene_names, controllers) -> None:
+    """Raise :class:`RunStoreError` when two scenes (or two controllers) of a run would write one
+    result file: names that differ only in characters :func:`_safe` replaces ("a b", "a_b") or
+    in case (one file on a case-insensitive file system, macOS' and Windows' default)."""
+    for what, names in (("scene", scene_names), ("controller", controllers)):
+        seen: dict[str, str] = {}
+        for n in dict.fromkeys(str(x) for x in names):
+            other = seen.setdefault(_safe(n).lower(), n)
+            if other != n:
+                raise RunStoreError(f"the {what}s {other!r} and {n!r} would write the same result files "
+                                    f"(trajectories/{_safe(other)}__….parquet: names are written with "
+                                    f"characters other than letters, digits, '-', '_' and '.' as '_', and "
+                                    f"compared without case) — rename one of them")
+
+
 def result_paths(out: Path, scene_name: str, controller: str) -> tuple[Path, Path]:
     """``(trajectories/<scene>__<controller>.parquet, results/<scene>__<controller>.json)``."""
     stem = f"{_safe(scene_name)}__{_safe(controller)}"
