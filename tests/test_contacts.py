@@ -495,3 +495,24 @@ def test_a_contact_wholly_between_two_steps_at_a_keyframe_is_found(dt):
     assert ev[0].t_end == pytest.approx(1.05 + 0.5 / speed, abs=0.05 / speed + 1e-3)
     # moved by a reactive agent, the object's motion between steps is the grid's: no bend there
     assert _events(sc, dt, agents_moved=True) == []
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.2, 0.25])
+def test_a_track_beginning_or_ending_inside_a_step_is_tested_for_contacts(dt):
+    """Where an object's track begins or ends strictly between two control steps, the steps see it
+    at one of them only, and it was tested at the steps alone: a pedestrian crossing through the
+    stopped ego's front whose annotation ends at 1.27 s, inside the ego, was no contact at all
+    unless a step fell between 1.2 and 1.27 s; one whose track begins at 1.03 s inside the ego
+    began its contact at the next step (1.1 or 1.25 s). Both are tested over the part of the step
+    they are annotated in: the first touches the ego at 1.05 s, the second from 1.03 s."""
+    xc = EGO.rear_axle_to_front - EGO.length / 2 + 1.0
+    lim = EGO.width / 2 + 0.25  # the pedestrian's centre offset at which the boxes touch
+    t_end = np.array([0.0, 1.27])  # 2 m/s towards the path: touches at 1.27 - 0.22 = 1.05 s
+    ped = car("p", t_end, xc, lim - 2.0 * (t_end - 1.05), 0.0, 0.5, 0.5, "human.pedestrian.adult")
+    ev = _events(straight_scene(0.0, [ped], duration=3.0), dt)
+    assert len(ev) == 1 and ev[0].t == pytest.approx(1.05, abs=1e-3)
+    assert 1.2 - 1e-9 <= ev[0].t_end <= 1.27 + 1e-9  # the last step (or sub-step) in overlap
+    t_begin = np.array([1.03, 3.0])  # annotated from 1.03 s already inside the ego's box
+    ped2 = car("q", t_begin, xc, lim - 0.3 - 0.1 * (t_begin - 1.03), 0.0, 0.5, 0.5, "human.pedestrian.adult")
+    ev2 = _events(straight_scene(0.0, [ped2], duration=3.0), dt)
+    assert len(ev2) == 1 and ev2[0].t == pytest.approx(1.03, abs=1e-6)

@@ -338,6 +338,10 @@ def test_scalar_metrics_collision_run():
     d2["collision_at"] = (4.2, 3.3)
     m2 = scalar_metrics(d2)
     assert m2["collision"] is True and m2["collision_time"] == 4.2 and m2["min_pet"] == 0.0
+    # with a collision the headway and TTC are 0 too, although the road user ahead at every step
+    # was the leader 2 s away (a car cutting in between two steps is that at no step; the row
+    # read min_ttc 7.04 s for a collision before the eighth audit); DRAC stays the leader's
+    assert m2["min_headway"] == 0.0 and m2["min_ttc"] == 0.0 and m2["max_drac"] == 0.0
     d2["collision_at"] = None
     assert scalar_metrics(d2)["collision"] is False
     # a gap <= 0 to a stop line or crossing point is not a contact: with the simulator's

@@ -651,8 +651,9 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
       stop line or a crossing point passed is an overrun, never a collision).
 
     Returns (in registration order) ``min_pet`` (s, NaN = no car-following, 0 on collision),
-    ``min_headway`` (s, NaN = never a road user ahead while moving), ``min_ttc`` (s, NaN = never a
-    road user ahead, inf = never closing; with the leader's signed speed), ``max_drac`` (m/s², NaN
+    ``min_headway`` (s, NaN = never a road user ahead while moving, 0 on collision), ``min_ttc`` (s,
+    NaN = never a road user ahead, inf = never closing; with the leader's signed speed; 0 on
+    collision), ``max_drac`` (m/s², NaN
     = never a road user ahead; the deceleration to the leader's speed clamped at ≥ 0, as braking
     cannot match a leader rolling back), ``rms_acc`` (m/s²), ``rms_jerk`` (m/s³),
     ``max_abs_acc`` (m/s²), ``max_abs_jerk`` (m/s³), ``comfortable`` (bool, nuPlan bounds),
@@ -687,11 +688,15 @@ def _lead_gap(d: RunMapping) -> np.ndarray:
 
 @register("min_headway")
 def _m_min_headway(d: RunMapping) -> float:
+    if _collided(d):  # the moving ego ran into a road user: the gap was 0 then, like the PET
+        return 0.0
     return min_headway(_lead_gap(d), d["v"])
 
 
 @register("min_ttc")
 def _m_min_ttc(d: RunMapping) -> float:
+    if _collided(d):  # a row that says collision never says "7 s to collision" (a car that cut in
+        return 0.0    # between two steps was the road user ahead at no step)
     x = ttc(_lead_gap(d), d["v"], d["lead_v"])
     return float(np.nanmin(x)) if np.any(~np.isnan(x)) else float("nan")
 

@@ -198,11 +198,15 @@ class ContactMonitor:
             both = tracks.seen[:, 1:] & tracks.seen[:, :-1] & tracks.valid[:, None]
             near = np.minimum(np.abs(d[:, 1:]), np.abs(d[:, :-1]))
             near = np.where(d[:, 1:] * d[:, :-1] < 0, 0.0, near)  # crossed the path in the step
-            # a keyframe inside the step (the logged motion bends there): its offset counts too
-            for i, k in zip(*np.nonzero(~np.isnan(tracks.kf_w[:, 1:]))):
-                _, _, d_kf = tracks.keyframe_in(int(i), int(k) + 1)
-                crossed = d_kf * d[i, k] < 0 or d_kf * d[i, k + 1] < 0
-                near[i, k] = 0.0 if crossed else min(near[i, k], abs(d_kf))
+            # a keyframe inside the step (the logged motion bends there), or the track beginning or
+            # ending inside it: the offsets at those moments count (column k − 1 is step k)
+            for i, k in set(tracks.inner) | set(tracks.part):
+                w = tracks.breaks(i, k)
+                if not (tracks.valid[i] and len(w)):
+                    continue
+                dk = tracks.between(i, k, w)[4]
+                both[i, k - 1] = True
+                near[i, k - 1] = 0.0 if (np.diff(np.sign(dk)) != 0).any() else float(np.abs(dk).min())
             sw = (both & (near < self._band[:, None])).T
             cache[swept_key] = [[]] + [row.nonzero()[0].tolist() for row in sw]
         self._swept_idx = cache[swept_key]
@@ -221,11 +225,16 @@ class ContactMonitor:
             return float(t), float(v_ego), 1.0
         _, t0, s0, v0 = prev
         tr = self.tracks
-        if not (tr.seen[i, k - 1] and tr.seen[i, k]):
+        ends = tr.breaks(i, k)
+        if not len(ends):
             return float(t), float(v_ego), 1.0
-        if self._overlap_at(i, k, 0.0, s0, s_ego):  # already touching at the previous step (entered the corridor then)
-            return float(t), float(v_ego), 1.0
-        hi = self._bisect(i, k, 0.0, 1.0, s0, s_ego)
+        lo = float(ends[0])  # > 0: its track begins inside the step
+        if self._overlap_at(i, k, lo, s0, s_ego):  # already touching at the previous step (entered the
+            if lo == 0.0:                          # corridor then), or from the start of its track
+                return float(t), float(v_ego), 1.0
+            hi = lo
+        else:
+            hi = self._bisect(i, k, lo, 1.0, s0, s_ego)
         return float(t0 + hi * (t - t0)), float(v0 + hi * (v_ego - v0)), hi
 
     def _overlap_at(self, i: int, k: int, w: float, s0: float, s1: float) -> bool:
@@ -349,18 +358,19 @@ class ContactMonitor:
         for i in cand:
             if ids[i] in skip:
                 continue
-            r0, r1 = s_prev[i] - (s0 + off), s_now[i] - (s_ego + off)  # along the path, centre to centre
-            near = 0.0 if r0 * r1 < 0 else min(abs(r0), abs(r1))
             bends = tr.bends(i, k)
-            if bends:  # the object's motion bends at a keyframe inside the step: there too
-                w_kf, s_kf, _ = tr.keyframe_in(i, k)
-                r_kf = s_kf - (s0 + w_kf * (s_ego - s0) + off)
-                near = 0.0 if (r0 * r_kf < 0 or r_kf * r1 < 0) else min(near, abs(r_kf))
+            if bends:  # along the path, centre to centre, where its motion bends, begins or ends
+                w = tr.breaks(i, k)
+                r = tr.between(i, k, w)[3] - (s0 + w * (s_ego - s0) + off)
+                near = 0.0 if (np.diff(np.sign(r)) != 0).any() else float(np.abs(r).min())
+            else:
+                r0, r1 = s_prev[i] - (s0 + off), s_now[i] - (s_ego + off)
+                near = 0.0 if r0 * r1 < 0 else min(abs(r0), abs(r1))
             if near >= band[i]:
                 continue
             # barely moved relative to the ego in its path frame (a car followed at its speed): the
             # two steps, neither in contact, already bound the step
-            if (not bends and math.hypot(r1 - r0, tr.d[i, k] - tr.d[i, k - 1])
+            if (not bends and math.hypot(s_now[i] - s_prev[i] - (s_ego - s0), tr.d[i, k] - tr.d[i, k - 1])
                     + abs(tr.yaw[i, k] - tr.yaw[i, k - 1]) * self._band_list[i] < 0.5 * SWEEP_STEP):
                 continue
             ev = self._between_one(i, k, t0, s0, v0, t, s_ego, v_ego)
@@ -372,7 +382,7 @@ class ContactMonitor:
     def _poses(self, i: int, k: int, w: np.ndarray, s0: float, s1: float):
         """(ego boxes, object boxes) at the fractions ``w`` (P,) of the step from ``k − 1`` to ``k``
         (the ego's position interpolated linearly, the object's pose between its keyframes:
-        :meth:`SceneTracks.pose_between`)."""
+        :meth:`SceneTracks.between`)."""
         tr, g = self.tracks, self.scene.ego
         sc = s0 + w * (s1 - s0) + g.rear_axle_to_front - g.length / 2
         xy = self.scene.path.point_at(sc)
@@ -383,27 +393,33 @@ class ContactMonitor:
     def _between_one(self, i: int, k: int, t0: float, s0: float, v0: float, t: float, s1: float,
                      v1: float) -> Contact | None:
         tr, g = self.tracks, self.scene.ego
-        # the boxes' relative displacement over the step, in one segment, or two where the
-        # object's motion bends at a keyframe inside the step: sub-steps at most SWEEP_STEP apart
-        # in each
-        ends = np.array([0.0, tr.keyframe_in(i, k)[0], 1.0] if tr.bends(i, k) else [0.0, 1.0])
+        # the boxes' relative displacement over each piece of the object's straight motion in the
+        # step (one, or more where it bends at a keyframe; only the annotated part where its track
+        # begins or ends inside the step): sub-steps at most SWEEP_STEP apart in each
+        ends = tr.breaks(i, k)
+        if len(ends) < 2:
+            return None
         ego, obj = self._poses(i, k, ends, s0, s1)
         wrap = lambda a: (np.diff(a) + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
         disp = (np.hypot(np.diff(obj[0]) - np.diff(ego[0]), np.diff(obj[1]) - np.diff(ego[1]))
                 + np.abs(wrap(obj[2])) * 0.5 * math.hypot(tr.length[i], tr.width[i])
                 + np.abs(wrap(ego[2])) * 0.5 * math.hypot(g.length, g.width))
-        parts = [ends[1:-1]]
+        lo, top = float(ends[0]), float(ends[-1])
+        parts = [ends[1:-1], [lo] if lo > 0 else [], [top] if top < 1 else []]  # a begin / end inside too
         for a, b, d in zip(ends[:-1], ends[1:], disp):
             m = int(math.ceil(d / SWEEP_STEP))
             parts.append(a + (b - a) * np.arange(1, m) / m if m >= 2 else np.zeros(0))
-        w = np.unique(np.concatenate(parts))
+        w = np.unique(np.concatenate([np.asarray(p_, dtype=float) for p_ in parts]))
         if not len(w):  # the two steps (neither in contact) are at most SWEEP_STEP apart
             return None
         over = boxes_overlap_pairs(*self._poses(i, k, w, s0, s1))
         if not over.any():
             return None
         j = np.flatnonzero(over)
-        hi = self._bisect(i, k, float(w[j[0] - 1]) if j[0] > 0 else 0.0, float(w[j[0]]), s0, s1)
+        if j[0] == 0 and lo > 0:  # its track begins inside the ego's box: the contact begins with it
+            hi = lo
+        else:
+            hi = self._bisect(i, k, float(w[j[0] - 1]) if j[0] > 0 else lo, float(w[j[0]]), s0, s1)
         v_on = v0 + hi * (v1 - v0)
         cls, speed = self._class_at(i, k, hi, s0, s1, v_on)
         return Contact(object=tr.ids[i], kind=str(tr.kind[i]), category=tr.category[i], t=float(t0 + hi * (t - t0)),

@@ -88,6 +88,13 @@ class SceneTracks:
         grad = (lambda a: np.gradient(a, t, axis=1)) if m > 1 else np.zeros_like
         self.ddot = grad(self.d)
         self.speed = np.hypot(grad(self.x), grad(self.y))
+        for i in range(n):  # at the first / last annotated step, one-sided: np.interp holds the pose
+            seen = np.flatnonzero(self.seen[i])  # beyond the track, which halved its speed there
+            if len(seen) >= 2 and (seen[0] > 0 or seen[-1] < m - 1):
+                a, b = seen[0], seen[-1] + 1
+                sp = np.hypot(np.gradient(self.x[i, a:b], t[a:b]), np.gradient(self.y[i, a:b], t[a:b]))
+                self.speed[i, a:b] = sp
+                self.speed[i, :a], self.speed[i, b:] = sp[0], sp[-1]
         if n:
             head = scene.path.heading_at(self.s.ravel()).reshape(n, m)
             self.yaw_global = self.yaw + head
@@ -98,21 +105,29 @@ class SceneTracks:
         #: (n_objects,) bool: moved by :meth:`set_state` (a reactive agent): its motion between
         #: steps is then the grid's, not its log's
         self.moved = np.zeros(n, dtype=bool)
-        #: (n_objects, n_steps) the fraction of the step from ``k − 1`` to ``k`` at which the
-        #: object has a keyframe strictly inside it (NaN: none): there its logged motion bends,
-        #: and poses between the steps come from the keyframes (:meth:`pose_between`)
-        self.kf_w = np.full((n, m), np.nan)
+        #: (object, step) -> the fractions of the step from ``k − 1`` to ``k`` at which the object
+        #: has keyframes strictly inside it, where its logged motion bends: poses between the
+        #: steps come from the keyframes there (:meth:`between`)
+        self.inner: dict[tuple[int, int], np.ndarray] = {}
+        #: (object, step) -> (from, to): the fractions of the step in which the object is
+        #: annotated, where its track begins or ends strictly inside the step
+        self.part: dict[tuple[int, int], tuple[float, float]] = {}
         self._kf = []
         for i, o in enumerate(obs):
             self._kf.append((o.t, o.x, o.y, o.s, np.unwrap(o.yaw_rel), o.d))
-            if m < 2 or len(o.t) < 3:
+            if m < 2 or len(o.t) < 2:
                 continue
             j = np.searchsorted(t, o.t)  # t[j - 1] < o.t <= t[j]
             ok = (j > 0) & (j < m)
-            j, tk = j[ok], o.t[ok]
-            inner = (t[j] - tk > 1e-9) & (tk - t[j - 1] > 1e-9)
-            j, tk = j[inner], tk[inner]
-            self.kf_w[i, j] = (tk - t[j - 1]) / (t[j] - t[j - 1])
+            ok[ok] = (t[j[ok]] - o.t[ok] > 1e-9) & (o.t[ok] - t[j[ok] - 1] > 1e-9)  # strictly inside a step
+            for q in np.flatnonzero(ok):
+                k = int(j[q])
+                w = float((o.t[q] - t[k - 1]) / (t[k] - t[k - 1]))
+                if q == 0 or q == len(o.t) - 1:  # the track begins / ends inside the step
+                    lo, hi = self.part.get((i, k), (0.0, 1.0))
+                    self.part[(i, k)] = (w, hi) if q == 0 else (lo, w)
+                else:
+                    self.inner[(i, k)] = np.append(self.inner.get((i, k), np.zeros(0)), w)
         #: ``s`` step-major (n_steps, n_objects), kept equal to ``s`` by :meth:`set_state`
         self.s_major = np.ascontiguousarray(self.s.T)
 
@@ -120,29 +135,44 @@ class SceneTracks:
         return len(self.ids)
 
     def bends(self, i: int, k: int) -> bool:
-        """Whether object ``i``'s logged motion bends between steps ``k − 1`` and ``k`` (a
-        keyframe strictly inside the step, and no reactive agent moved it)."""
-        return not self.moved[i] and not math.isnan(self.kf_w[i, k])
+        """Whether object ``i``'s pose between steps ``k − 1`` and ``k`` comes from its keyframes
+        (:meth:`between`): a keyframe strictly inside the step, where its logged motion bends,
+        or its track beginning or ending inside it — unless a reactive agent moved it."""
+        return not self.moved[i] and ((i, k) in self.inner or (i, k) in self.part)
 
-    def keyframe_in(self, i: int, k: int) -> tuple[float, float, float]:
-        """(fraction of the step, along-path centre s, lateral offset d) of the keyframe at which
-        object ``i``'s motion bends between steps ``k − 1`` and ``k`` (:meth:`bends`)."""
-        ot, _, _, os_, _, od = self._kf[i]
-        w = float(self.kf_w[i, k])
-        tw = self.t[k - 1] + w * (self.t[k] - self.t[k - 1])
-        return w, float(np.interp(tw, ot, os_)), float(np.interp(tw, ot, od))
+    def breaks(self, i: int, k: int) -> np.ndarray:
+        """The fractions of the step from ``k − 1`` to ``k`` that bound the pieces of object
+        ``i``'s straight motion in it: where it is annotated (``[0, 1]``, or from / to where its
+        track begins / ends inside the step) and, between, the keyframe where it bends. Empty when
+        it is not annotated throughout the step and a reactive agent moves it."""
+        whole = bool(self.seen[i, k - 1] and self.seen[i, k])
+        if self.moved[i] or not (whole or (i, k) in self.part):
+            return np.array([0.0, 1.0]) if whole else np.zeros(0)
+        lo, hi = self.part.get((i, k), (0.0, 1.0))
+        return np.concatenate([[lo], self.inner.get((i, k), np.zeros(0)), [hi]])
+
+    def between(self, i: int, k: int, w: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(x, y, global yaw, along-path s, lateral d) of object ``i`` at the fractions ``w`` of the
+        step from ``k − 1`` to ``k``: interpolated between its keyframes as the grid's own values
+        are (so equal to them at ``w`` = 0 and 1) where :meth:`bends`, linearly between the two
+        steps' values otherwise."""
+        w = np.asarray(w, dtype=float)
+        if self.bends(i, k):
+            ot, ox, oy, os_, oyaw, od = self._kf[i]
+            tw = self.t[k - 1] + w * (self.t[k] - self.t[k - 1])
+            sw = np.interp(tw, ot, os_)
+            yaw = np.interp(tw, ot, oyaw) + self._path.heading_at(sw)
+            return np.interp(tw, ot, ox), np.interp(tw, ot, oy), yaw, sw, np.interp(tw, ot, od)
+        x, y, yaw = self.pose_between(i, k, w)
+        lin = (lambda a: a[i, k - 1] + w * (a[i, k] - a[i, k - 1]))  # noqa: E731
+        return x, y, yaw, lin(self.s), lin(self.d)
 
     def pose_between(self, i: int, k: int, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x, y, global yaw) of object ``i`` at the fractions ``w`` of the step from ``k − 1`` to
-        ``k``: interpolated between its keyframes as the grid's own values are (so equal to them
-        at ``w`` = 0 and 1) where its motion bends inside the step, linearly between the two
-        steps' poses otherwise."""
+        ``k`` (:meth:`between`)."""
         w = np.asarray(w, dtype=float)
         if self.bends(i, k):
-            ot, ox, oy, os_, oyaw, _ = self._kf[i]
-            tw = self.t[k - 1] + w * (self.t[k] - self.t[k - 1])
-            yaw = np.interp(tw, ot, oyaw) + self._path.heading_at(np.interp(tw, ot, os_))
-            return np.interp(tw, ot, ox), np.interp(tw, ot, oy), yaw
+            return self.between(i, k, w)[:3]
         yaw0 = self.yaw_global[i, k - 1]
         dyaw = (self.yaw_global[i, k] - yaw0 + math.pi) % (2 * math.pi) - math.pi
         return (self.x[i, k - 1] + w * (self.x[i, k] - self.x[i, k - 1]),
