@@ -139,7 +139,12 @@ def yaw_of(q: list[float]) -> float:
     n2 = w * w + x * x + y * y + z * z
     if not n2 > 1e-12:  # zero (or NaN): no rotation
         return math.nan
-    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+    # normalised only when it is not a unit one up to the digits a table is written with (the
+    # synthetic set's 8: its yaw then moves by 1e-8 rad, and every result by round-off)
+    if abs(n2 - 1.0) > 1e-6:
+        n = math.sqrt(n2)
+        w, x, y, z = w / n, x / n, y / n, z / n
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def check_layout(dataroot: Path, version: str) -> None:
