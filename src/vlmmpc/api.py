@@ -94,6 +94,11 @@ def _theta(theta, scene: Scene, memory: "ReferenceMemory | PathLike | None") -> 
         return mem.lookup(scene.tags)
     if isinstance(theta, Mapping):
         return DrivingParams(**theta)
+    import numpy as np
+
+    if isinstance(theta, (str, bytes)) or not isinstance(theta, (Sequence, np.ndarray)):
+        raise TypeError(f"theta: a {type(theta).__name__} ({theta!r:.60}) is not a θ — give a vlmmpc.DrivingParams, "
+                        f"a dict of its fields (N, Q, R, Q_h, v_d, h_d) or the list [N, Q, R, Q_h, v_d, h_d]")
     return DrivingParams.from_list(theta)
 
 
@@ -125,6 +130,16 @@ def simulate(scene: Scene, theta: "DrivingParams | Mapping[str, float] | Sequenc
 
     from vlmmpc.experiment import MPCSection, SimSection
 
+    if not isinstance(scene, Scene):
+        raise TypeError(f"simulate: scene must be a vlmmpc.Scene (from vlmmpc.load_scenes(...)), got a "
+                        f"{type(scene).__name__} ({scene!r:.60})"
+                        + (" — load it first: vlmmpc.load_scenes(names=[...])[0]" if isinstance(scene, str) else ""))
+    if policy is not None and not (callable(policy) and hasattr(policy, "update_interval")):
+        raise TypeError(f"simulate: policy must be an upper layer (vlmmpc.sim.UpperLayerPolicy: a callable with "
+                        f"`update_interval` and `name`, e.g. vlmmpc.policies.VLMMPCPolicy), got a "
+                        f"{type(policy).__name__} ({policy!r:.60})"
+                        + (" — a controller name is for `vlmmpc run` configs (controllers: [{name: ...}])"
+                           if isinstance(policy, str) else ""))
     sim_cfg = sim if isinstance(sim, SimConfig) else SimConfig(**_checked(sim, SimSection, SimConfig, "sim"))
     if isinstance(mpc, MPCConfig):
         mpc_cfg = mpc
@@ -273,6 +288,17 @@ class Run:
         return list(self.manifest.get("controllers") or self.metrics["controller"].unique())
 
     @property
+    def status(self) -> str:
+        """The manifest's status: ``complete``, or ``interrupted`` / ``running`` / ``reporting``
+        (metrics.csv then holds the scenes finished before it stopped)."""
+        return str(self.manifest.get("status") or "unknown")
+
+    def __repr__(self) -> str:  # the manifest and the frames would flood a notebook
+        return (f"Run({str(self.path)!r}, status={self.status!r}, scenes={len(self.scenes)}, "
+                f"controllers={self.controllers}, metrics={len(self.metrics)} rows, calls={len(self.calls)} rows, "
+                f"tables={sorted(self.tables)})")
+
+    @property
     def scenes(self) -> list[str]:
         return [s["name"] for s in self.manifest.get("scenes") or []] or list(self.metrics["scene_name"].unique())
 
@@ -323,6 +349,13 @@ def load_run(path: PathLike) -> Run:
         raise DataError(f"{path} is not a finished run directory (no manifest.json or metrics.csv); "
                         f"run `vlmmpc run --config ... --out {path}` first")
     manifest = json.loads(man_path.read_text())
+    status = manifest.get("status") if isinstance(manifest, dict) else None
+    if status != "complete":
+        import warnings
+
+        warnings.warn(f"{path}: the run is not complete (status {status!r}): metrics.csv holds only the scenes "
+                      f"finished before it stopped — run the same `vlmmpc run` command again to finish it",
+                      stacklevel=2)
     metrics = typed_metrics(pd.read_csv(met_path))
     calls_path = path / "calls.csv"
     calls = typed_calls(pd.read_csv(calls_path)) if calls_path.is_file() else pd.DataFrame()

@@ -32,7 +32,7 @@ from vlmmpc.config import ScenesConfig, _Model
 from vlmmpc.control.mpc import MPCBank, MPCConfig
 from vlmmpc.data.authors_csv import is_untagged
 from vlmmpc.executors import TaskError, run_tasks
-from vlmmpc.fileio import atomic_write_text
+from vlmmpc.fileio import atomic_write_csv, atomic_write_text
 from vlmmpc.experiment import ExecutorSection, MPCSection, SimSection, git_sha, versions
 from vlmmpc.runstore import _json_default, package_version, scene_fingerprint, write_manifest
 from vlmmpc.sim import SceneTracks, SimConfig, _grid, replay_log, simulate
@@ -456,7 +456,7 @@ def _write_authors_comparison(cfg: BuildMemoryConfig, df: pd.DataFrame, scenes: 
         return None
     comp = authors_comparison(df, cfg.scenes.resolved_dataroot(), scenes=scenes, cfg=cfg)
     if comp is not None:
-        comp.to_csv(out / "authors_comparison.csv", index=False)
+        atomic_write_csv(out / "authors_comparison.csv", comp, index=False)
     return comp
 
 
@@ -514,7 +514,7 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
     t0 = time.perf_counter()
     scenes = scenes if scenes is not None else load_configured_scenes(cfg.scenes)
     df = calibrate(cfg, scenes, out, progress=progress, force=force)
-    df.to_csv(out / "calibration.csv", index=False)
+    atomic_write_csv(out / "calibration.csv", df, index=False)
     if not df["kept"].any():
         _no_usable_scene(cfg, df, scenes, out, memory_path)  # raises: no memory from nothing
     # A parameter that no kept scene identifies (typically N: the closed loop barely reacts to
@@ -528,7 +528,7 @@ def build_memory(cfg: BuildMemoryConfig, out: Path, *, memory_path: Path | None 
             stats_df[col] = True
             unidentified.append(p)
     tests = CS.factor_tests(stats_df, unidentified)  # arbitrary values: not tested, pooled everywhere
-    tests.to_csv(out / "factor_tests.csv", index=False)
+    atomic_write_csv(out / "factor_tests.csv", tests, index=False)
     dropped = [f"{r.scene_name}: {r.drop_reason}" for r in df.itertuples() if not r.kept]
     dataset = f"{cfg.scenes.source}:{cfg.scenes.resolved_dataroot()}:{cfg.scenes.version}"
     memory = CS.build_memory(stats_df, alpha=cfg.statistics.alpha, test=cfg.statistics.test, name=cfg.name,

@@ -34,6 +34,7 @@ from vlmmpc.control.mpc import MPCConfig
 from vlmmpc.controllers import CONTROLLERS, RealWorld, UpperLayerMPC
 from vlmmpc.data.errors import DataError
 from vlmmpc.data.sources import load_configured_scenes
+from vlmmpc.fileio import atomic_write_csv
 from vlmmpc.memory import DEFAULT_MEMORY, ReferenceMemory
 from vlmmpc.runstore import (KeyMaker, RunStoreError, check_same_experiment,  # noqa: F401 - the CLI's import
                              check_distinct_files, read_result, remove_partial_files, result_paths, run_lock,
@@ -995,7 +996,7 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
              for r in rows for c in r.get("calls", [])]
     df = pd.DataFrame([{k: v for k, v in r.items() if k not in ("calls", "events")} for r in rows])
     df = df.drop(columns=["config_hash", "result_key", "trajectory_sha256"], errors="ignore")
-    df.to_csv(out / "metrics.csv", index=False)
+    atomic_write_csv(out / "metrics.csv", df, index=False)
     calls_path = out / "calls.csv"
     if calls:
         cf = pd.DataFrame(calls)
@@ -1004,7 +1005,7 @@ def _write_tables_of_rows(out: Path, rows: list[dict]) -> pd.DataFrame:
                 num = pd.to_numeric(cf[col], errors="coerce")
                 if num.notna().any() and (num.dropna() % 1 == 0).all():
                     cf[col] = num.astype("Int64")
-        cf.to_csv(calls_path, index=False)
+        atomic_write_csv(calls_path, cf, index=False)
     elif calls_path.exists():
         calls_path.unlink()
     return df

@@ -26,8 +26,15 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
             tmp.unlink()
 
 
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write(path, lambda p: p.write_text(text))
+def atomic_write_text(path: str | Path, text: str, encoding: str | None = None) -> None:
+    atomic_write(path, lambda p: p.write_text(text, encoding=encoding))
+
+
+def atomic_write_csv(path: str | Path, df, **kwargs) -> None:
+    """``df.to_csv(path, **kwargs)`` through :func:`atomic_write`: a run's summaries are
+    rewritten by every re-run, and a Ctrl-C then left a truncated metrics.csv that
+    ``vlmmpc.load_run`` read as the whole run (audit of 2026-12-25)."""
+    atomic_write(path, lambda p: df.to_csv(p, **kwargs))
 
 
 def save_figure(fig, path: str | Path, *, dpi: int = 120) -> Path:

@@ -14,6 +14,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from vlmmpc import resources
+from vlmmpc.fileio import atomic_write_text
 from vlmmpc.config import ConfigError
 from vlmmpc.types import DrivingParams, SceneTags
 
@@ -130,7 +131,7 @@ class ReferenceMemory:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(self.to_yaml())
+        atomic_write_text(path, self.to_yaml())  # a crash never leaves half a memory file
         return path
 
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vlmmpc.fileio import save_figure
+from vlmmpc.fileio import atomic_write_text, save_figure
 from vlmmpc.types import Scene
 
 log = logging.getLogger(__name__)
@@ -263,8 +263,8 @@ def write_report(out: Path, df, controllers: list[str], scenes: list[Scene] | No
               "- `figures/` — Fig. 7 (and Figs. 8–9 with an upper layer)",
               "- `manifest.json` — config, versions, git SHA, seed; `report.html` — this page with figures inline", ""]
     path = out / "report.md"
-    path.write_text("\n".join(lines))
-    (out / "report.html").write_text(cards.html(markdown_to_html("\n".join(lines), out,
+    atomic_write_text(path, "\n".join(lines))
+    atomic_write_text(out / "report.html", cards.html(markdown_to_html("\n".join(lines), out,
                                                                  title=f"Run report: {manifest.get('name', out.name)}")))
     return path
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from vlmmpc.fileio import save_figure
+from vlmmpc.fileio import atomic_write_csv, atomic_write_text, save_figure
 
 __all__ = [
     "CELLS", "CELL_COLUMNS", "PAPER_CONTROLLERS", "cell_counts", "cell_number", "cell_table", "format_cell",
@@ -217,8 +217,8 @@ def write_table(table: pd.DataFrame, out_dir: str | Path, stem: str, title: str,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / f"{stem}.csv", out / f"{stem}.md"
-    table.to_csv(csv_path)
-    md_path.write_text(to_markdown(table, title=title, **markdown_kwargs), encoding="utf-8")
+    atomic_write_csv(csv_path, table)
+    atomic_write_text(md_path, to_markdown(table, title=title, **markdown_kwargs), encoding="utf-8")
     return csv_path, md_path
 
 

@@ -272,6 +272,12 @@ class Scene:
                 seen.append(tok)
         return seen
 
+    def __repr__(self) -> str:  # the arrays would flood a notebook
+        return (f"Scene({self.name!r}, {self.location}, {self.duration:.1f} s, {self.n_keyframes} keyframes, "
+                f"{len(self.obstacles)} objects, {len(self.stop_lines)} stop lines, tags={self.tags.cell}, "
+                f"speed from {self.speed_source}, source={self.source!r}"
+                + (f", {len(self.data_notes)} data note(s)" if self.data_notes else "") + ")")
+
     def obstacle(self, instance_token: str) -> ObstacleTrack:
         for ob in self.obstacles:
             if ob.instance_token == instance_token:

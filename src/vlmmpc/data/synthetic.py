@@ -334,7 +334,8 @@ def replace_problem(out: str | Path, *, n_scenes: int, seed: int, version: str, 
         return None
     try:
         old = json.loads(gt.read_text())
-        have = (len(old.get("scenes", [])), old.get("seed"), old.get("version"), float(old.get("noise", 1.0)))
+        have = (int(old.get("n_scenes", len(old.get("scenes", [])))), old.get("seed"), old.get("version"),
+                float(old.get("noise", 1.0)))
     except (OSError, ValueError, TypeError, AttributeError):
         return f"{root} holds a synthetic set whose {GROUND_TRUTH_FILE} cannot be read: pass --force to replace it"
     want = (int(n_scenes), int(seed), str(version), float(noise))
@@ -374,6 +375,13 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
                          f"of the devkit's CAN-bus and route blacklists, asked for {n_scenes}")
     placements = plan_layout(specs)
     root = Path(out)
+    # an interrupted generation must never read as a set: scene.json (what the loaders look for)
+    # is removed first and written last, and until then the ground-truth file says "incomplete"
+    # (so `vlmmpc synth --out` recognises the folder as its own and writes it again)
+    (root / version / "scene.json").unlink(missing_ok=True)
+    _write_json(root / GROUND_TRUTH_FILE, {"generator": "vlmmpc synth", "format": 1, "complete": False,
+                                           "n_scenes": n_scenes, "seed": seed, "noise": noise,
+                                           "version": version, "duration": duration, "scenes": []}, indent=1)
     salt = f"vlmmpc-synth/{seed}/"
 
     def tok(*parts) -> str:
@@ -427,10 +435,12 @@ def generate(out: str | Path, *, n_scenes: int = 16, seed: int = 0, version: str
         _write_json(root / "maps" / "expansion" / f"{loc}.json", maps[loc].to_json())
         _write_map_png(root / "maps" / f"{MAP_TOKENS[loc]}.png")
     for name, rows in tables.items():
-        _write_json(root / version / f"{name}.json", rows, indent=0)
+        if name != "scene":
+            _write_json(root / version / f"{name}.json", rows, indent=0)
     _write_json(root / GROUND_TRUTH_FILE, {
         "generator": "vlmmpc synth", "format": 1, "seed": seed, "noise": noise,
         "version": version, "duration": duration, "scenes": truth_scenes}, indent=1)
+    _write_json(root / version / "scene.json", tables["scene"], indent=0)  # last: the set is complete
     return SynthSummary(root=root, version=version, scene_names=[s["name"] for s in truth_scenes],
                         n_images=n_images)
 

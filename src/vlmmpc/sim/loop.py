@@ -129,6 +129,13 @@ class SimResult:
     overruns: list[dict] = field(default_factory=list)
     agents: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
+    def __repr__(self) -> str:  # the trajectory table would flood a notebook
+        tr = self.trajectory
+        span = f"{float(tr['t'].iloc[-1]):.1f} s" if len(tr) else "empty"
+        return (f"SimResult({len(tr)} steps, {span}, {len(self.collisions)} collision(s), {len(self.contacts)} "
+                f"contact(s), {len(self.overruns)} overrun(s), {len(self.calls)} upper-layer call(s), "
+                f"{self.solver_failures} solver failure(s))")
+
 
 def _leader_segments(t: np.ndarray, ids: list[str], kinds: list[str], rears: np.ndarray,
                      scene: Scene | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
