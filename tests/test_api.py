@@ -81,6 +81,13 @@ def test_run_and_load_run_typed(small_synth, tmp_path):
         vm.load_run(tmp_path / "nothing")
     for col in ("min_pet", "rms_acc", "min_headway", "collision_time"):
         assert col in vm.METRIC_UNITS and col in m.columns
+    # one-line reprs in a notebook (a Run's dumped the manifest and frames: 5-16k characters)
+    assert again.status == "complete"
+    scene = vm.load_scenes(dataroot=small_synth, source="synthetic", names=[name])[0]
+    res = vm.simulate(scene, mpc={"backend": "daqp"})
+    for obj, want in ((again, "status='complete'"), (scene, name), (res, "steps")):
+        text = repr(obj)
+        assert want in text and "\n" not in text and len(text) < 400, text
 
 
 def test_typed_calls_parse_theta():
