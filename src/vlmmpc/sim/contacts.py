@@ -201,10 +201,9 @@ class ContactMonitor:
             # a keyframe inside the step (the logged motion bends there), or the track beginning or
             # ending inside it: the offsets at those moments count (column k − 1 is step k)
             for i, k in set(tracks.inner) | set(tracks.part):
-                w = tracks.breaks(i, k)
-                if not (tracks.valid[i] and len(w)):
+                if not (tracks.valid[i] and len(tracks.breaks(i, k))):
                     continue
-                dk = tracks.between(i, k, w)[4]
+                dk = tracks.break_points(i, k)[2]
                 both[i, k - 1] = True
                 near[i, k - 1] = 0.0 if (np.diff(np.sign(dk)) != 0).any() else float(np.abs(dk).min())
             sw = (both & (near < self._band[:, None])).T
@@ -358,20 +357,23 @@ class ContactMonitor:
         for i in cand:
             if ids[i] in skip:
                 continue
-            bends = tr.bends(i, k)
-            if bends:  # along the path, centre to centre, where its motion bends, begins or ends
-                w = tr.breaks(i, k)
-                r = tr.between(i, k, w)[3] - (s0 + w * (s_ego - s0) + off)
+            if tr.bends(i, k):  # along the path, centre to centre, where its motion bends, begins or ends
+                w, s_obj, d_obj, y_obj = tr.break_points(i, k)
+                if (s_obj.min() - (max(s0, s_ego) + off) >= band[i]
+                        or (min(s0, s_ego) + off) - s_obj.max() >= band[i]):
+                    continue  # nowhere near along the path during the step
+                r = s_obj - (s0 + w * (s_ego - s0) + off)
                 near = 0.0 if (np.diff(np.sign(r)) != 0).any() else float(np.abs(r).min())
+                rel = float(np.hypot(np.diff(r), np.diff(d_obj)).sum() + np.abs(np.diff(y_obj)).sum() * band[i])
             else:
                 r0, r1 = s_prev[i] - (s0 + off), s_now[i] - (s_ego + off)
                 near = 0.0 if r0 * r1 < 0 else min(abs(r0), abs(r1))
+                rel = math.hypot(r1 - r0, tr.d[i, k] - tr.d[i, k - 1]) + abs(tr.yaw[i, k] - tr.yaw[i, k - 1]) * band[i]
             if near >= band[i]:
                 continue
             # barely moved relative to the ego in its path frame (a car followed at its speed): the
-            # two steps, neither in contact, already bound the step
-            if (not bends and math.hypot(s_now[i] - s_prev[i] - (s_ego - s0), tr.d[i, k] - tr.d[i, k - 1])
-                    + abs(tr.yaw[i, k] - tr.yaw[i, k - 1]) * self._band_list[i] < 0.5 * SWEEP_STEP):
+            # steps (and its keyframes between them), neither in contact, already bound the step
+            if rel < 0.5 * SWEEP_STEP:
                 continue
             ev = self._between_one(i, k, t0, s0, v0, t, s_ego, v_ego)
             if ev is not None:

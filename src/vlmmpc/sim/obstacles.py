@@ -112,6 +112,9 @@ class SceneTracks:
         #: (object, step) -> (from, to): the fractions of the step in which the object is
         #: annotated, where its track begins or ends strictly inside the step
         self.part: dict[tuple[int, int], tuple[float, float]] = {}
+        self._bp_cache: dict = {}  # (object, step) -> break_points (fixed: no agent moves a bending object)
+        self._inner_q: dict[tuple[int, int], list[int]] = {}  # the keyframes' indices behind ``inner``
+        self._part_q: dict[tuple[int, int], list[int | None]] = {}  # [first, last] keyframe index behind ``part``
         self._kf = []
         for i, o in enumerate(obs):
             self._kf.append((o.t, o.x, o.y, o.s, np.unwrap(o.yaw_rel), o.d))
@@ -126,8 +129,10 @@ class SceneTracks:
                 if q == 0 or q == len(o.t) - 1:  # the track begins / ends inside the step
                     lo, hi = self.part.get((i, k), (0.0, 1.0))
                     self.part[(i, k)] = (w, hi) if q == 0 else (lo, w)
+                    self._part_q.setdefault((i, k), [None, None])[0 if q == 0 else 1] = int(q)
                 else:
                     self.inner[(i, k)] = np.append(self.inner.get((i, k), np.zeros(0)), w)
+                    self._inner_q.setdefault((i, k), []).append(int(q))
         #: ``s`` step-major (n_steps, n_objects), kept equal to ``s`` by :meth:`set_state`
         self.s_major = np.ascontiguousarray(self.s.T)
 
@@ -150,6 +155,25 @@ class SceneTracks:
             return np.array([0.0, 1.0]) if whole else np.zeros(0)
         lo, hi = self.part.get((i, k), (0.0, 1.0))
         return np.concatenate([[lo], self.inner.get((i, k), np.zeros(0)), [hi]])
+
+    def break_points(self, i: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(:meth:`breaks`, and the along-path s, lateral d and relative yaw there) of object
+        ``i`` in step ``k`` where :meth:`bends` — its keyframes' own values and the grid's at the
+        steps, no interpolation (the contact test's prefilter asks at every step; kept)."""
+        hit = self._bp_cache.get((i, k))
+        if hit is not None:
+            return hit
+        _, _, _, os_, oyaw, od = self._kf[i]
+        lo, hi = self.part.get((i, k), (0.0, 1.0))
+        q_lo, q_hi = self._part_q.get((i, k), (None, None))
+        qs = self._inner_q.get((i, k), [])
+        w = [lo, *self.inner.get((i, k), ()), hi]
+        s = [os_[q_lo] if q_lo is not None else self.s[i, k - 1], *os_[qs], os_[q_hi] if q_hi is not None else self.s[i, k]]
+        d = [od[q_lo] if q_lo is not None else self.d[i, k - 1], *od[qs], od[q_hi] if q_hi is not None else self.d[i, k]]
+        y = [oyaw[q_lo] if q_lo is not None else self.yaw[i, k - 1], *oyaw[qs],
+             oyaw[q_hi] if q_hi is not None else self.yaw[i, k]]
+        hit = self._bp_cache[(i, k)] = (np.array(w), np.array(s), np.array(d), np.array(y))
+        return hit
 
     def between(self, i: int, k: int, w: np.ndarray) -> tuple[np.ndarray, ...]:
         """(x, y, global yaw, along-path s, lateral d) of object ``i`` at the fractions ``w`` of the
