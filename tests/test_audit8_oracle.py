@@ -7,31 +7,17 @@ Each test states the defect, the expected value and why (SPEC §2, §7; docs/met
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
+from test_audit7_oracle import (  # the hand-built straight road of the seventh audit's oracle
+    _car,
+    _scene,
+)
 
-from vlmmpc.data.scene_build import RawTrack, assemble_scene
 from vlmmpc.experiment import metrics_row
 from vlmmpc.sim import SimConfig, replay_log
-from vlmmpc.types import SceneTags
 
 T = np.arange(0.0, 20.0 + 1e-9, 0.5)
-
-
-def _scene(ego_x, tracks, name="audit8"):
-    ts = (1_500_000_000_000_000 + np.round(T * 1e6)).astype(np.int64)
-    ego_x = np.asarray(ego_x, float) + 0 * T
-    return assemble_scene(token=name, name=name, location="singapore-onenorth", description=name,
-                          tags=SceneTags(), timestamps_us=ts, ego_x=ego_x, ego_y=np.zeros_like(T),
-                          ego_yaw=np.zeros_like(T), tracks=tracks, images=[None] * len(T),
-                          can_speed=None, path_ahead=None)
-
-
-def _car(token, t, x, y, yaw=0.0, length=4.5, width=1.8):
-    t = np.asarray(t, dtype=float)
-    return RawTrack(token, "vehicle.car", length, width, t, np.asarray(x, float) + 0 * t,
-                    np.asarray(y, float) + 0 * t, np.full_like(t, yaw))
 
 
 # --- a contact in the last moments of an object's annotation --------------------------------
