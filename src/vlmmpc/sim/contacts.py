@@ -198,14 +198,16 @@ class ContactMonitor:
             both = tracks.seen[:, 1:] & tracks.seen[:, :-1] & tracks.valid[:, None]
             near = np.minimum(np.abs(d[:, 1:]), np.abs(d[:, :-1]))
             near = np.where(d[:, 1:] * d[:, :-1] < 0, 0.0, near)  # crossed the path in the step
-            # a keyframe inside the step (the logged motion bends there), or the track beginning or
-            # ending inside it: the offsets at those moments count (column k − 1 is step k)
-            for i, k in set(tracks.inner) | set(tracks.part):
-                if not (tracks.valid[i] and len(tracks.breaks(i, k))):
-                    continue
-                dk = tracks.break_points(i, k)[2]
-                both[i, k - 1] = True
-                near[i, k - 1] = 0.0 if (np.diff(np.sign(dk)) != 0).any() else float(np.abs(dk).min())
+            # a keyframe inside the step (the logged motion bends there): its offset counts too;
+            # a track beginning or ending inside the step is a candidate there (the grid holds
+            # its pose at the end beyond the track, so the two steps' offsets bound it)
+            for (i, k), qs in tracks._inner_q.items():
+                dk = tracks._kf[i][5][qs]
+                d0, d1 = d[i, k - 1], d[i, k]
+                crossed = bool(((dk * d0) < 0).any() or ((dk * d1) < 0).any())
+                near[i, k - 1] = 0.0 if crossed else min(near[i, k - 1], float(np.abs(dk).min()))
+            for i, k in tracks.part:
+                both[i, k - 1] = bool(tracks.valid[i])
             sw = (both & (near < self._band[:, None])).T
             cache[swept_key] = [[]] + [row.nonzero()[0].tolist() for row in sw]
         self._swept_idx = cache[swept_key]
@@ -256,7 +258,7 @@ class ContactMonitor:
         the step from ``k − 1`` to ``k``, the states interpolated to it."""
         tr = self.tracks
         _, (xo, yo, yaw, _, _) = self._poses(i, k, np.array([w]), s0, s1)
-        speed = float(tr.speed[i, k - 1] + w * (tr.speed[i, k] - tr.speed[i, k - 1]))
+        speed = tr.speed_at(i, k, w)
         return self._class_of(i, s0 + w * (s1 - s0), v_on, (xo[0], yo[0]), yaw[0], speed), speed
 
     def check(self, k: int, t: float, s_ego: float, v_ego: float) -> list[Contact]:
@@ -359,12 +361,13 @@ class ContactMonitor:
                 continue
             if tr.bends(i, k):  # along the path, centre to centre, where its motion bends, begins or ends
                 w, s_obj, d_obj, y_obj = tr.break_points(i, k)
-                if (s_obj.min() - (max(s0, s_ego) + off) >= band[i]
-                        or (min(s0, s_ego) + off) - s_obj.max() >= band[i]):
-                    continue  # nowhere near along the path during the step
-                r = s_obj - (s0 + w * (s_ego - s0) + off)
-                near = 0.0 if (np.diff(np.sign(r)) != 0).any() else float(np.abs(r).min())
-                rel = float(np.hypot(np.diff(r), np.diff(d_obj)).sum() + np.abs(np.diff(y_obj)).sum() * band[i])
+                if not w or (min(s_obj) - (max(s0, s_ego) + off) >= band[i]
+                             or (min(s0, s_ego) + off) - max(s_obj) >= band[i]):
+                    continue  # not annotated, or nowhere near along the path during the step
+                r = [so - (s0 + wj * (s_ego - s0) + off) for so, wj in zip(s_obj, w)]
+                near = 0.0 if (min(r) < 0 < max(r)) else min(abs(x) for x in r)
+                rel = sum(math.hypot(r[j + 1] - r[j], d_obj[j + 1] - d_obj[j]) + abs(y_obj[j + 1] - y_obj[j]) * band[i]
+                          for j in range(len(r) - 1))
             else:
                 r0, r1 = s_prev[i] - (s0 + off), s_now[i] - (s_ego + off)
                 near = 0.0 if r0 * r1 < 0 else min(abs(r0), abs(r1))
@@ -398,7 +401,7 @@ class ContactMonitor:
         # the boxes' relative displacement over each piece of the object's straight motion in the
         # step (one, or more where it bends at a keyframe; only the annotated part where its track
         # begins or ends inside the step): sub-steps at most SWEEP_STEP apart in each
-        ends = tr.breaks(i, k)
+        ends = np.array(tr.breaks(i, k), dtype=float)
         if len(ends) < 2:
             return None
         ego, obj = self._poses(i, k, ends, s0, s1)

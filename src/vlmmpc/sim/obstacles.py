@@ -88,13 +88,24 @@ class SceneTracks:
         grad = (lambda a: np.gradient(a, t, axis=1)) if m > 1 else np.zeros_like
         self.ddot = grad(self.d)
         self.speed = np.hypot(grad(self.x), grad(self.y))
-        for i in range(n):  # at the first / last annotated step, one-sided: np.interp holds the pose
-            seen = np.flatnonzero(self.seen[i])  # beyond the track, which halved its speed there
-            if len(seen) >= 2 and (seen[0] > 0 or seen[-1] < m - 1):
-                a, b = seen[0], seen[-1] + 1
-                sp = np.hypot(np.gradient(self.x[i, a:b], t[a:b]), np.gradient(self.y[i, a:b], t[a:b]))
-                self.speed[i, a:b] = sp
-                self.speed[i, :a], self.speed[i, b:] = sp[0], sp[-1]
+        if n and m > 1:  # at the first / last annotated step, one-sided: np.interp holds the pose
+            # beyond the track, so the central difference there halved its speed
+            seen_n = self.seen.sum(axis=1)
+            first = np.argmax(self.seen, axis=1)
+            last = m - 1 - np.argmax(self.seen[:, ::-1], axis=1)
+            one_sided = lambda a, b: np.hypot(self.x[rows, b] - self.x[rows, a],  # noqa: E731
+                                              self.y[rows, b] - self.y[rows, a]) / (t[b] - t[a])
+            rows = np.flatnonzero((seen_n >= 2) & (first > 0))
+            self.speed[rows, first[rows]] = one_sided(first[rows], first[rows] + 1)
+            rows = np.flatnonzero((seen_n >= 2) & (last < m - 1))
+            self.speed[rows, last[rows]] = one_sided(last[rows] - 1, last[rows])
+            for i in np.flatnonzero(seen_n >= 2):  # outside its track: the end's (a contact's onset
+                a, b = first[i], last[i]           # between steps interpolates towards it)
+                self.speed[i, :a], self.speed[i, b + 1:] = self.speed[i, a], self.speed[i, b]
+            for i in np.flatnonzero(seen_n < 2):  # a track within a step or two: its keyframes' mean speed
+                o = obs[i]
+                if len(o.t) > 1 and o.t[-1] > o.t[0]:
+                    self.speed[i] = float(np.hypot(np.diff(o.x), np.diff(o.y)).sum() / (o.t[-1] - o.t[0]))
         if n:
             head = scene.path.heading_at(self.s.ravel()).reshape(n, m)
             self.yaw_global = self.yaw + head
@@ -108,7 +119,7 @@ class SceneTracks:
         #: (object, step) -> the fractions of the step from ``k − 1`` to ``k`` at which the object
         #: has keyframes strictly inside it, where its logged motion bends: poses between the
         #: steps come from the keyframes there (:meth:`between`)
-        self.inner: dict[tuple[int, int], np.ndarray] = {}
+        self.inner: dict[tuple[int, int], list[float]] = {}
         #: (object, step) -> (from, to): the fractions of the step in which the object is
         #: annotated, where its track begins or ends strictly inside the step
         self.part: dict[tuple[int, int], tuple[float, float]] = {}
@@ -131,7 +142,7 @@ class SceneTracks:
                     self.part[(i, k)] = (w, hi) if q == 0 else (lo, w)
                     self._part_q.setdefault((i, k), [None, None])[0 if q == 0 else 1] = int(q)
                 else:
-                    self.inner[(i, k)] = np.append(self.inner.get((i, k), np.zeros(0)), w)
+                    self.inner.setdefault((i, k), []).append(w)
                     self._inner_q.setdefault((i, k), []).append(int(q))
         #: ``s`` step-major (n_steps, n_objects), kept equal to ``s`` by :meth:`set_state`
         self.s_major = np.ascontiguousarray(self.s.T)
@@ -140,53 +151,71 @@ class SceneTracks:
         return len(self.ids)
 
     def bends(self, i: int, k: int) -> bool:
-        """Whether object ``i``'s pose between steps ``k − 1`` and ``k`` comes from its keyframes
-        (:meth:`between`): a keyframe strictly inside the step, where its logged motion bends,
-        or its track beginning or ending inside it — unless a reactive agent moved it."""
-        return not self.moved[i] and ((i, k) in self.inner or (i, k) in self.part)
+        """Whether object ``i``'s pose between steps ``k − 1`` and ``k`` is not simply the line
+        from one step's pose to the next (:meth:`between`): a keyframe strictly inside the step,
+        where its logged motion bends, or its track beginning or ending inside it."""
+        return (i, k) in self.part or (not self.moved[i] and (i, k) in self.inner)
 
-    def breaks(self, i: int, k: int) -> np.ndarray:
+    def breaks(self, i: int, k: int) -> list[float]:
         """The fractions of the step from ``k − 1`` to ``k`` that bound the pieces of object
         ``i``'s straight motion in it: where it is annotated (``[0, 1]``, or from / to where its
-        track begins / ends inside the step) and, between, the keyframe where it bends. Empty when
-        it is not annotated throughout the step and a reactive agent moves it."""
-        whole = bool(self.seen[i, k - 1] and self.seen[i, k])
-        if self.moved[i] or not (whole or (i, k) in self.part):
-            return np.array([0.0, 1.0]) if whole else np.zeros(0)
-        lo, hi = self.part.get((i, k), (0.0, 1.0))
-        return np.concatenate([[lo], self.inner.get((i, k), np.zeros(0)), [hi]])
+        track begins / ends inside the step) and, between, the keyframes where it bends (none
+        for an object a reactive agent moves: its motion is the grid's). Empty when it is not
+        annotated in the step."""
+        part = self.part.get((i, k))
+        if part is None:
+            if not (self.seen[i, k - 1] and self.seen[i, k]):
+                return []
+            part = (0.0, 1.0)
+        inner = self.inner.get((i, k), ()) if not self.moved[i] else ()
+        return [part[0], *inner, part[1]]
 
-    def break_points(self, i: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def break_points(self, i: int, k: int) -> tuple[list[float], list[float], list[float], list[float]]:
         """(:meth:`breaks`, and the along-path s, lateral d and relative yaw there) of object
-        ``i`` in step ``k`` where :meth:`bends` — its keyframes' own values and the grid's at the
-        steps, no interpolation (the contact test's prefilter asks at every step; kept)."""
-        hit = self._bp_cache.get((i, k))
+        ``i`` in step ``k`` where :meth:`bends` — a logged object's keyframes' own values and the
+        grid's at the steps, no interpolation (the contact test's prefilter asks at every step;
+        kept, except for objects an agent moves)."""
+        moved = bool(self.moved[i])
+        hit = None if moved else self._bp_cache.get((i, k))
         if hit is not None:
             return hit
+        w = self.breaks(i, k)
+        if not w:
+            return [], [], [], []
+        if moved:
+            _, _, yaw, s, d = self.between(i, k, np.array(w, dtype=float))
+            return w, s.tolist(), d.tolist(), (yaw - self._path.heading_at(s)).tolist()
         _, _, _, os_, oyaw, od = self._kf[i]
-        lo, hi = self.part.get((i, k), (0.0, 1.0))
         q_lo, q_hi = self._part_q.get((i, k), (None, None))
         qs = self._inner_q.get((i, k), [])
-        w = [lo, *self.inner.get((i, k), ()), hi]
-        s = [os_[q_lo] if q_lo is not None else self.s[i, k - 1], *os_[qs], os_[q_hi] if q_hi is not None else self.s[i, k]]
-        d = [od[q_lo] if q_lo is not None else self.d[i, k - 1], *od[qs], od[q_hi] if q_hi is not None else self.d[i, k]]
-        y = [oyaw[q_lo] if q_lo is not None else self.yaw[i, k - 1], *oyaw[qs],
-             oyaw[q_hi] if q_hi is not None else self.yaw[i, k]]
-        hit = self._bp_cache[(i, k)] = (np.array(w), np.array(s), np.array(d), np.array(y))
+        pick = lambda a, arr, q, j: float(arr[q]) if q is not None else float(a[i, j])  # noqa: E731
+        s = [pick(self.s, os_, q_lo, k - 1), *os_[qs].tolist(), pick(self.s, os_, q_hi, k)]
+        d = [pick(self.d, od, q_lo, k - 1), *od[qs].tolist(), pick(self.d, od, q_hi, k)]
+        y = [pick(self.yaw, oyaw, q_lo, k - 1), *oyaw[qs].tolist(), pick(self.yaw, oyaw, q_hi, k)]
+        hit = self._bp_cache[(i, k)] = (w, s, d, y)
         return hit
 
     def between(self, i: int, k: int, w: np.ndarray) -> tuple[np.ndarray, ...]:
         """(x, y, global yaw, along-path s, lateral d) of object ``i`` at the fractions ``w`` of the
-        step from ``k − 1`` to ``k``: interpolated between its keyframes as the grid's own values
-        are (so equal to them at ``w`` = 0 and 1) where :meth:`bends`, linearly between the two
-        steps' values otherwise."""
+        step from ``k − 1`` to ``k``: a logged object's interpolated between its keyframes as the
+        grid's own values are (so equal to them at ``w`` = 0 and 1) where :meth:`bends`; one a
+        reactive agent moves, where its track begins or ends inside the step, carried from its
+        one annotated step at that step's speed along the path; otherwise linearly between the
+        two steps' values."""
         w = np.asarray(w, dtype=float)
-        if self.bends(i, k):
+        if self.bends(i, k) and not self.moved[i]:
             ot, ox, oy, os_, oyaw, od = self._kf[i]
             tw = self.t[k - 1] + w * (self.t[k] - self.t[k - 1])
             sw = np.interp(tw, ot, os_)
             yaw = np.interp(tw, ot, oyaw) + self._path.heading_at(sw)
             return np.interp(tw, ot, ox), np.interp(tw, ot, oy), yaw, sw, np.interp(tw, ot, od)
+        if (i, k) in self.part:  # an agent's: from the step where it is annotated
+            j, frac = (k - 1, w) if self.seen[i, k - 1] else (k, w - 1.0)
+            sw = self.s[i, j] + self.v[i, j] * frac * (self.t[k] - self.t[k - 1])
+            head = self._path.heading_at(sw)
+            xy = self._path.point_at(sw)
+            d = np.full_like(w, self.d[i, j])
+            return (xy[:, 0] - d * np.sin(head), xy[:, 1] + d * np.cos(head), self.yaw[i, j] + head, sw, d)
         x, y, yaw = self.pose_between(i, k, w)
         lin = (lambda a: a[i, k - 1] + w * (a[i, k] - a[i, k - 1]))  # noqa: E731
         return x, y, yaw, lin(self.s), lin(self.d)
@@ -201,6 +230,20 @@ class SceneTracks:
         dyaw = (self.yaw_global[i, k] - yaw0 + math.pi) % (2 * math.pi) - math.pi
         return (self.x[i, k - 1] + w * (self.x[i, k] - self.x[i, k - 1]),
                 self.y[i, k - 1] + w * (self.y[i, k] - self.y[i, k - 1]), yaw0 + w * dyaw)
+
+    def speed_at(self, i: int, k: int, w: float) -> float:
+        """Object ``i``'s speed (m/s) at the fraction ``w`` of the step from ``k − 1`` to ``k``: a
+        logged object's from the keyframe segment it is on (its track is straight between them;
+        a short one's grid speed is no measure), an agent's between the two steps' speeds."""
+        if not self.moved[i]:
+            ot, ox, oy = self._kf[i][:3]
+            if len(ot) > 1:
+                tw = self.t[k - 1] + w * (self.t[k] - self.t[k - 1])
+                j = int(np.clip(np.searchsorted(ot, tw, side="right") - 1, 0, len(ot) - 2))
+                dt = ot[j + 1] - ot[j]
+                if dt > 0:
+                    return float(math.hypot(ox[j + 1] - ox[j], oy[j + 1] - oy[j]) / dt)
+        return float(self.speed[i, k - 1] + w * (self.speed[i, k] - self.speed[i, k - 1]))
 
     def set_state(self, i: int, k: int, s: float, v: float) -> None:
         """Move object ``i`` at step ``k`` to along-path position ``s`` (m) with speed ``v`` (m/s),
