@@ -9,7 +9,6 @@ Each failing test states the defect, the expected value and why.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
