@@ -409,3 +409,21 @@ def test_versions_side_by_side_and_all_four_locations_load_their_own_scenes(tmp_
                 warnings.simplefilter("ignore")
                 sc = load_scenes(root, version, cache_dir=tmp_path / "cache")
             assert {s.name: s.location for s in sc} == want
+
+
+def test_ego_poses_off_the_keyframes_times_are_noted(tmp_path):
+    """ego_pose.timestamp was never read: an export whose poses were taken 0.1 s after the
+    keyframes (nuScenes': the LIDAR_TOP pose at the keyframe's own time) placed the ego v·Δt
+    (here 0.8 m) off without a word. Noted now, with the offset; poses at the keyframes' times
+    (every nuScenes and synthetic scene) give no note."""
+    t, x, y, lead = north_with_leader()
+    root = write_set(tmp_path / "ds", [dict(name="scene-0201", t=t, x=x, y=y, objects=[lead])])
+    by, _, _ = load(root)
+    assert not any("ego poses" in n for n in _other_notes(by["scene-0201"]))
+    poses = json.loads((root / "v1.0-mini" / "ego_pose.json").read_text())
+    for p in poses:
+        p["timestamp"] += 100_000  # 0.1 s after the keyframe
+    (root / "v1.0-mini" / "ego_pose.json").write_text(json.dumps(poses))
+    by, _, _ = load(root)
+    notes = [n for n in _other_notes(by["scene-0201"]) if "ego poses" in n]
+    assert notes and "0.100 s" in notes[0], _other_notes(by["scene-0201"])

@@ -90,6 +90,9 @@ MAX_VEHICLE_LENGTH = 30.0
 HEADING_CHECK_SPEED = 3.0
 HEADING_OFF_DEG = 45.0
 HEADING_MIN_STEPS = 4
+#: s: an ego pose whose timestamp is farther than this from its keyframe's is noted (read as the
+#: keyframe's; nuScenes' are equal)
+POSE_TIME_OFF = 0.02
 #: an annotation farther than this (m) from the ego at its own keyframe is beyond any sensor of a
 #: nuScenes car; when most of a scene's are, its boxes are in another frame (the ego's, the
 #: lidar's): noted
@@ -99,7 +102,7 @@ FAR_ANNOTATION = 200.0
 #: 20 Hz keyframes 50 s)
 KEYFRAME_SPACING = (0.01, 30.0)
 
-LOADER_VERSION = 7  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
+LOADER_VERSION = 8  # 2: scenes without CAM_FRONT keyframes or without their map load, with data notes;
 #   3: CAN-bus speed only where vehicle_monitor covers the keyframe; a broken annotation drops its object;
 #   4: the chain ends at the scene's last sample, flat category names, two boxes of one instance dropped,
 #      the straightest lane past the last pose, a reversing ego noted;
@@ -112,6 +115,7 @@ LOADER_VERSION = 7  # 2: scenes without CAM_FRONT keyframes or without their map
 #      or last message extrapolated with its slope (was held); notes on box headings against their motion,
 #      boxes far from the ego, boxes longer than a road vehicle, holes in the keyframes, an unreadable
 #      vehicle_monitor file and a version without annotations
+#   8: ego poses whose timestamps are off their keyframes' noted
 
 
 def object_category(name: str) -> str | None:
@@ -591,6 +595,7 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                      f"path and speed and every object are interpolated over it, so a stop, a leader's braking "
                      f"or a stop line there may not be seen")
     ex, ey, eyaw, images = [], [], [], []
+    pose_off: list[float] = []  # s, ego_pose.timestamp minus the keyframe's (sample.json)
     tracks: dict[str, dict] = {}
     unknown_cats: dict[str, int] = {}  # category name -> annotations left out
     twice: dict[str, str] = {}  # instance token -> the first sample that holds two of its annotations
@@ -609,6 +614,9 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
         pose = db.get("ego_pose", db.field("sample_data", sd, "ego_pose_token", str),
                       db.ref("sample_data", sd, "ego_pose_token"))
         px, py, _ = db.numbers("ego_pose", pose, "translation", 3)
+        pose_us = pose.get("timestamp")
+        if isinstance(pose_us, int) and not isinstance(pose_us, bool):  # nuScenes': the keyframe's own time
+            pose_off.append((pose_us - int(s["timestamp"])) / 1e6)
         ex.append(px)
         ey.append(py)
         eyaw.append(yaw_of(db.numbers("ego_pose", pose, "rotation", 4)))
@@ -646,6 +654,13 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
     bad = [i for i in range(len(ts)) if not (math.isfinite(ex[i]) and math.isfinite(ey[i]))]
     if bad:
         raise SceneDataError(f"{name}: ego_pose.json has NaN/inf translations at keyframes {bad}")
+    off = np.abs(np.array(pose_off))
+    if len(off) and off.max() > POSE_TIME_OFF:
+        notes.append(f"ego poses not at the keyframes' times: ego_pose.json's timestamp is up to {off.max():.3f} s "
+                     f"off sample.json's at {int((off > POSE_TIME_OFF).sum())} of {len(off)} keyframes (median "
+                     f"{float(np.median(off)):.3f} s); each pose is read as the keyframe's (nuScenes' LIDAR_TOP pose "
+                     f"is at the keyframe's own time), so the ego is placed v·Δt off — re-export the poses at "
+                     f"the keyframes' times")
     bad = [i for i in range(len(ts)) if not math.isfinite(eyaw[i])]
     if bad:
         raise SceneDataError(f"{name}: ego_pose.json has zero (or NaN) rotation quaternions at keyframes {bad[:8]}"
