@@ -201,8 +201,7 @@ class ContactMonitor:
             # a keyframe inside the step (the logged motion bends there): its offset counts too;
             # a track beginning or ending inside the step is a candidate there (the grid holds
             # its pose at the end beyond the track, so the two steps' offsets bound it)
-            for (i, k), qs in tracks._inner_q.items():
-                dk = tracks._kf[i][5][qs]
+            for (i, k), dk in tracks.inner_offsets():
                 d0, d1 = d[i, k - 1], d[i, k]
                 crossed = bool(((dk * d0) < 0).any() or ((dk * d1) < 0).any())
                 near[i, k - 1] = 0.0 if crossed else min(near[i, k - 1], float(np.abs(dk).min()))

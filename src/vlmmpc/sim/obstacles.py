@@ -216,20 +216,21 @@ class SceneTracks:
             xy = self._path.point_at(sw)
             d = np.full_like(w, self.d[i, j])
             return (xy[:, 0] - d * np.sin(head), xy[:, 1] + d * np.cos(head), self.yaw[i, j] + head, sw, d)
-        x, y, yaw = self.pose_between(i, k, w)
         lin = (lambda a: a[i, k - 1] + w * (a[i, k] - a[i, k - 1]))  # noqa: E731
-        return x, y, yaw, lin(self.s), lin(self.d)
+        yaw0 = self.yaw_global[i, k - 1]
+        dyaw = (self.yaw_global[i, k] - yaw0 + math.pi) % (2 * math.pi) - math.pi
+        return lin(self.x), lin(self.y), yaw0 + w * dyaw, lin(self.s), lin(self.d)
 
     def pose_between(self, i: int, k: int, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x, y, global yaw) of object ``i`` at the fractions ``w`` of the step from ``k − 1`` to
         ``k`` (:meth:`between`)."""
-        w = np.asarray(w, dtype=float)
-        if self.bends(i, k):
-            return self.between(i, k, w)[:3]
-        yaw0 = self.yaw_global[i, k - 1]
-        dyaw = (self.yaw_global[i, k] - yaw0 + math.pi) % (2 * math.pi) - math.pi
-        return (self.x[i, k - 1] + w * (self.x[i, k] - self.x[i, k - 1]),
-                self.y[i, k - 1] + w * (self.y[i, k] - self.y[i, k - 1]), yaw0 + w * dyaw)
+        return self.between(i, k, w)[:3]
+
+    def inner_offsets(self):
+        """``((object, step), d)`` for every step with keyframes strictly inside it: the lateral
+        offsets (m) of those keyframes (the contact test's candidates per step count them)."""
+        od_of = [kf[5] for kf in self._kf]
+        return (((i, k), od_of[i][qs]) for (i, k), qs in self._inner_q.items())
 
     def speed_at(self, i: int, k: int, w: float) -> float:
         """Object ``i``'s speed (m/s) at the fraction ``w`` of the step from ``k − 1`` to ``k``: a
