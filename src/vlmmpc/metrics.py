@@ -653,9 +653,9 @@ def scalar_metrics(data: RunMapping) -> dict[str, float | bool]:
     Returns (in registration order) ``min_pet`` (s, NaN = no car-following, 0 on collision),
     ``min_headway`` (s, NaN = never a road user ahead while moving, 0 on collision), ``min_ttc`` (s,
     NaN = never a road user ahead, inf = never closing; with the leader's signed speed; 0 on
-    collision), ``max_drac`` (m/s², NaN
-    = never a road user ahead; the deceleration to the leader's speed clamped at ≥ 0, as braking
-    cannot match a leader rolling back), ``rms_acc`` (m/s²), ``rms_jerk`` (m/s³),
+    collision), ``max_drac`` (m/s², NaN = never a road user ahead; the deceleration to the leader's
+    speed clamped at ≥ 0, as braking cannot match a leader rolling back), ``rms_acc`` (m/s²),
+    ``rms_jerk`` (m/s³),
     ``max_abs_acc`` (m/s²), ``max_abs_jerk`` (m/s³), ``comfortable`` (bool, nuPlan bounds),
     ``collision`` (bool, an at-fault contact), ``collision_time`` (s, NaN exactly when there is
     no collision), ``collision_speed`` (m/s, likewise), ``progress`` (simulated over logged

@@ -112,7 +112,7 @@ LOADER_VERSION = 8  # 2: scenes without CAM_FRONT keyframes or without their map
 #      Savitzky–Golay fit of sparse (1 Hz) keyframes takes neighbours on both sides
 #   6: the lane points past the last pose are thinned to 2 m up to round-off (the path depended on the frame)
 #   7: rotations of any norm (normalised, as the devkit's pyquaternion); the CAN-bus speed beside its first
-#      or last message extrapolated with its slope (was held); notes on box headings against their motion,
+#      or last message held only up to CAN_HOLD, the poses' fit farther; notes on box headings against their motion,
 #      boxes far from the ego, boxes longer than a road vehicle, holes in the keyframes, an unreadable
 #      vehicle_monitor file and a version without annotations
 #   8: ego poses whose timestamps are off their keyframes' noted
@@ -586,8 +586,9 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                              f"{KEYFRAME_SPACING[1]:g} s accepted) — they look like {unit}: the timestamps of "
                              f"sample.json, sample_data.json and ego_pose.json must be integer microseconds")
     ts = stamps  # checked above, read once
+    gap_limit = max(ANNOTATION_GAP, 3 * spacing)  # s: longer without a keyframe / an annotation is noted
     holes = [(k, (stamps[k] - stamps[k - 1]) / 1e6) for k in range(1, len(stamps))
-             if (stamps[k] - stamps[k - 1]) / 1e6 > max(ANNOTATION_GAP, 3 * spacing)]
+             if (stamps[k] - stamps[k - 1]) / 1e6 > gap_limit]
     if holes:
         notes.append(f"no keyframe for a while: sample.json's chain of {name} skips "
                      f"{', '.join(f'{h:.1f} s from t = {(stamps[k - 1] - stamps[0]) / 1e6:.1f} s' for k, h in holes[:3])}"
@@ -740,7 +741,7 @@ def _extract(nusc, maps: _Maps, can: _CanBus, scene_rec: dict, dataroot: Path,
                 heading_steps += int(fast.sum())
                 heading_off += int((off > math.radians(HEADING_OFF_DEG)).sum())
                 heading_offs += off.tolist()
-        if len(tt) > 1 and float(np.diff(tt).max()) > max(ANNOTATION_GAP, 3 * spacing):
+        if len(tt) > 1 and float(np.diff(tt).max()) > gap_limit:
             j = int(np.argmax(np.diff(tt)))
             gaps.append((float(tt[j + 1] - tt[j]), inst, float(tt[j])))
         raw_tracks.append(RawTrack(instance_token=inst, category=tr["category"], length=float(length),
