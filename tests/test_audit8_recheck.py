@@ -9,13 +9,14 @@ Each failing test states the defect, the expected value and why.
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
+from test_audit7_oracle import T as T20  # the seventh audit's hand-built 20 s road
+from test_audit7_oracle import _scene as _scene20
 
+import vlmmpc as vm
 from vlmmpc.data.scene_build import RawTrack, assemble_scene
 from vlmmpc.experiment import metrics_row
-import vlmmpc as vm
 from vlmmpc.sim import SceneTracks, _grid
 from vlmmpc.sim.contacts import ContactMonitor, boxes_overlap_pairs
 from vlmmpc.types import DrivingParams, EgoGeometry, SceneTags
@@ -73,15 +74,6 @@ def _brute(sc, v: float = 0.0, res: float = 1e-4):
 
 
 HIT = DrivingParams(N=10, Q=1.0, R=1.0, Q_h=0.0, v_d=10.0, h_d=1.5)  # holds 10 m/s, ignores the gap
-T20 = np.arange(0.0, 20.0 + 1e-9, 0.5)
-
-
-def _scene20(ego_x, tracks, name="recheck8"):
-    ts = (1_500_000_000_000_000 + np.round(T20 * 1e6)).astype(np.int64)
-    return assemble_scene(token=name, name=name, location="singapore-onenorth", description=name,
-                          tags=SceneTags(), timestamps_us=ts, ego_x=np.asarray(ego_x, float) + 0 * T20,
-                          ego_y=np.zeros_like(T20), ego_yaw=np.zeros_like(T20), tracks=tracks,
-                          images=[None] * len(T20), can_speed=None, path_ahead=None)
 
 
 # --- findings (fail on the current code) ---------------------------------------------------------
@@ -98,7 +90,7 @@ def test_with_idm_agents_a_contact_just_before_a_lane_cars_annotation_ends_is_co
     Expected: collision True, collision_time 4.92 s, min_pet 0, at every dt (as with
     ``agents: replay``)."""
     tc = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 4.95])
-    sc = _scene20(10.0 * T20, [_obj("lead", tc, 30.65 + 5.0 * tc, 0.0)])
+    sc = _scene20(10.0 * T20, [_obj("lead", tc, 30.65 + 5.0 * tc, 0.0)], name="recheck8")
     res = vm.simulate(sc, theta=HIT, mpc={"backend": "daqp"}, sim={"dt": dt, "agents": "idm"})
     row = metrics_row(sc, "mpc", res)
     assert row["collision"], (row["min_pet"], res.contacts)
@@ -116,7 +108,7 @@ def test_with_idm_agents_a_contact_where_a_lane_cars_annotation_begins_is_counte
     is found at the step, 2.05 s, not 2.03). Expected: one at-fault contact at 2.03 s."""
     tb = np.array([2.03, 2.5, 3.0, 3.5, 4.0, 6.0])
     x0 = 10 * 2.03 + EGO.rear_axle_to_front + 2.25 - 0.3
-    sc = _scene20(10.0 * T20, [_obj("cut", tb, x0 + 20.0 * (tb - 2.03), 0.0)])
+    sc = _scene20(10.0 * T20, [_obj("cut", tb, x0 + 20.0 * (tb - 2.03), 0.0)], name="recheck8")
     res = vm.simulate(sc, theta=HIT, mpc={"backend": "daqp"}, sim={"dt": dt, "agents": "idm"})
     row = metrics_row(sc, "mpc", res)
     assert row["collision"], res.contacts
