@@ -105,7 +105,7 @@ def test_an_interrupted_rerun_with_another_setting_leaves_no_old_summary(finishe
     changed = _cfg(cfg.scenes.dataroot, tmp_path / "cache", "mpc.tau=0.7")
 
     def stop_after_first_new(done, total, note):
-        if "·" in note:  # the first result of the new config
+        if note.endswith("· mpc"):  # the first mpc result of the new config (a task per scene × controller)
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):

@@ -14,13 +14,17 @@ from vlmmpc.cli import app
 from vlmmpc.vlm.fake import ScriptedClient
 
 runner = CliRunner()
+#: the scripted client is this process's: the run's tasks must run here (a run of one scene had one
+#: task, so it always did; now each scene × controller is a task, and the config's process
+#: workers would build the real model)
+SERIAL = ["--set", "executor.kind=serial"]
 GOOD = json.dumps({"N": 10, "Q": 1, "R": 1.5, "Q_h": 2.0, "v_d": 5.0, "h_d": 2.5})
 
 
 def test_vlm_controllers_end_to_end_with_a_scripted_model(synth_root, tmp_path, monkeypatch):
     answers = [GOOD, "no idea", GOOD, json.dumps({"N": 50})] * 40
     monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient(answers, latency_s=1.2, cycle=True))
-    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path), *SERIAL,
                               "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
                               "--set", "environment.kind=scene_tags"])
     assert res.exit_code == 0, res.output
@@ -62,7 +66,7 @@ def test_a_red_light_overrun_is_counted_and_reported(synth_root, tmp_path, monke
     # a 0.5 s horizon, no headway weight and the top speed: the MPC cannot stop at the red light
     reckless = json.dumps({"N": 5, "Q": 1, "R": 10, "Q_h": 0, "v_d": 20, "h_d": 0.5})
     monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([reckless], latency_s=0.1, cycle=True))
-    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path), *SERIAL,
                               "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0553]",
                               "--set", "environment.kind=scene_tags",
                               "--set", "controllers=[{name: real_world}, {name: mpc}, {name: vlm_mpc}]"])
@@ -104,7 +108,7 @@ def test_llm_to_action_follows_its_plan_without_the_mpc(synth_root, tmp_path, mo
     # the plan: 2 m per 0.5 s ahead of the ego, i.e. 4 m/s, re-planned every 5 s
     plan = json.dumps({"s": [2.0, 4.0, 6.0, 8.0, 10.0, 12.0]})
     monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([plan], latency_s=0.5, cycle=True))
-    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path), *SERIAL,
                               "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0796]",
                               "--set", "controllers=[{name: llm_to_action}]", "--set", "environment.kind=scene_tags",
                               "--set", "sim.latency=measured"])  # the scripted 0.5 s, not the paper's 1.5 s
@@ -130,7 +134,7 @@ def test_a_controller_per_model_gives_table6_one_row_per_model(synth_root, tmp_p
     monkeypatch.setattr(E, "make_client", fake)
     ctls = ("[{name: real_world}, {name: vlm_mpc}, "
             "{name: vlm_mpc, label: vlm_mpc_big, vlm: {backend: openai, model: big, timeout_s: 30}}]")
-    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path), *SERIAL,
                               "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
                               "--set", "environment.kind=scene_tags", "--set", f"controllers={ctls}"])
     assert res.exit_code == 0, res.output
@@ -189,7 +193,7 @@ def test_the_report_says_when_no_camera_frame_reached_the_model(synth_root, tmp_
     says so. The report never did (Fig. 8 was "image-input controllers" over 192 calls of a
     text-only SmolLM2 without a frame), and calls.csv's image_note was empty for both causes."""
     monkeypatch.setattr(E, "make_client", lambda v: ScriptedClient([GOOD], cycle=True, supports_images=images))
-    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path),
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(tmp_path), *SERIAL,
                               "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
                               "--set", "environment.kind=scene_tags", "--set", f"controllers=[{{name: vlm_mpc, vlm: {{send_image: {str(send).lower()}}}}}, {{name: llm_mpc}}]"])
     assert res.exit_code == 0, res.output

@@ -1,4 +1,5 @@
-"""Run independent tasks (one per scene): serially, in threads, in worker processes, or on Ray.
+"""Run independent tasks (one per scene × controller in ``vlmmpc run``, one per scene in
+``build-memory``): serially, in threads, in worker processes, or on Ray.
 
 ``run_tasks(fn, items, kind="process", workers=2)`` yields ``(index, result)`` as tasks finish,
 so callers can write each result as soon as it exists; a task that raises yields a

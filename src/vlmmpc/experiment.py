@@ -120,15 +120,16 @@ SimSection.model_rebuild()
 
 
 class ExecutorSection(_Model):
-    """How scenes are spread over workers. ``kind``: ``serial`` (this process), ``process``
+    """How the runs are spread over workers. ``kind``: ``serial`` (this process), ``process``
     (``workers`` worker processes) or ``ray`` (Ray tasks: a local Ray with ``workers`` CPUs,
     or the cluster at ``address``). ``address`` (Ray only): ``auto`` (the cluster this machine
     belongs to), ``host:6379`` or ``ray://host:10001``; every node needs vlmmpc installed and
-    the data and configs at the same paths. ``concurrency``: scenes per worker whose
+    the data and configs at the same paths. A task is one scene × controller (the ones with the
+    most upper-layer calls handed out first). ``concurrency``: tasks per worker whose
     upper-layer calls may be in flight at once when ``vlm.backend`` is a server (openai,
-    ollama), so the server is kept busy; the embedded llamacpp/hf backends always run one scene
-    per worker. Where the scenes run does not change any result (``config_hash`` leaves this
-    section out)."""
+    ollama), so the server is kept busy; the embedded llamacpp/hf backends always run one task
+    per worker. Where and in which order the tasks run does not change any result
+    (``config_hash`` leaves this section out)."""
 
     kind: Literal["serial", "process", "ray"] = "serial"
     workers: int = Field(2, ge=1)
@@ -432,9 +433,10 @@ class UpperLayerFactory:
         self._clients[self.cfg.vlm.model_dump_json(exclude={"fixed_latency_s"})] = value
 
     def new_scene(self) -> None:
-        """Forget what the clients carry from one scene to the next (``reset_state()``, e.g.
-        llama.cpp's reuse of the previous prompt's evaluated prefix), so a scene's answers do not
-        depend on which scenes this worker ran before."""
+        """Forget what the clients carry from one run to the next (``reset_state()``, e.g.
+        llama.cpp's reuse of the previous prompt's evaluated prefix): called before every scene ×
+        controller, so a controller's answers on a scene do not depend on which scenes or
+        controllers this worker ran before."""
         for client in self._clients.values():
             reset = getattr(client, "reset_state", None)
             if callable(reset):
@@ -548,15 +550,20 @@ def contact_columns(res: SimResult) -> dict:
     return out
 
 
-def _failure_summary(errors: list[tuple[str, str]]) -> str:
-    """``runs failed for: …`` from ``(scene name, message)`` pairs, the scenes that failed with one
-    message named together (a server refusing images fails every scene alike: one line, not
-    sixteen copies of it)."""
-    groups: dict[str, list[str]] = {}
-    for name, msg in errors:
-        groups.setdefault(msg, []).append(name)
-    parts = [f"{', '.join(names[:3])}{f' and {len(names) - 3} more scene(s)' if len(names) > 3 else ''}: {msg}"
-             for msg, names in groups.items()]
+def _failure_summary(errors: list[tuple[str, str, str]], controllers: list[str] | None = None) -> str:
+    """``runs failed for: …`` from ``(scene name, controller, message)`` triples, the runs that
+    failed with one message named together (a server refusing images fails every scene alike:
+    one line, not sixteen copies of it); a scene is named alone where every one of
+    ``controllers`` failed on it with that message, else with the controllers that did."""
+    groups: dict[str, dict[str, list[str]]] = {}
+    for name, key, msg in errors:
+        groups.setdefault(msg, {}).setdefault(name, []).append(key)
+    every = set(controllers or ())
+    parts = []
+    for msg, by_scene in groups.items():
+        names = [s if every and set(keys) >= every else f"{s} ({', '.join(keys)})" for s, keys in by_scene.items()]
+        more = f" and {len(names) - 3} more scene(s)" if len(names) > 3 else ""
+        parts.append(f"{', '.join(names[:3])}{more}: {msg}")
     return "runs failed for: " + "; ".join(parts)
 
 
@@ -655,7 +662,7 @@ def versions() -> dict[str, str]:
     return out
 
 
-#: upper-layer backends reached over the network: several scenes per worker may wait on them
+#: upper-layer backends reached over the network: several tasks per worker may wait on them
 SERVER_BACKENDS = ("openai", "ollama")
 #: controllers without an upper layer
 BASELINES = ("real_world", "mpc")
@@ -674,7 +681,7 @@ def upper_layer_backends(cfg: RunConfig) -> set[str]:
 class ExecutorPlan:
     """What ``cfg.executor`` becomes for :func:`~vlmmpc.executors.run_tasks`: ``kind`` (serial,
     thread, process or ray), ``workers`` (threads, processes or the CPUs of a local Ray),
-    ``tasks_per_worker`` (Ray: tasks sharing a CPU) and ``slots`` (scenes in flight at once;
+    ``tasks_per_worker`` (Ray: tasks sharing a CPU) and ``slots`` (tasks in flight at once;
     None on a Ray cluster, whose size decides)."""
 
     configured: str
@@ -689,7 +696,7 @@ class ExecutorPlan:
 
 
 def executor_plan(cfg: RunConfig) -> ExecutorPlan:
-    """``executor.concurrency`` scenes per worker when an upper-layer controller talks to a
+    """``executor.concurrency`` tasks per worker when an upper-layer controller talks to a
     server backend (openai, ollama), one otherwise (the embedded backend: one model per worker).
     serial → that many threads; process → workers × concurrency processes; ray → tasks of
     1/concurrency CPU on a Ray of ``workers`` CPUs (or the cluster at ``address``)."""
@@ -704,7 +711,7 @@ def executor_plan(cfg: RunConfig) -> ExecutorPlan:
 
 
 def executor_slots(cfg: RunConfig) -> int | None:
-    """Scenes in flight at once under ``cfg`` (None: a Ray cluster's size decides)."""
+    """Tasks (scene × controller) in flight at once under ``cfg`` (None: a Ray cluster's size decides)."""
     return executor_plan(cfg).slots
 
 
@@ -733,8 +740,8 @@ class _SharedEncoder:
 # loads once —, the E_t encoder — CLIP loads once per process), keyed by the run's token: a new
 # run_experiment call builds afresh, and a process keeps one run's objects. The
 # controllers themselves (their MPC solvers, whose qpOASES/OSQP hot starts carry over between
-# solves, and the policies) are built anew for every scene, so a result does not depend on
-# which scenes a worker ran before it.
+# solves, and the policies) are built anew for every task (scene × controller), so a result does
+# not depend on which tasks a worker ran before it.
 _SHARED_LOCK = threading.Lock()
 _SHARED: dict[str, dict] = {}
 _LOCAL = threading.local()
@@ -775,13 +782,34 @@ def _scene_task(args: tuple) -> list[tuple[str, SimResult]] | list[tuple[str, di
     scene, cfg, keys, token = args[:4]
     store = args[4] if len(args) > 4 else None
     memory, upper = _worker_parts(cfg, token)
-    if upper is not None:
-        upper.new_scene()
     ctls = build_controllers(cfg, memory=memory, upper=upper)
+
+    def run(key: str) -> SimResult:
+        if upper is not None:
+            # every controller starts from the same client state (llama.cpp's slots back to the
+            # evaluated fixed prefix), so its answers depend neither on the scenes nor on the other
+            # controllers this worker ran before: the same alone (configs/llm_mpc.yaml), resumed,
+            # or beside the others, in whatever order the tasks are handed out
+            upper.new_scene()
+        return ctls[key].run(scene)
+
     if store is None:
-        return [(key, ctls[key].run(scene)) for key in keys]
+        return [(key, run(key)) for key in keys]
     out, h, rkeys = store
-    return [(key, _store_result(Path(out), scene, key, ctls[key].run(scene), h, rkeys[key])) for key in keys]
+    return [(key, _store_result(Path(out), scene, key, run(key), h, rkeys[key])) for key in keys]
+
+
+def expected_calls(controller: object, scene: Scene) -> float:
+    """How many upper-layer calls ``controller`` makes on ``scene`` (the slots of the closed loop:
+    none for ``real_world`` and ``mpc``, one for a policy called once, one every
+    ``update_interval`` otherwise): :func:`_run` hands the tasks out longest first by it."""
+    policy = getattr(controller, "policy", None)
+    every = getattr(policy, "update_interval", 0) if policy is not None else 0
+    if every is None:
+        return 1.0
+    if not every:
+        return 0.0
+    return float(np.floor(scene.duration / every + 1e-9) + 1)
 
 
 def _store_result(out: Path, scene: Scene, key: str, res: SimResult, h: str, result_key: str) -> dict:
@@ -807,7 +835,8 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     the key of everything it depends on; a re-run reuses the results whose key is unchanged and
     computes the rest (``force`` redoes everything). A directory holding another experiment (a
     manifest with another ``name``) is refused.
-    Scenes are spread as :func:`executor_plan` says (recorded as ``executor`` in the manifest).
+    The scene × controller runs are spread as :func:`executor_plan` says (recorded as
+    ``executor`` in the manifest), the ones with the most upper-layer calls first.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -943,18 +972,23 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     # the workers write their own results (they share this file system) and return the rows; on
     # a Ray cluster (address:) the driver writes them
     workers_store = plan.address is None
-    tasks = [(scenes[k], worker_cfg, keys, token,
-              *([(str(out.resolve()), h, {key: rkeys[(k, key)] for key in keys})] if workers_store else []))
-             for k, keys in todo]
+    # one task per scene × controller, the ones with the most upper-layer calls first: the workers
+    # then finish within a short MPC run of each other (one task per scene left a worker idle for
+    # up to a scene's model time, ≈ 20 s of command 1), and the progress bar moves at every result
+    order = sorted(((k, key) for k, keys in todo for key in keys),
+                   key=lambda kk: -expected_calls(controllers[kk[1]], scenes[kk[0]]))
+    tasks = [(scenes[k], worker_cfg, [key], token,
+              *([(str(out.resolve()), h, {key: rkeys[(k, key)]})] if workers_store else []))
+             for k, key in order]
     try:
         # closing(): an exception in this loop (Ctrl-C while writing) stops the workers at once
         with closing(run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
                                tasks_per_worker=plan.tasks_per_worker, address=plan.address)) as stream:
             for j, res_list in stream:
-                k = todo[j][0]
+                k = order[j][0]
                 scene = scenes[k]
                 if isinstance(res_list, TaskError):
-                    errors.append((scene.name, res_list.message))
+                    errors.append((k, order[j][1], res_list.message))
                     continue
                 for key, res in res_list:
                     row = res if workers_store else _store_result(out, scene, key, res, h, rkeys[(k, key)])
@@ -966,11 +1000,13 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
         remove_partial_files(out)  # the workers are stopped by now
         raise
     if errors:
-        manifest.update(status="failed", failures=[f"{n}: {m}" for n, m in errors],
+        keys = list(controllers)
+        errors = [(scenes[k].name, key, m) for k, key, m in sorted(errors, key=lambda e: (e[0], keys.index(e[1])))]
+        manifest.update(status="failed", failures=[f"{n} · {key}: {m}" for n, key, m in errors],
                         wall_s=round(time.perf_counter() - t0, 3),
                         finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))
         write_manifest(out, manifest)
-        raise RuntimeError(_failure_summary(errors))
+        raise RuntimeError(_failure_summary(errors, keys))
     rows = [results[(k, key)] for k in range(len(scenes)) for key in controllers]
     df = _write_tables_of_rows(out, rows)
     # "reporting" until the report is written: a run stopped while drawing it is "interrupted",

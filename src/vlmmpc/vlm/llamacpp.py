@@ -21,11 +21,12 @@ like every other backend's.
   and the LLM-to-Action prompts each keep their own prefix. Reused and freshly evaluated
   prefixes need not give the same logits (llama.cpp's batches differ), so answers may differ
   from those without reuse: docs/upper-layer.md says what was measured. :meth:`reset_state` erases the
-  slots, so with reuse a scene's answers depend only on that scene's calls. The fixed start of
+  slots (``vlmmpc run`` does before every scene × controller), so with reuse a controller's answers
+  on a scene depend only on its own calls there. The fixed start of
   the prompts (the system prompt and the request's ``fixed_prefix``: the chain-of-thought steps
   and answer format, ≈ 660 tokens) is evaluated once per process from an empty slot, saved
-  (llama.cpp's slot save) and restored into the slots at the first call of every scene, so a
-  scene's first call evaluates only the rest — from the same state whatever ran before. That
+  (llama.cpp's slot save) and restored into the slots at the first call after a reset, so a
+  run's first call evaluates only the rest — from the same state whatever ran before. That
   one-off evaluation is a warm-up: it counts neither in a call's latency nor in its timeout.
 - **Answer decoding** (``answer_decoding``): ``grammar`` (the default) decodes the whole answer
   token by token under the JSON-schema grammar. ``fill_in`` writes the JSON skeleton itself
