@@ -1,7 +1,7 @@
-"""How `vlmmpc run` hands out its work: one task per scene × controller, the controllers with the
-most upper-layer calls first, and every controller starting from the same client state (the
-embedded llama.cpp's slots back to the evaluated fixed prefix), so a controller's answers do not
-depend on the other controllers, their order, or the scenes a worker ran before."""
+"""How `vlmmpc run` hands out its work: one task per scene × controller, scene by scene, and every
+controller starting from the same client state (the embedded llama.cpp's slots back to the
+evaluated fixed prefix), so a controller's answers do not depend on the other controllers, their
+order, or the scenes a worker ran before."""
 
 from __future__ import annotations
 
@@ -85,31 +85,19 @@ def test_a_task_of_several_controllers_resets_the_client_before_each(synth_root,
     assert client.resets >= 3
 
 
-def test_the_longest_tasks_are_handed_out_first(synth_root, tmp_path, monkeypatch):
-    """Tasks with more upper-layer calls first, the MPC-only ones last (they fill the tail)."""
+def test_one_task_per_scene_and_controller_scene_by_scene(synth_root, tmp_path, monkeypatch):
+    """Before, one task ran all of a scene's controllers: a worker could sit idle for a whole
+    scene's model time at the end, and a run of one scene used one worker."""
     order = []
     real = E._scene_task
 
     def spy(args):
-        order.append(args[2][0])
+        order.append((args[0].name, *args[2]))
         return real(args)
 
     monkeypatch.setattr(E, "_scene_task", spy)
-    _run(tmp_path, "order", ["mpc", "llm_mpc", "vlm_mpc", "vlm_mpc_no_env"], synth_root, monkeypatch)
-    assert len(order) == 2 * 5  # one task per scene × controller (real_world added)
-    assert set(order[:4]) == {"vlm_mpc", "vlm_mpc_no_env"} and order[4:6] == ["llm_mpc"] * 2
-    assert set(order[6:]) == {"real_world", "mpc"}
-
-
-def test_expected_calls_counts_the_upper_layer_slots(synth_root):
-    cfg = load_config(Path("configs/vlm_mpc.yaml"), E.RunConfig,
-                      [f"scenes.dataroot={synth_root}", "environment.kind=scene_tags"])
-    scene = E.load_configured_scenes(cfg.scenes)[0]
-    ctls = E.build_controllers(cfg)
-    n = {k: E.expected_calls(c, scene) for k, c in ctls.items()}
-    assert n["real_world"] == n["mpc"] == 0 and n["llm_mpc"] == 1
-    every = 1 + int(scene.duration // cfg.sim.upper_dt)
-    assert n["vlm_mpc"] == n["vlm_mpc_no_env"] == n["llm_to_action"] == every
+    _run(tmp_path, "order", ["mpc", "llm_mpc", "vlm_mpc"], synth_root, monkeypatch)
+    assert order == [(s, c) for s in ("scene-0061", "scene-0103") for c in ("real_world", "mpc", "llm_mpc", "vlm_mpc")]
 
 
 def test_failures_name_the_scene_and_the_controllers_that_failed():

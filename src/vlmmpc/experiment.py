@@ -124,8 +124,8 @@ class ExecutorSection(_Model):
     (``workers`` worker processes) or ``ray`` (Ray tasks: a local Ray with ``workers`` CPUs,
     or the cluster at ``address``). ``address`` (Ray only): ``auto`` (the cluster this machine
     belongs to), ``host:6379`` or ``ray://host:10001``; every node needs vlmmpc installed and
-    the data and configs at the same paths. A task is one scene × controller (the ones with the
-    most upper-layer calls handed out first). ``concurrency``: tasks per worker whose
+    the data and configs at the same paths. A task is one scene × controller (scene by scene).
+    ``concurrency``: tasks per worker whose
     upper-layer calls may be in flight at once when ``vlm.backend`` is a server (openai,
     ollama), so the server is kept busy; the embedded llamacpp/hf backends always run one task
     per worker. Where and in which order the tasks run does not change any result
@@ -799,19 +799,6 @@ def _scene_task(args: tuple) -> list[tuple[str, SimResult]] | list[tuple[str, di
     return [(key, _store_result(Path(out), scene, key, run(key), h, rkeys[key])) for key in keys]
 
 
-def expected_calls(controller: object, scene: Scene) -> float:
-    """How many upper-layer calls ``controller`` makes on ``scene`` (the slots of the closed loop:
-    none for ``real_world`` and ``mpc``, one for a policy called once, one every
-    ``update_interval`` otherwise): :func:`_run` hands the tasks out longest first by it."""
-    policy = getattr(controller, "policy", None)
-    every = getattr(policy, "update_interval", 0) if policy is not None else 0
-    if every is None:
-        return 1.0
-    if not every:
-        return 0.0
-    return float(np.floor(scene.duration / every + 1e-9) + 1)
-
-
 def _store_result(out: Path, scene: Scene, key: str, res: SimResult, h: str, result_key: str) -> dict:
     """One scene × controller result: its metrics row (with ``config_hash``, ``result_key``, the
     upper-layer calls and the contact/overrun events for the scene cards), written by
@@ -836,7 +823,7 @@ def run_experiment(cfg: RunConfig, out: Path, *, progress: Callable[[int, int, s
     computes the rest (``force`` redoes everything). A directory holding another experiment (a
     manifest with another ``name``) is refused.
     The scene × controller runs are spread as :func:`executor_plan` says (recorded as
-    ``executor`` in the manifest), the ones with the most upper-layer calls first.
+    ``executor`` in the manifest), scene by scene.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -972,11 +959,12 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     # the workers write their own results (they share this file system) and return the rows; on
     # a Ray cluster (address:) the driver writes them
     workers_store = plan.address is None
-    # one task per scene × controller, the ones with the most upper-layer calls first: the workers
-    # then finish within a short MPC run of each other (one task per scene left a worker idle for
-    # up to a scene's model time, ≈ 20 s of command 1), and the progress bar moves at every result
-    order = sorted(((k, key) for k, keys in todo for key in keys),
-                   key=lambda kk: -expected_calls(controllers[kk[1]], scenes[kk[0]]))
+    # one task per scene × controller, scene by scene in the config's order: the workers finish
+    # within about one controller's run of each other (with a task per scene, one worker of
+    # command 1 sat idle for up to a scene's model time at the end), a run of one scene uses every
+    # worker, and the progress bar moves at every result at a steady rate (its time left holds;
+    # handing out the controllers with the most calls first would make it 2-3x too long)
+    order = [(k, key) for k, keys in todo for key in keys]
     tasks = [(scenes[k], worker_cfg, [key], token,
               *([(str(out.resolve()), h, {key: rkeys[(k, key)]})] if workers_store else []))
              for k, key in order]
