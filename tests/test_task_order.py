@@ -100,6 +100,27 @@ def test_one_task_per_scene_and_controller_scene_by_scene(synth_root, tmp_path, 
     assert order == [(s, c) for s in ("scene-0061", "scene-0103") for c in ("real_world", "mpc", "llm_mpc", "vlm_mpc")]
 
 
+def test_a_run_of_one_scene_runs_in_this_process(synth_root, tmp_path, monkeypatch):
+    """Its tasks (one per controller) run here under the process executor too, as the one task of
+    a scene did: starting workers, each loading its own model, costs a small run seconds."""
+    seen = []
+    real = E._scene_task
+
+    def spy(args):
+        seen.append(args[2][0])
+        return real(args)
+
+    monkeypatch.setattr(E, "_scene_task", spy)
+    monkeypatch.setattr(E, "make_client", lambda v: StatefulClient())
+    out = tmp_path / "one"
+    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(out),
+                              "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
+                              "--set", "environment.kind=scene_tags", "--set", "executor.kind=process",
+                              "--set", "controllers=[{name: mpc}, {name: llm_mpc}]"])
+    assert res.exit_code == 0, res.output
+    assert seen == ["real_world", "mpc", "llm_mpc"]
+
+
 def test_failures_name_the_scene_and_the_controllers_that_failed():
     s = E._failure_summary([("scene-0061", "mpc", "boom"), ("scene-0061", "vlm_mpc", "boom"),
                             ("scene-0103", "vlm_mpc", "boom"), ("scene-0103", "mpc", "other")],

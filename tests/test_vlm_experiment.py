@@ -14,9 +14,8 @@ from vlmmpc.cli import app
 from vlmmpc.vlm.fake import ScriptedClient
 
 runner = CliRunner()
-#: the scripted client is this process's: the run's tasks must run here (a run of one scene had one
-#: task, so it always did; now each scene × controller is a task, and the config's process
-#: workers would build the real model)
+#: the scripted client is this process's: the run's tasks must run here (a run of one scene does,
+#: whatever the executor; said explicitly so these tests do not rest on that)
 SERIAL = ["--set", "executor.kind=serial"]
 GOOD = json.dumps({"N": 10, "Q": 1, "R": 1.5, "Q_h": 2.0, "v_d": 5.0, "h_d": 2.5})
 

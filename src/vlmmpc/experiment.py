@@ -961,16 +961,19 @@ def _run(cfg: RunConfig, out: Path, h: str, plan: ExecutorPlan, token: str, scen
     workers_store = plan.address is None
     # one task per scene × controller, scene by scene in the config's order: the workers finish
     # within about one controller's run of each other (with a task per scene, one worker of
-    # command 1 sat idle for up to a scene's model time at the end), a run of one scene uses every
-    # worker, and the progress bar moves at every result at a steady rate (its time left holds;
-    # handing out the controllers with the most calls first would make it 2-3x too long)
+    # command 1 sat idle for up to a scene's model time at the end), and the progress bar moves at
+    # every result at a steady rate (its time left holds; handing out the controllers with the
+    # most calls first would make it 2-3x too long)
     order = [(k, key) for k, keys in todo for key in keys]
+    # one scene runs here, as it did as one task: worker processes (seconds to start, each loading
+    # its own model) would cost a small run more than they save
+    kind = "serial" if plan.kind == "process" and len(todo) <= 1 else plan.kind
     tasks = [(scenes[k], worker_cfg, [key], token,
               *([(str(out.resolve()), h, {key: rkeys[(k, key)]})] if workers_store else []))
              for k, key in order]
     try:
         # closing(): an exception in this loop (Ctrl-C while writing) stops the workers at once
-        with closing(run_tasks(_scene_task, tasks, kind=plan.kind, workers=plan.workers,
+        with closing(run_tasks(_scene_task, tasks, kind=kind, workers=plan.workers,
                                tasks_per_worker=plan.tasks_per_worker, address=plan.address)) as stream:
             for j, res_list in stream:
                 k = order[j][0]
