@@ -40,14 +40,14 @@ class StatefulClient:
         return VLMResponse(text=text, latency_s=0.3, prompt_tokens=10, completion_tokens=5, model=self.model)
 
 
-def _run(tmp_path, name, controllers, synth_root, monkeypatch, *extra):
+def _run(tmp_path, name, controllers, synth_root, monkeypatch, *, scenes="scene-0061,scene-0103",
+         executor="serial"):
     monkeypatch.setattr(E, "make_client", lambda v: StatefulClient())
     out = tmp_path / name
     res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(out),
-                              "--set", f"scenes.dataroot={synth_root}",
-                              "--set", "scenes.names=[scene-0061,scene-0103]",
-                              "--set", "environment.kind=scene_tags", "--set", "executor.kind=serial",
-                              "--set", f"controllers={json.dumps([{'name': c} for c in controllers])}", *extra])
+                              "--set", f"scenes.dataroot={synth_root}", "--set", f"scenes.names=[{scenes}]",
+                              "--set", "environment.kind=scene_tags", "--set", f"executor.kind={executor}",
+                              "--set", f"controllers={json.dumps([{'name': c} for c in controllers])}"])
     assert res.exit_code == 0, res.output
     return out
 
@@ -111,13 +111,7 @@ def test_a_run_of_one_scene_runs_in_this_process(synth_root, tmp_path, monkeypat
         return real(args)
 
     monkeypatch.setattr(E, "_scene_task", spy)
-    monkeypatch.setattr(E, "make_client", lambda v: StatefulClient())
-    out = tmp_path / "one"
-    res = runner.invoke(app, ["run", "--config", "configs/vlm_mpc.yaml", "--out", str(out),
-                              "--set", f"scenes.dataroot={synth_root}", "--set", "scenes.names=[scene-0061]",
-                              "--set", "environment.kind=scene_tags", "--set", "executor.kind=process",
-                              "--set", "controllers=[{name: mpc}, {name: llm_mpc}]"])
-    assert res.exit_code == 0, res.output
+    _run(tmp_path, "one", ["mpc", "llm_mpc"], synth_root, monkeypatch, scenes="scene-0061", executor="process")
     assert seen == ["real_world", "mpc", "llm_mpc"]
 
 

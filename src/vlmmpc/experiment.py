@@ -432,7 +432,7 @@ class UpperLayerFactory:
     def client(self, value) -> None:
         self._clients[self.cfg.vlm.model_dump_json(exclude={"fixed_latency_s"})] = value
 
-    def new_scene(self) -> None:
+    def reset_clients(self) -> None:
         """Forget what the clients carry from one run to the next (``reset_state()``, e.g.
         llama.cpp's reuse of the previous prompt's evaluated prefix): called before every scene ×
         controller, so a controller's answers on a scene do not depend on which scenes or
@@ -550,7 +550,7 @@ def contact_columns(res: SimResult) -> dict:
     return out
 
 
-def _failure_summary(errors: list[tuple[str, str, str]], controllers: list[str] | None = None) -> str:
+def _failure_summary(errors: list[tuple[str, str, str]], controllers: list[str]) -> str:
     """``runs failed for: …`` from ``(scene name, controller, message)`` triples, the runs that
     failed with one message named together (a server refusing images fails every scene alike:
     one line, not sixteen copies of it); a scene is named alone where every one of
@@ -558,10 +558,10 @@ def _failure_summary(errors: list[tuple[str, str, str]], controllers: list[str] 
     groups: dict[str, dict[str, list[str]]] = {}
     for name, key, msg in errors:
         groups.setdefault(msg, {}).setdefault(name, []).append(key)
-    every = set(controllers or ())
+    every = set(controllers)
     parts = []
     for msg, by_scene in groups.items():
-        names = [s if every and set(keys) >= every else f"{s} ({', '.join(keys)})" for s, keys in by_scene.items()]
+        names = [s if set(keys) >= every else f"{s} ({', '.join(keys)})" for s, keys in by_scene.items()]
         more = f" and {len(names) - 3} more scene(s)" if len(names) > 3 else ""
         parts.append(f"{', '.join(names[:3])}{more}: {msg}")
     return "runs failed for: " + "; ".join(parts)
@@ -790,7 +790,7 @@ def _scene_task(args: tuple) -> list[tuple[str, SimResult]] | list[tuple[str, di
             # evaluated fixed prefix), so its answers depend neither on the scenes nor on the other
             # controllers this worker ran before: the same alone (configs/llm_mpc.yaml), resumed,
             # or beside the others, in whatever order the tasks are handed out
-            upper.new_scene()
+            upper.reset_clients()
         return ctls[key].run(scene)
 
     if store is None:
